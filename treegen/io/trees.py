@@ -1,0 +1,97 @@
+"""Tree files: ``.npz`` archives loaded without pickle, written atomically.
+
+Keys: ``points (B,N,H,W,3) float32``, ``parent (B,N) int64``, ``s (B,N) float32``,
+``mask (B,N) bool``, ``format = "treegen-tree"`` and an integer ``version``.
+"""
+
+from __future__ import annotations
+
+import zipfile
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from .._atomic import atomic_write
+from ..structures import TreeBatch
+
+__all__ = ["save", "load", "TreeFileError", "FORMAT", "VERSION"]
+
+FORMAT = "treegen-tree"
+VERSION = 1
+_KEYS = {
+    "points": (np.floating, 5),
+    "parent": (np.integer, 2),
+    "s": (np.floating, 2),
+    "mask": (np.bool_, 2),
+}
+
+
+class TreeFileError(ValueError):
+    """A tree file is missing, malformed, of another format, or holds pickled content."""
+
+
+def save(path, trees: TreeBatch) -> Path:
+    """Write ``trees`` to ``path`` (``.npz``) atomically; returns the path.
+
+    Points and ``s`` are stored as float32; a failure leaves no file behind.
+    """
+    if not isinstance(trees, TreeBatch):
+        raise TypeError(f"trees must be a TreeBatch, got {type(trees).__name__}")
+    path = Path(path)
+    arrays = {
+        "points": trees.points.detach().cpu().to(torch.float32).numpy(),
+        "parent": trees.parent.detach().cpu().numpy().astype(np.int64),
+        "s": trees.s.detach().cpu().to(torch.float32).numpy(),
+        "mask": trees.mask.detach().cpu().numpy().astype(bool),
+        "format": np.array(FORMAT),
+        "version": np.array(VERSION, dtype=np.int64),
+    }
+    with atomic_write(path) as f:
+        np.savez_compressed(f, **arrays)
+    return path
+
+
+def load(path, device=None, dtype: torch.dtype = torch.float32) -> TreeBatch:
+    """Read a tree file written by :func:`save`; checks everything and names the file on error."""
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"{path}: no such tree file")
+    try:
+        archive = np.load(path, allow_pickle=False)
+    except (zipfile.BadZipFile, OSError, ValueError) as exc:
+        raise TreeFileError(f"{path}: not a treegen .npz tree file ({exc})") from exc
+    with archive:
+        keys = set(archive.files)
+        for key in ("format", "version", *_KEYS):
+            if key not in keys:
+                raise TreeFileError(f"{path}: missing key {key!r} (has {sorted(keys)})")
+        data = {}
+        for key in keys:
+            try:
+                data[key] = archive[key]
+            except ValueError as exc:  # object arrays need pickle
+                raise TreeFileError(f"{path}: key {key!r} holds pickled objects, which are refused ({exc})") from exc
+    fmt = data["format"]
+    if fmt.dtype.kind != "U" or fmt.shape != () or str(fmt) != FORMAT:
+        raise TreeFileError(f"{path}: format must be {FORMAT!r}, got {fmt!r}")
+    version = data["version"]
+    if version.dtype.kind not in "iu" or version.shape != ():
+        raise TreeFileError(f"{path}: version must be an integer scalar, got {version!r}")
+    if int(version) != VERSION:
+        raise TreeFileError(f"{path}: unknown version {int(version)} (this treegen reads version {VERSION})")
+    for key, (kind, ndim) in _KEYS.items():
+        a = data[key]
+        if not np.issubdtype(a.dtype, kind):
+            raise TreeFileError(f"{path}: {key} must have a {kind.__name__} dtype, got {a.dtype}")
+        if a.ndim != ndim:
+            raise TreeFileError(f"{path}: {key} must have {ndim} dimensions, got shape {a.shape}")
+    try:
+        return TreeBatch(
+            torch.from_numpy(data["points"]).to(device=device, dtype=dtype),
+            torch.from_numpy(data["parent"].astype(np.int64)).to(device),
+            torch.from_numpy(data["s"]).to(device=device, dtype=dtype),
+            torch.from_numpy(data["mask"]).to(device),
+        )
+    except ValueError as exc:
+        raise TreeFileError(f"{path}: {exc}") from exc
