@@ -57,7 +57,7 @@ def from_tangent(t_u, t_v, parent=None, s=None, mask=None, origin=None):
 
 
 def __getattr__(name):
-    if name in ("render", "render_trees"):
+    if name == "render_trees":
         from .render import render_trees
 
         return render_trees

@@ -21,6 +21,35 @@ def sqrt_scaled(x: torch.Tensor) -> torch.Tensor:
     return torch.where(nonzero, x * scale, torch.zeros_like(x))
 
 
+def _planes(x: torch.Tensor) -> torch.Tensor:
+    """``(..., 3)`` -> contiguous ``(3, ...)``: elementwise work on whole planes is much faster."""
+    return x.movedim(-1, 0).contiguous()
+
+
+def _unplanes(x: torch.Tensor) -> torch.Tensor:
+    return x.movedim(0, -1).contiguous()
+
+
+def _sqrt_scaled_planes(x: torch.Tensor, factor: float = 1.0) -> torch.Tensor:
+    """:func:`sqrt_scaled` of ``factor * x`` for ``x`` laid out as ``(3, ...)``."""
+    sq = x[0] * x[0] + x[1] * x[1] + x[2] * x[2]
+    scale = torch.where(sq > 0, sq, torch.ones_like(sq)).pow(-0.25) * math.sqrt(factor)
+    return torch.where(sq > 0, x * scale, torch.zeros_like(x))
+
+
+def _normals_planes(pc: torch.Tensor) -> torch.Tensor:
+    """Unscaled cell normals of ``(3, ..., H, W)`` surfaces: ``(3, ..., H-1, W)``."""
+    nxt = torch.roll(pc, -1, dims=-1)
+    a0, a1, a2 = nxt[..., 1:, :] - pc[..., :-1, :]  # F(i+1, j+1) - F(i, j)
+    b0, b1, b2 = nxt[..., :-1, :] - pc[..., 1:, :]  # F(i, j+1) - F(i+1, j)
+    return torch.stack([a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0])
+
+
+def _normal_scale(H: int, W: int) -> float:
+    # n = F_u x F_v of the cell-averaged differences = (diagonal cross product) / (2 du dv)
+    return 0.5 * (H - 1) * W / (2.0 * math.pi)
+
+
 def normals(points: torch.Tensor) -> torch.Tensor:
     """Normal field ``n = F_u x F_v`` on grid cells.
 
@@ -34,11 +63,7 @@ def normals(points: torch.Tensor) -> torch.Tensor:
         Points outward when the surface follows the project's orientation.
     """
     H, W = points.shape[-3], points.shape[-2]
-    nxt = torch.roll(points, -1, dims=-2)
-    diag_a = nxt[..., 1:, :, :] - points[..., :-1, :, :]  # F(i+1, j+1) - F(i, j)
-    diag_b = nxt[..., :-1, :, :] - points[..., 1:, :, :]  # F(i, j+1) - F(i+1, j)
-    scale = 0.5 * (H - 1) * W / (2.0 * math.pi)
-    return torch.linalg.cross(diag_a, diag_b, dim=-1) * scale
+    return _unplanes(_normals_planes(_planes(points)) * _normal_scale(H, W))
 
 
 def srnf(points: torch.Tensor) -> torch.Tensor:
@@ -48,4 +73,6 @@ def srnf(points: torch.Tensor) -> torch.Tensor:
     ``||q||^2`` with :func:`~treegen.geometry.grid.cell_weights` is the area
     of the polyhedral surface spanned by the grid.
     """
-    return sqrt_scaled(normals(points))
+    H, W = points.shape[-3], points.shape[-2]
+    n = _normals_planes(_planes(points))
+    return _unplanes(_sqrt_scaled_planes(n, _normal_scale(H, W)))

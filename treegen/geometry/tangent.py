@@ -23,8 +23,8 @@ from functools import lru_cache
 
 import torch
 
-from .grid import d_u, d_v, grid_steps, interpolate_axis, medial_axis
-from .srnf import sqrt_scaled
+from .grid import grid_steps, medial_axis
+from .srnf import _planes, _sqrt_scaled_planes, _unplanes
 
 __all__ = ["tangent", "surface_from_derivatives", "surface_from_tangent", "place_branches", "from_tangent"]
 
@@ -39,38 +39,61 @@ def tangent(points: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         ``(t_u, t_v)`` with ``t_u: (..., H-1, W, 3)`` and ``t_v: (..., H, W, 3)``;
         zero (with finite gradients) where a difference vanishes, so on null branches.
     """
-    return sqrt_scaled(d_u(points)), sqrt_scaled(d_v(points))
-
-
-def _unsquare(t: torch.Tensor) -> torch.Tensor:
-    return t * torch.linalg.vector_norm(t, dim=-1, keepdim=True)
+    H, W = points.shape[-3], points.shape[-2]
+    pc = _planes(points)
+    t_u = _sqrt_scaled_planes(pc[..., 1:, :] - pc[..., :-1, :], H - 1.0)
+    t_v = _sqrt_scaled_planes(torch.roll(pc, -1, dims=-1) - pc, W / (2.0 * math.pi))
+    return _unplanes(t_u), _unplanes(t_v)
 
 
 @lru_cache(maxsize=32)
-def _solver(H: int, W: int, dtype: torch.dtype, device: torch.device) -> torch.Tensor:
-    """Per-frequency inverses ``(K, H, H)``, ``K = W // 2 + 1``, of the normal equations.
+def _solver(H: int, W: int, dtype: torch.dtype, device: torch.device) -> dict[str, torch.Tensor]:
+    """Matrices of the separable least-squares solve on an ``H x W`` grid.
 
     Minimises ``sum |D_u F - A|^2 + sum_i c_i |D_v F - B|^2`` (``c`` the
-    trapezoid weights in ``u``). For frequency 0 the operator is singular
-    (translations); its pseudo-inverse is shifted so that the base ring's
-    centroid is zero.
+    trapezoid weights in ``u``, as in the tangent-space norm). The normal
+    equations ``(L_u x I + C x L_v) F = D_u^T A + C D_v^T B`` become separable
+    with ``G = C^(1/2) F``: ``C^(-1/2) L_u C^(-1/2)`` (eigenvectors ``V``, values
+    ``mu``) and the periodic ``L_v`` (eigenvectors ``U``, values ``lam``)
+    diagonalise them. So ``F = P ((Q_u A U + Q_v B V_v) / (mu + lam)) U^T``
+    with every grid operator folded into the small matrices below. The
+    translation mode ``mu = lam = 0`` is dropped, then fixed by centring ring 0.
     """
     du, dv = grid_steps(H, W)
-    D = torch.zeros(H - 1, H, dtype=torch.float64)
+    f64 = torch.float64
+    Du = torch.zeros(H - 1, H, dtype=f64)
     idx = torch.arange(H - 1)
-    D[idx, idx] = -1.0 / du
-    D[idx, idx + 1] = 1.0 / du
-    L_u = D.T @ D
-    c = torch.ones(H, dtype=torch.float64)
+    Du[idx, idx], Du[idx, idx + 1] = -1.0 / du, 1.0 / du
+    Dv = torch.zeros(W, W, dtype=f64)  # (D_v b)_j = (b_{j+1} - b_j) / dv, periodic
+    jdx = torch.arange(W)
+    Dv[jdx, jdx], Dv[jdx, (jdx + 1) % W] = -1.0 / dv, 1.0 / dv
+    c = torch.ones(H, dtype=f64)
     c[0] = c[-1] = 0.5
-    k = torch.arange(W // 2 + 1, dtype=torch.float64)
-    lam = (2.0 - 2.0 * torch.cos(2.0 * math.pi * k / W)) / dv**2
-    ops = L_u[None] + lam[:, None, None] * torch.diag(c)[None]
-    inv = torch.empty_like(ops)
-    inv[1:] = torch.linalg.inv(ops[1:])
-    zero = torch.linalg.pinv(ops[0])
-    inv[0] = zero - zero[0:1, :]
-    return inv.to(dtype=dtype, device=device)
+    c_isqrt = c.rsqrt()
+    mu, V = torch.linalg.eigh(c_isqrt[:, None] * (Du.T @ Du) * c_isqrt[None, :])
+    lam, U = torch.linalg.eigh(Dv.T @ Dv)
+    inv = 1.0 / (mu[:, None] + lam[None, :])
+    inv[0, 0] = 0.0  # translations: fixed afterwards
+    Q = V.T * c_isqrt[None, :]  # V^T C^(-1/2)
+    mats = {
+        "Qu": Q @ Du.T,  # (H, H-1): rows of A
+        "Qv": Q * c[None, :],  # (H, H): rows of B, with the trapezoid weights
+        "Uu": U,  # (W, W): columns of A
+        "Uv": Dv @ U,  # (W, W): columns of B through D_v^T
+        "inv": inv,  # (H, W)
+        "P": c_isqrt[:, None] * V,  # (H, H): back to F
+        "Ut": U.T.contiguous(),  # (W, W)
+    }
+    return {k: v.to(dtype=dtype, device=device) for k, v in mats.items()}
+
+
+def _surface_planes(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """Least-squares surface from differences laid out as planes ``(M, H-1, W)``, ``(M, H, W)``."""
+    H, W = b.shape[-2], b.shape[-1]
+    m = _solver(H, W, b.dtype, b.device)
+    y = torch.matmul(m["Qu"], a @ m["Uu"]) + torch.matmul(m["Qv"], b @ m["Uv"])
+    f = torch.matmul(m["P"], y * m["inv"]) @ m["Ut"]
+    return f - f[..., :1, :].mean(-1, keepdim=True)
 
 
 def surface_from_derivatives(f_u: torch.Tensor, f_v: torch.Tensor) -> torch.Tensor:
@@ -86,38 +109,33 @@ def surface_from_derivatives(f_u: torch.Tensor, f_v: torch.Tensor) -> torch.Tens
         Exact inverse of :func:`~treegen.geometry.grid.d_u` /
         :func:`~treegen.geometry.grid.d_v` on integrable fields.
     """
+    _check_pair(f_u, f_v)
+    return _unplanes(_surface_planes(_planes(f_u), _planes(f_v)))
+
+
+def _check_pair(f_u: torch.Tensor, f_v: torch.Tensor) -> None:
     H, W = f_v.shape[-3], f_v.shape[-2]
+    if f_v.dim() < 3 or f_v.shape[-1] != 3 or H < 2:
+        raise ValueError(f"t_v must have shape (..., H, W, 3) with H >= 2, got {tuple(f_v.shape)}")
     if f_u.shape[-3:] != (H - 1, W, 3) or f_u.shape[:-3] != f_v.shape[:-3]:
         raise ValueError(
-            f"f_u must have shape (..., H-1, W, 3) = {(*f_v.shape[:-3], H - 1, W, 3)} to match f_v, "
+            f"t_u must have shape (..., H-1, W, 3) = {(*f_v.shape[:-3], H - 1, W, 3)} to match t_v, "
             f"got {tuple(f_u.shape)}"
         )
-    du, dv = grid_steps(H, W)
-    # Right-hand side of the normal equations: D_u^T f_u + C D_v^T f_v.
-    pad = torch.nn.functional.pad(f_u, (0, 0, 0, 0, 1, 1))
-    rhs = (pad[..., :-1, :, :] - pad[..., 1:, :, :]) / du
-    rv = (torch.roll(f_v, 1, dims=-2) - f_v) / dv
-    rv = torch.cat([0.5 * rv[..., :1, :, :], rv[..., 1:-1, :, :], 0.5 * rv[..., -1:, :, :]], -3)
-    rhs = rhs + rv
-    spec = torch.fft.rfft(rhs, dim=-2)  # (..., H, K, 3) complex
-    solver = _solver(H, W, f_v.dtype, f_v.device)  # (K, H, H)
-    lead = spec.shape[:-3]
-    K = spec.shape[-2]
-    # (K, H, M) with M = batch * 3 * 2 (real and imaginary parts).
-    flat = torch.view_as_real(spec).reshape(-1, H, K, 6).permute(2, 1, 0, 3).reshape(K, H, -1)
-    sol = torch.bmm(solver, flat)
-    sol = sol.reshape(K, H, -1, 3, 2).permute(2, 1, 0, 3, 4).contiguous()
-    sol = torch.view_as_complex(sol).reshape(*lead, H, K, 3)
-    return torch.fft.irfft(sol, n=W, dim=-2)
 
 
 def surface_from_tangent(t_u: torch.Tensor, t_v: torch.Tensor) -> torch.Tensor:
     """Invert tangent fields of single branches: ``(..., H-1, W, 3), (..., H, W, 3)`` -> ``(..., H, W, 3)``.
 
-    The base ring is centred at the origin (the tangent fields do not see
-    translations).
+    Squares the fields back (``F_u = t_u |t_u|``) and solves the least-squares
+    problem of :func:`surface_from_derivatives`. The base ring is centred at
+    the origin (tangent fields do not see translations).
     """
-    return surface_from_derivatives(_unsquare(t_u), _unsquare(t_v))
+    _check_pair(t_u, t_v)
+    a, b = _planes(t_u), _planes(t_v)
+    a = a * (a * a).sum(0).sqrt()
+    b = b * (b * b).sum(0).sqrt()
+    return _unplanes(_surface_planes(a, b))
 
 
 def place_branches(

@@ -19,11 +19,11 @@ __all__ = ["save", "load", "TreeFileError", "FORMAT", "VERSION"]
 
 FORMAT = "treegen-tree"
 VERSION = 1
-_KEYS = {
-    "points": (np.floating, 5),
-    "parent": (np.integer, 2),
-    "s": (np.floating, 2),
-    "mask": (np.bool_, 2),
+_KEYS = {  # key: (dtype family, its name in messages, number of dimensions)
+    "points": (np.floating, "a floating-point", 5),
+    "parent": (np.integer, "an integer", 2),
+    "s": (np.floating, "a floating-point", 2),
+    "mask": (np.bool_, "a bool", 2),
 }
 
 
@@ -80,10 +80,10 @@ def load(path, device=None, dtype: torch.dtype = torch.float32) -> TreeBatch:
         raise TreeFileError(f"{path}: version must be an integer scalar, got {version!r}")
     if int(version) != VERSION:
         raise TreeFileError(f"{path}: unknown version {int(version)} (this treegen reads version {VERSION})")
-    for key, (kind, ndim) in _KEYS.items():
+    for key, (kind, kind_name, ndim) in _KEYS.items():
         a = data[key]
         if not np.issubdtype(a.dtype, kind):
-            raise TreeFileError(f"{path}: {key} must have a {kind.__name__} dtype, got {a.dtype}")
+            raise TreeFileError(f"{path}: {key} must have {kind_name} dtype, got {a.dtype}")
         if a.ndim != ndim:
             raise TreeFileError(f"{path}: {key} must have {ndim} dimensions, got shape {a.shape}")
     try:

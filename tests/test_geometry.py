@@ -1,0 +1,188 @@
+import math
+
+import numpy as np
+import pytest
+import torch
+
+import treegen
+from treegen import geometry as G
+from treegen.data import tube_surface
+
+from conftest import make_batch
+
+
+def tree_size(batch):
+    lo, hi = batch.extent()
+    return float((hi - lo).norm(dim=-1).max())
+
+
+def test_srnf_is_translation_invariant(batch):
+    q = G.srnf(batch.points)
+    shifted = batch.points + torch.tensor([3.0, -2.0, 7.5], dtype=batch.dtype)
+    assert torch.allclose(G.srnf(shifted), q, atol=1e-9)
+
+
+def test_srnf_is_rotation_equivariant(batch):
+    R = treegen.random_rotation(generator=torch.Generator().manual_seed(1), dtype=batch.dtype)
+    q = G.srnf(batch.points)
+    q_rot = G.srnf(batch.points @ R.T)
+    assert torch.allclose(q_rot, q @ R.T, atol=1e-9)
+    t_u, t_v = G.tangent(batch.points)
+    r_u, r_v = G.tangent(batch.points @ R.T)
+    assert torch.allclose(r_u, t_u @ R.T, atol=1e-9) and torch.allclose(r_v, t_v @ R.T, atol=1e-9)
+
+
+def test_null_branches_have_zero_fields_and_finite_gradients(batch):
+    null = ~batch.mask
+    assert null.any()
+    points = batch.points.clone().requires_grad_(True)
+    q = G.srnf(points)
+    t_u, t_v = G.tangent(points)
+    assert (q[null] == 0).all() and (t_u[null] == 0).all() and (t_v[null] == 0).all()
+    (q.square().sum() + t_u.sum() + t_v.sum()).backward()
+    assert torch.isfinite(points.grad).all()
+    assert (points.grad[null] == 0).all()
+
+
+@pytest.mark.parametrize("W", [32, 64])
+def test_srnf_norm_is_the_area_of_an_analytic_cylinder(W):
+    H, r, h = 20, 0.7, 3.0
+    axis = np.stack([np.zeros(H), np.zeros(H), np.linspace(0, h, H)], 1)
+    surf = torch.as_tensor(tube_surface(axis, np.full((H, W), r)))
+    area = float(G.srnf_norm(G.srnf(surf)) ** 2)
+    assert abs(area - 2 * math.pi * r * h) / (2 * math.pi * r * h) < 0.01
+    assert area == pytest.approx(float(G.surface_area(surf)), rel=1e-12)
+
+
+def test_normals_point_out_of_generated_branches(batch):
+    n = G.normals(batch.points)
+    P = batch.points
+    nxt = torch.roll(P, -1, -2)
+    centre = 0.25 * (P[..., :-1, :, :] + P[..., 1:, :, :] + nxt[..., :-1, :, :] + nxt[..., 1:, :, :])
+    ax = G.medial_axis(P)
+    radial = centre - 0.5 * (ax[..., :-1, None, :] + ax[..., 1:, None, :])
+    outward = (n * radial).sum(-1) > 0
+    assert outward[batch.mask].all()
+
+
+def test_tangent_round_trip_is_exact_on_multilevel_trees():
+    batch = make_batch(4, seed=3, grid=(16, 12))
+    t_u, t_v = batch.tangent()
+    back = treegen.from_tangent(t_u, t_v, batch.parent, batch.s, batch.mask)
+    err = float((back.points - batch.points).abs().max())
+    assert err < 1e-5 * tree_size(batch)
+    assert err < 1e-9  # rounding error, not discretisation error
+
+
+def test_children_are_placed_on_the_parents_medial_axis(batch):
+    t_u, t_v = batch.tangent()
+    # perturb the fields so the result is a least-squares surface, not a copy
+    g = torch.Generator().manual_seed(0)
+    t_u = t_u + 0.05 * torch.randn(t_u.shape, generator=g, dtype=t_u.dtype) * batch.mask[..., None, None, None]
+    out = treegen.from_tangent(t_u, t_v, batch.parent, batch.s, batch.mask)
+    ax = out.medial_axis()
+    child = batch.mask & (batch.parent >= 0)
+    b, k = torch.nonzero(child, as_tuple=True)
+    attach = G.interpolate_axis(ax[b, batch.parent[b, k]], batch.s[b, k])
+    assert torch.allclose(ax[b, k, 0], attach, atol=1e-10)
+    root = batch.mask & (batch.parent < 0)
+    assert torch.allclose(ax[root][:, 0], torch.zeros(3, dtype=ax.dtype), atol=1e-10)
+    assert (out.points[~batch.mask] == 0).all()
+
+
+def _dense_operators(H, W):
+    du, dv = 1 / (H - 1), 2 * math.pi / W
+    Du = np.zeros(((H - 1) * W, H * W))
+    Dv = np.zeros((H * W, H * W))
+    idx = lambda i, j: i * W + (j % W)
+    for i in range(H - 1):
+        for j in range(W):
+            Du[i * W + j, idx(i + 1, j)] += 1 / du
+            Du[i * W + j, idx(i, j)] -= 1 / du
+    for i in range(H):
+        for j in range(W):
+            Dv[i * W + j, idx(i, j + 1)] += 1 / dv
+            Dv[i * W + j, idx(i, j)] -= 1 / dv
+    c = np.ones(H)
+    c[0] = c[-1] = 0.5
+    return Du, Dv, np.repeat(c, W)
+
+
+def test_least_squares_inverse_matches_a_direct_solve():
+    H, W = 5, 6
+    g = torch.Generator().manual_seed(2)
+    f_u = torch.randn(H - 1, W, 3, generator=g, dtype=torch.float64)
+    f_v = torch.randn(H, W, 3, generator=g, dtype=torch.float64)
+    got = G.surface_from_derivatives(f_u, f_v).numpy()
+    Du, Dv, c = _dense_operators(H, W)
+    # weighted least squares with the constraint mean(ring 0) = 0, via KKT
+    A = Du.T @ Du + Dv.T @ (c[:, None] * Dv)
+    C = np.zeros((1, H * W))
+    C[0, :W] = 1.0 / W
+    kkt = np.block([[A, C.T], [C, np.zeros((1, 1))]])
+    want = np.empty((H, W, 3))
+    for d in range(3):
+        rhs = Du.T @ f_u[..., d].numpy().ravel() + Dv.T @ (c * f_v[..., d].numpy().ravel())
+        sol = np.linalg.solve(kkt, np.concatenate([rhs, [0.0]]))
+        want[..., d] = sol[: H * W].reshape(H, W)
+    assert np.allclose(got, want, atol=1e-10)
+    # and the residual is orthogonal to every change of surface (normal equations)
+    F = torch.as_tensor(got).requires_grad_(True)
+    cw = torch.as_tensor(c.reshape(H, W, 1))
+    energy = (G.d_u(F) - f_u).square().sum() + (cw * (G.d_v(F) - f_v).square()).sum()
+    energy.backward()
+    assert F.grad.abs().max() < 1e-9
+
+
+def test_batched_results_equal_per_tree_loops(batch):
+    q = treegen.srnf(batch)
+    t_u, t_v = batch.tangent()
+    back = treegen.from_tangent(1.1 * t_u, t_v, batch.parent, batch.s, batch.mask)
+    for b in range(batch.batch_size):
+        one = batch[b]
+        assert torch.allclose(treegen.srnf(one), q[b : b + 1], atol=1e-12)
+        ou, ov = one.tangent()
+        assert torch.allclose(ou, t_u[b : b + 1]) and torch.allclose(ov, t_v[b : b + 1])
+        single = treegen.from_tangent(1.1 * ou, ov, one.parent, one.s, one.mask)
+        assert torch.allclose(single.points, back.points[b : b + 1], atol=1e-10)
+
+
+def test_gradcheck_srnf_and_inverse():
+    g = torch.Generator().manual_seed(0)
+    surf = make_batch(1, seed=1, grid=(4, 5), nulls=False)
+    pts = surf.points[0, :2].clone().requires_grad_(True)
+    assert torch.autograd.gradcheck(G.srnf, (pts,), eps=1e-6, atol=1e-5)
+    tree = make_batch(1, seed=2, grid=(4, 5), nulls=False)
+    t_u, t_v = tree.tangent()
+    t_u = (t_u + 0.01 * torch.randn(t_u.shape, generator=g, dtype=t_u.dtype)).requires_grad_(True)
+    t_v = t_v.clone().requires_grad_(True)
+    s = tree.s.clone().requires_grad_(True)
+
+    def inverse(a, b, s_):
+        return G.from_tangent(a, b, tree.parent, s_, tree.mask)
+
+    assert torch.autograd.gradcheck(inverse, (t_u, t_v, s), eps=1e-6, atol=1e-5)
+
+
+def test_normalize_translates_and_scales_into_the_unit_sphere(batch):
+    moved = batch.with_points(batch.points + torch.tensor([1.0, 2.0, 3.0], dtype=batch.dtype))
+    n = treegen.normalize(moved)
+    assert torch.allclose(n.points, batch.points, atol=1e-10)
+    u = treegen.normalize(moved, scale=True)
+    r = u.points.norm(dim=-1)[u.mask]
+    assert float(r.max()) == pytest.approx(1.0, abs=1e-12)
+    assert (u.points[~u.mask] == 0).all()
+
+
+def test_inner_products_are_symmetric_and_match_norms(batch):
+    q1 = treegen.srnf(batch)
+    q2 = treegen.srnf(batch.with_points(batch.points * 1.3 + 0.1 * batch.points.roll(1, -2)))
+    assert torch.allclose(G.srnf_inner(q1, q2), G.srnf_inner(q2, q1))
+    assert torch.allclose(G.srnf_norm(q1) ** 2, G.srnf_inner(q1, q1))
+    t = batch.tangent()
+    assert torch.allclose(G.tangent_norm(t) ** 2, G.tangent_inner(t, t))
+    # ||t_u||^2 + ||t_v||^2 integrates |F_u| + |F_v| with the grid quadrature
+    du, dv = G.grid_steps(*batch.grid_size)
+    want = (G.d_u(batch.points).norm(dim=-1).sum((-2, -1)) * du * dv
+            + (G.v_edge_weights(*batch.grid_size, dtype=batch.dtype) * G.d_v(batch.points).norm(dim=-1)).sum((-2, -1)))
+    assert torch.allclose(G.tangent_inner(t, t), want)

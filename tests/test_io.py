@@ -1,0 +1,89 @@
+import os
+
+import numpy as np
+import pytest
+import torch
+
+import treegen
+from treegen.io.trees import TreeFileError
+
+from conftest import make_batch
+
+
+def _arrays(batch):
+    return {
+        "points": batch.points.float().numpy(),
+        "parent": batch.parent.numpy(),
+        "s": batch.s.float().numpy(),
+        "mask": batch.mask.numpy(),
+        "format": np.array("treegen-tree"),
+        "version": np.array(1),
+    }
+
+
+def test_file_round_trip_is_exact(tmp_path):
+    batch = make_batch(3, dtype=torch.float32)
+    path = treegen.save(tmp_path / "trees.npz", batch)
+    back = treegen.load(path)
+    for name in ("points", "parent", "s", "mask"):
+        assert torch.equal(getattr(back, name), getattr(batch, name)), name
+    assert [p.name for p in tmp_path.iterdir()] == ["trees.npz"]
+
+
+@pytest.mark.parametrize(
+    "edit, message",
+    [
+        (lambda a: a.pop("mask"), r"missing key 'mask'"),
+        (lambda a: a.pop("format"), r"missing key 'format'"),
+        (lambda a: a.update(format=np.array("something-else")), r"format must be 'treegen-tree'"),
+        (lambda a: a.update(version=np.array(99)), r"unknown version 99"),
+        (lambda a: a.update(points=a["points"][0]), r"points must have 5 dimensions"),
+        (lambda a: a.update(parent=a["parent"].astype(np.float32)), r"parent must have an integer dtype, got float32"),
+        (lambda a: a.update(s=a["s"][:, :1]), r"s must have shape \(B, N\)"),
+        (lambda a: a.update(s=a["s"] + 5), r"s must lie in \[0, 1\]"),
+    ],
+)
+def test_malformed_files_are_rejected_naming_the_file(tmp_path, edit, message):
+    arrays = _arrays(make_batch(2, dtype=torch.float32))
+    edit(arrays)
+    path = tmp_path / "bad.npz"
+    np.savez(path, **arrays)
+    with pytest.raises(TreeFileError, match=message) as info:
+        treegen.load(path)
+    assert str(path) in str(info.value)
+
+
+def test_pickled_content_is_refused(tmp_path):
+    arrays = _arrays(make_batch(1, dtype=torch.float32))
+    arrays["points"] = np.array([{"evil": 1}], dtype=object)
+    path = tmp_path / "pickled.npz"
+    np.savez(path, **arrays)
+    with pytest.raises(TreeFileError, match=r"pickled\.npz: key 'points' holds pickled objects"):
+        treegen.load(path)
+
+
+def test_not_a_tree_file(tmp_path):
+    path = tmp_path / "text.npz"
+    path.write_text("hello")
+    with pytest.raises(TreeFileError, match=r"text\.npz: not a treegen \.npz tree file"):
+        treegen.load(path)
+    with pytest.raises(FileNotFoundError, match="no such tree file"):
+        treegen.load(tmp_path / "missing.npz")
+
+
+def test_a_failed_save_leaves_nothing_behind(tmp_path, monkeypatch):
+    batch = make_batch(1, dtype=torch.float32)
+    treegen.save(tmp_path / "keep.npz", batch)
+    before = (tmp_path / "keep.npz").read_bytes()
+
+    def broken(f, **arrays):
+        f.write(b"partial")
+        raise RuntimeError("disk full")
+
+    monkeypatch.setattr(np, "savez_compressed", broken)
+    with pytest.raises(RuntimeError, match="disk full"):
+        treegen.save(tmp_path / "new.npz", batch)
+    with pytest.raises(RuntimeError, match="disk full"):
+        treegen.save(tmp_path / "keep.npz", batch)
+    assert sorted(os.listdir(tmp_path)) == ["keep.npz"]
+    assert (tmp_path / "keep.npz").read_bytes() == before

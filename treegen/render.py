@@ -1,0 +1,251 @@
+"""Offscreen previews of trees with pyrender: one shaded tile per tree.
+
+Importing this module picks the EGL platform for PyOpenGL unless
+``PYOPENGL_PLATFORM`` is already set (``osmesa`` works too). pyrender, and
+with it OpenGL, is imported only when :func:`render_trees` runs, and
+``import treegen`` does not import this module at all.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+from pathlib import Path
+from typing import Sequence
+
+# Must happen before anything imports OpenGL: PyOpenGL reads it once, at import.
+os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
+
+import numpy as np
+
+from ._atomic import atomic_write
+from .io.mesh import tree_to_mesh
+from .structures import TreeBatch
+
+__all__ = ["render_trees"]
+
+_HELP = (
+    "offscreen rendering needs EGL with Mesa (e.g. Debian packages libegl1 and libgl1-mesa-dri) "
+    "or OSMesa with PYOPENGL_PLATFORM=osmesa"
+)
+_YFOV = math.radians(35.0)
+_MARGIN = 1.08  # keep the tree a little inside the tile edges
+_PLAIN_COLOR = (158, 122, 88)  # light wood (sRGB), for color_by=None
+
+
+def _gl_error(exc: BaseException) -> RuntimeError:
+    platform = os.environ.get("PYOPENGL_PLATFORM", "<unset>")
+    return RuntimeError(
+        f"{_HELP}, but the renderer could not start with PYOPENGL_PLATFORM={platform}; "
+        f"original error: {type(exc).__name__}: {exc}"
+    )
+
+
+def _srgb_to_linear(rgb: np.ndarray) -> np.ndarray:
+    """sRGB values in ``[0, 1]`` -> linear; pyrender shades in linear light and gamma-encodes the result."""
+    rgb = np.asarray(rgb, dtype=np.float64)
+    return np.where(rgb <= 0.04045, rgb / 12.92, ((rgb + 0.055) / 1.055) ** 2.4)
+
+
+def _import_pyrender():
+    try:
+        import pyrender
+    except Exception as exc:  # ImportError, OSError, or PyOpenGL's errors for a missing platform
+        raise _gl_error(exc) from exc
+    return pyrender
+
+
+# ----------------------------------------------------------------- arguments
+def _collect(trees) -> list[tuple[TreeBatch, int]]:
+    """``trees`` -> ``[(batch, index), ...]``, one entry per tile."""
+    if isinstance(trees, TreeBatch):
+        batches = [trees]
+    elif isinstance(trees, (list, tuple)):
+        batches = list(trees)
+        for k, t in enumerate(batches):
+            if not isinstance(t, TreeBatch):
+                raise TypeError(f"trees[{k}] must be a TreeBatch, got {type(t).__name__}")
+    else:
+        raise TypeError(f"trees must be a TreeBatch or a list of TreeBatch, got {type(trees).__name__}")
+    items = [(t, b) for t in batches for b in range(t.batch_size)]
+    if not items:
+        raise ValueError("trees must hold at least one tree, got none")
+    return items
+
+
+def _check_size(size) -> tuple[int, int]:
+    ok = (
+        isinstance(size, (tuple, list))
+        and len(size) == 2
+        and all(isinstance(v, (int, np.integer)) and not isinstance(v, bool) and v > 0 for v in size)
+    )
+    if not ok:
+        raise ValueError(f"size must be (width, height) with two positive ints, got {size!r}")
+    return int(size[0]), int(size[1])
+
+
+def _check_background(background) -> np.ndarray:
+    arr = np.asarray(background)
+    if arr.shape != (3,) or arr.dtype.kind not in "iuf" or arr.min() < 0 or arr.max() > 255:
+        raise ValueError(f"background must be an (r, g, b) triple of numbers in [0, 255], got {background!r}")
+    return np.round(arr).astype(np.uint8)
+
+
+def _grid_shape(n: int, layout: str, columns) -> tuple[int, int]:
+    """``(rows, columns)`` of the tile grid."""
+    if layout == "strip":
+        if columns is not None and columns != n:
+            raise ValueError(f"columns only applies to layout='grid'; a strip of {n} trees has {n}, got {columns!r}")
+        return 1, n
+    if layout != "grid":
+        raise ValueError(f"layout must be 'grid' or 'strip', got {layout!r}")
+    if columns is None:
+        # A few trees in one row; more in a roughly square grid.
+        columns = n if n <= 4 else math.ceil(math.sqrt(n))
+    elif isinstance(columns, bool) or not isinstance(columns, (int, np.integer)) or columns < 1:
+        raise ValueError(f"columns must be a positive int or None, got {columns!r}")
+    columns = min(int(columns), n)
+    return math.ceil(n / columns), columns
+
+
+# -------------------------------------------------------------------- camera
+def _bounding_sphere(vertices: Sequence[np.ndarray]) -> tuple[np.ndarray, float]:
+    """Centre (of the bounding box) and radius enclosing all ``(V_k, 3)`` arrays."""
+    lo = np.min([v.min(0) for v in vertices], 0)
+    hi = np.max([v.max(0) for v in vertices], 0)
+    centre = 0.5 * (lo + hi)
+    radius = max(float(np.linalg.norm(v - centre, axis=1).max()) for v in vertices)
+    return centre, max(radius, 1e-6)
+
+
+def _direction(elevation_deg: float, azimuth_deg: float) -> np.ndarray:
+    """Unit vector from the target towards the eye; azimuth from +x towards +y, elevation above xy."""
+    el, az = math.radians(elevation_deg), math.radians(azimuth_deg)
+    return np.array([math.cos(el) * math.cos(az), math.cos(el) * math.sin(az), math.sin(el)])
+
+
+def _look_at(eye: np.ndarray, target: np.ndarray) -> np.ndarray:
+    """``(4, 4)`` camera/light pose at ``eye`` looking at ``target`` (OpenGL: looks down -z), +z up."""
+    z = eye - target
+    z = z / np.linalg.norm(z)
+    x = np.cross([0.0, 0.0, 1.0], z)
+    if np.linalg.norm(x) < 1e-8:  # looking straight up or down: any horizontal x will do
+        x = np.cross([0.0, 1.0, 0.0], z)
+    x = x / np.linalg.norm(x)
+    pose = np.eye(4)
+    pose[:3, 0], pose[:3, 1], pose[:3, 2], pose[:3, 3] = x, np.cross(z, x), z, eye
+    return pose
+
+
+def _camera_distance(radius: float, aspect: float) -> float:
+    """Distance at which a sphere of ``radius`` fits both the vertical and horizontal field of view."""
+    half_y = _YFOV / 2
+    half_x = math.atan(math.tan(half_y) * aspect)
+    return _MARGIN * radius / math.sin(min(half_x, half_y))
+
+
+# -------------------------------------------------------------------- render
+def render_trees(
+    trees,
+    path=None,
+    size: tuple[int, int] = (640, 480),
+    layout: str = "grid",
+    columns: int | None = None,
+    color_by: str | None = "depth",
+    background=(255, 255, 255),
+    shared_scale: bool = True,
+    elevation_deg: float = 20.0,
+    azimuth_deg: float = -90.0,
+) -> np.ndarray:
+    """Render trees offscreen, one tile per tree.
+
+    Args:
+        trees: a ``TreeBatch`` (every tree of it is drawn) or a list of them.
+        path: if given, also write the image there as a PNG (atomically).
+        size: ``(width, height)`` of one tile in pixels.
+        layout: ``"grid"`` (``columns`` per row; by default all trees in one
+            row up to 4, else about ``sqrt(n)``) or ``"strip"`` (one row).
+        columns: tiles per row for ``layout="grid"``.
+        color_by: ``"depth"``, ``"branch"`` (see
+            :func:`treegen.io.mesh.branch_colors`) or ``None`` (one plain colour).
+        background: ``(r, g, b)`` in ``[0, 255]``; also fills unused tiles.
+        shared_scale: one camera, fitted to a sphere around all the trees, for
+            every tile, so that sizes and positions compare across tiles
+            (modes, geodesics); otherwise each tile is fitted to its own tree.
+        elevation_deg: camera height above the horizontal plane, in degrees.
+        azimuth_deg: camera direction around ``+z``, from ``+x`` towards
+            ``+y``; the default ``-90`` looks from ``-y`` along ``+y``.
+
+    Returns:
+        ``(rows * height, columns * width, 3) uint8`` RGB image.
+
+    Raises:
+        RuntimeError: when no offscreen OpenGL context can be made (no EGL /
+            OSMesa); the message says what to install.
+    """
+    items = _collect(trees)
+    width, height = _check_size(size)
+    bg = _check_background(background)
+    rows, cols = _grid_shape(len(items), layout, columns)
+    if color_by is not None and color_by not in ("depth", "branch"):
+        raise ValueError(f"color_by must be 'depth', 'branch' or None, got {color_by!r}")
+    if path is not None:
+        path = Path(path)
+        if path.suffix.lower() != ".png":
+            raise ValueError(f"path must end in .png, got {str(path)!r}")
+
+    meshes = [tree_to_mesh(t, b, colors=color_by) for t, b in items]
+    if color_by is not None:
+        # Shading multiplies vertex colours in linear light, then gamma-encodes:
+        # linearise so the drawn colours match the palette instead of washing out.
+        for m in meshes:
+            vc = m.visual.vertex_colors
+            vc[:, :3] = np.round(255 * _srgb_to_linear(vc[:, :3] / 255.0)).astype(np.uint8)
+            m.visual.vertex_colors = vc
+    spheres = [_bounding_sphere([m.vertices]) for m in meshes]
+    if shared_scale:
+        spheres = [_bounding_sphere([m.vertices for m in meshes])] * len(meshes)
+
+    pyrender = _import_pyrender()
+    try:
+        renderer = pyrender.OffscreenRenderer(viewport_width=width, viewport_height=height)
+    except Exception as exc:  # EGL/OSMesa context creation
+        raise _gl_error(exc) from exc
+
+    image = np.empty((rows * height, cols * width, 3), np.uint8)
+    image[:] = bg
+    view = _direction(elevation_deg, azimuth_deg)
+    # Key light from the upper left of the camera, a weaker fill from the
+    # lower right, plus ambient so no side goes black.
+    key_dir = _direction(elevation_deg + 35.0, azimuth_deg - 40.0)
+    fill_dir = _direction(elevation_deg - 15.0, azimuth_deg + 60.0)
+    plain = None
+    if color_by is None:
+        plain = pyrender.MetallicRoughnessMaterial(
+            baseColorFactor=[*_srgb_to_linear(np.array(_PLAIN_COLOR) / 255.0), 1.0],
+            metallicFactor=0.0,
+            roughnessFactor=0.8,
+            alphaMode="OPAQUE",
+        )
+    try:
+        for k, (mesh, (centre, radius)) in enumerate(zip(meshes, spheres)):
+            scene = pyrender.Scene(bg_color=np.append(bg / 255.0, 1.0), ambient_light=np.full(3, 0.3))
+            scene.add(pyrender.Mesh.from_trimesh(mesh, material=plain, smooth=True))
+            dist = _camera_distance(radius, width / height)
+            near = max(dist - 1.5 * radius, 1e-3 * dist)
+            camera = pyrender.PerspectiveCamera(yfov=_YFOV, aspectRatio=width / height, znear=near, zfar=dist + 1.5 * radius)
+            scene.add(camera, pose=_look_at(centre + dist * view, centre))
+            scene.add(pyrender.DirectionalLight(intensity=3.0), pose=_look_at(centre + key_dir, centre))
+            scene.add(pyrender.DirectionalLight(intensity=1.2), pose=_look_at(centre + fill_dir, centre))
+            color, _ = renderer.render(scene)
+            r, c = divmod(k, cols)
+            image[r * height : (r + 1) * height, c * width : (c + 1) * width] = color[..., :3]
+    finally:
+        renderer.delete()
+
+    if path is not None:
+        from PIL import Image
+
+        with atomic_write(path, "wb") as f:
+            Image.fromarray(image).save(f, format="PNG")
+    return image
