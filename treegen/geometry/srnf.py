@@ -6,6 +6,8 @@ import math
 
 import torch
 
+from ._chunks import blockwise, planes
+
 __all__ = ["normals", "srnf", "sqrt_scaled"]
 
 
@@ -21,20 +23,16 @@ def sqrt_scaled(x: torch.Tensor) -> torch.Tensor:
     return torch.where(nonzero, x * scale, torch.zeros_like(x))
 
 
-def _planes(x: torch.Tensor) -> torch.Tensor:
-    """``(..., 3)`` -> contiguous ``(3, ...)``: elementwise work on whole planes is much faster."""
-    return x.movedim(-1, 0).contiguous()
-
-
-def _unplanes(x: torch.Tensor) -> torch.Tensor:
-    return x.movedim(0, -1).contiguous()
-
-
 def _sqrt_scaled_planes(x: torch.Tensor, factor: float = 1.0) -> torch.Tensor:
-    """:func:`sqrt_scaled` of ``factor * x`` for ``x`` laid out as ``(3, ...)``."""
-    sq = x[0] * x[0] + x[1] * x[1] + x[2] * x[2]
-    scale = torch.where(sq > 0, sq, torch.ones_like(sq)).pow(-0.25) * math.sqrt(factor)
-    return torch.where(sq > 0, x * scale, torch.zeros_like(x))
+    """:func:`sqrt_scaled` of ``factor * x`` for ``x`` laid out as ``(3, ...)``.
+
+    Where ``x = 0`` the squared norm is replaced by infinity, so the scale and
+    every gradient are exactly zero there (no ``0 * inf``).
+    """
+    sq = (x * x).sum(0)
+    sq = torch.where(sq > 0, sq, torch.inf)
+    norm = sq.sqrt() if factor == 1.0 else sq.sqrt() * (1.0 / factor)
+    return x * torch.rsqrt(norm)
 
 
 def _normals_planes(pc: torch.Tensor) -> torch.Tensor:
@@ -62,8 +60,12 @@ def normals(points: torch.Tensor) -> torch.Tensor:
         product of the cell diagonals (the cell's vector area over ``du dv``).
         Points outward when the surface follows the project's orientation.
     """
+    return blockwise(_normals, points)[0]
+
+
+def _normals(points: torch.Tensor) -> tuple[torch.Tensor]:
     H, W = points.shape[-3], points.shape[-2]
-    return _unplanes(_normals_planes(_planes(points)) * _normal_scale(H, W))
+    return (_normals_planes(planes(points)) * _normal_scale(H, W),)
 
 
 def srnf(points: torch.Tensor) -> torch.Tensor:
@@ -73,6 +75,9 @@ def srnf(points: torch.Tensor) -> torch.Tensor:
     ``||q||^2`` with :func:`~treegen.geometry.grid.cell_weights` is the area
     of the polyhedral surface spanned by the grid.
     """
+    return blockwise(_srnf, points)[0]
+
+
+def _srnf(points: torch.Tensor) -> tuple[torch.Tensor]:
     H, W = points.shape[-3], points.shape[-2]
-    n = _normals_planes(_planes(points))
-    return _unplanes(_sqrt_scaled_planes(n, _normal_scale(H, W)))
+    return (_sqrt_scaled_planes(_normals_planes(planes(points)), _normal_scale(H, W)),)

@@ -23,8 +23,9 @@ from functools import lru_cache
 
 import torch
 
+from ._chunks import blockwise, planes
 from .grid import grid_steps, medial_axis
-from .srnf import _planes, _sqrt_scaled_planes, _unplanes
+from .srnf import _sqrt_scaled_planes
 
 __all__ = ["tangent", "surface_from_derivatives", "surface_from_tangent", "place_branches", "from_tangent"]
 
@@ -39,11 +40,15 @@ def tangent(points: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         ``(t_u, t_v)`` with ``t_u: (..., H-1, W, 3)`` and ``t_v: (..., H, W, 3)``;
         zero (with finite gradients) where a difference vanishes, so on null branches.
     """
+    return blockwise(_tangent, points)
+
+
+def _tangent(points: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     H, W = points.shape[-3], points.shape[-2]
-    pc = _planes(points)
+    pc = planes(points)
     t_u = _sqrt_scaled_planes(pc[..., 1:, :] - pc[..., :-1, :], H - 1.0)
     t_v = _sqrt_scaled_planes(torch.roll(pc, -1, dims=-1) - pc, W / (2.0 * math.pi))
-    return _unplanes(t_u), _unplanes(t_v)
+    return t_u, t_v
 
 
 @lru_cache(maxsize=32)
@@ -87,13 +92,24 @@ def _solver(H: int, W: int, dtype: torch.dtype, device: torch.device) -> dict[st
     return {k: v.to(dtype=dtype, device=device) for k, v in mats.items()}
 
 
-def _surface_planes(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
-    """Least-squares surface from differences laid out as planes ``(M, H-1, W)``, ``(M, H, W)``."""
-    H, W = b.shape[-2], b.shape[-1]
-    m = _solver(H, W, b.dtype, b.device)
+def _surface_kernel(f_u: torch.Tensor, f_v: torch.Tensor, squared: bool) -> tuple[torch.Tensor, torch.Tensor]:
+    """Surfaces ``(3, n, H, W)`` and medial axes ``(3, n, H)`` from fields ``(n, H-1, W, 3)``, ``(n, H, W, 3)``.
+
+    With ``squared``, the fields are tangent fields and are first turned into
+    differences ``t |t|``.
+    """
+    H, W = f_v.shape[-3], f_v.shape[-2]
+    m = _solver(H, W, f_v.dtype, f_v.device)
+    a, b = planes(f_u), planes(f_v)  # (3, n, H-1, W), (3, n, H, W)
+    if squared:
+        a = a * (a * a).sum(0).sqrt()
+        b = b * (b * b).sum(0).sqrt()
     y = torch.matmul(m["Qu"], a @ m["Uu"]) + torch.matmul(m["Qv"], b @ m["Uv"])
     f = torch.matmul(m["P"], y * m["inv"]) @ m["Ut"]
-    return f - f[..., :1, :].mean(-1, keepdim=True)
+    axis = f.mean(-1)
+    f = f - axis[..., :1, None]  # centre the base ring
+    axis = axis - axis[..., :1]
+    return f, axis
 
 
 def surface_from_derivatives(f_u: torch.Tensor, f_v: torch.Tensor) -> torch.Tensor:
@@ -110,7 +126,7 @@ def surface_from_derivatives(f_u: torch.Tensor, f_v: torch.Tensor) -> torch.Tens
         :func:`~treegen.geometry.grid.d_v` on integrable fields.
     """
     _check_pair(f_u, f_v)
-    return _unplanes(_surface_planes(_planes(f_u), _planes(f_v)))
+    return blockwise(lambda a, b: _surface_kernel(a, b, False), f_u, f_v)[0]
 
 
 def _check_pair(f_u: torch.Tensor, f_v: torch.Tensor) -> None:
@@ -132,10 +148,59 @@ def surface_from_tangent(t_u: torch.Tensor, t_v: torch.Tensor) -> torch.Tensor:
     the origin (tangent fields do not see translations).
     """
     _check_pair(t_u, t_v)
-    a, b = _planes(t_u), _planes(t_v)
-    a = a * (a * a).sum(0).sqrt()
-    b = b * (b * b).sum(0).sqrt()
-    return _unplanes(_surface_planes(a, b))
+    return blockwise(lambda a, b: _surface_kernel(a, b, True), t_u, t_v)[0]
+
+
+def _placement_shift(
+    axis: torch.Tensor,
+    parent: torch.Tensor,
+    s: torch.Tensor,
+    mask: torch.Tensor | None,
+    origin: torch.Tensor | None,
+) -> torch.Tensor:
+    """Translation of every branch that puts it in place: ``(..., N, 3)``, zero on null branches.
+
+    ``axis (..., N, H, 3)`` are the medial axes of the unplaced branches. A
+    child moves by its parent's shift plus (parent axis at ``s`` - own base),
+    accumulated along the parent chains by pointer jumping: ``O(log depth)``
+    batched gathers, no loop over branches.
+    """
+    H = axis.shape[-2]
+    base = axis[..., 0, :]  # (..., N, 3)
+    safe_parent = parent.clamp(min=0)
+    s_pos = s.to(axis.dtype) * (H - 1)
+    i0 = s_pos.detach().floor().clamp(0, H - 2).long()
+    flat_axis = axis.flatten(-3, -2)  # (..., N*H, 3)
+    idx = (safe_parent * H + i0)[..., None].expand(*i0.shape, 3)
+    p0 = torch.gather(flat_axis, -2, idx)
+    p1 = torch.gather(flat_axis, -2, idx + 1)
+    attach = p0 + (s_pos - i0.to(axis.dtype))[..., None] * (p1 - p0)
+    # where a child's base must go, relative to where its parent's base went
+    parent_base = torch.gather(base, -2, safe_parent[..., None].expand(*parent.shape, 3))
+    root_at = torch.zeros_like(base) if origin is None else origin[..., None, :].expand_as(base)
+    total = torch.where((parent < 0)[..., None], root_at, attach - parent_base)
+    ptr = parent
+    while bool((ptr >= 0).any()):
+        has = ptr >= 0
+        safe = ptr.clamp(min=0)
+        up = torch.gather(total, -2, safe[..., None].expand(*safe.shape, 3))
+        total = total + torch.where(has[..., None], up, 0.0)
+        ptr = torch.where(has, torch.gather(ptr, -1, safe), ptr)
+    shift = total - base
+    if mask is not None:
+        shift = torch.where(mask[..., None], shift, 0.0)
+    return shift
+
+
+def _apply_shift(local: torch.Tensor, shift: torch.Tensor, mask: torch.Tensor | None) -> torch.Tensor:
+    if torch.is_grad_enabled() and (local.requires_grad or shift.requires_grad):
+        placed = local + shift[..., None, None, :]
+        return placed if mask is None else placed * mask[..., None, None, None].to(placed.dtype)
+    # no autograd: move the freshly built surfaces in place, zero only the null slots
+    local.add_(shift[..., None, None, :])
+    if mask is not None and not bool(mask.all()):
+        local[~mask] = 0
+    return local
 
 
 def place_branches(
@@ -155,39 +220,11 @@ def place_branches(
         origin: ``(..., 3)`` where the root's base centroid goes (default the origin).
 
     Returns:
-        ``(..., N, H, W, 3)`` placed surfaces. Uses pointer jumping over the
-        parent chains: ``O(log depth)`` batched gathers, no loop over branches.
+        ``(..., N, H, W, 3)`` placed surfaces (a new tensor).
     """
-    H = local.shape[-3]
-    axis = medial_axis(local)  # (..., N, H, 3)
-    base = axis[..., 0, :]  # (..., N, 3)
-    # Attachment on the parent's (unplaced) axis, relative to the parent's base.
-    safe_parent = parent.clamp(min=0)
-    s_pos = s.to(local.dtype) * (H - 1)
-    i0 = s_pos.detach().floor().clamp(0, H - 2).long()
-    flat_axis = axis.flatten(-3, -2)  # (..., N*H, 3)
-    idx = safe_parent * H + i0
-    p0 = torch.gather(flat_axis, -2, idx[..., None].expand(*idx.shape, 3))
-    p1 = torch.gather(flat_axis, -2, (idx + 1)[..., None].expand(*idx.shape, 3))
-    t = (s_pos - i0.to(local.dtype))[..., None]
-    attach = p0 + t * (p1 - p0)
-    parent_base = torch.gather(base, -2, safe_parent[..., None].expand(*parent.shape, 3))
-    is_root = (parent < 0)[..., None]
-    root_at = torch.zeros_like(base) if origin is None else origin[..., None, :].expand_as(base)
-    # offset of a child = offset of its parent + (attachment - parent base) - own base,
-    # so placed base = placed parent axis at s.
-    step = torch.where(is_root, root_at, attach - parent_base)
-    total = step
-    ptr = parent
-    while bool((ptr >= 0).any()):
-        has = ptr >= 0
-        safe = ptr.clamp(min=0)
-        total = total + torch.where(has[..., None], torch.gather(total, -2, safe[..., None].expand(*safe.shape, 3)), 0.0)
-        ptr = torch.where(has, torch.gather(ptr, -1, safe), ptr)
-    placed = local + (total - base)[..., None, None, :]
-    if mask is not None:
-        placed = placed * mask[..., None, None, None].to(placed.dtype)
-    return placed
+    shift = _placement_shift(medial_axis(local), parent, s, mask, origin)
+    placed = local + shift[..., None, None, :]
+    return placed if mask is None else placed * mask[..., None, None, None].to(placed.dtype)
 
 
 def from_tangent(
@@ -210,4 +247,11 @@ def from_tangent(
         its fields, each child's base centroid on its parent's medial axis at
         ``s``; zeros on null branches.
     """
-    return place_branches(surface_from_tangent(t_u, t_v), parent, s, mask, origin)
+    _check_pair(t_u, t_v)
+    if parent.shape != t_v.shape[:-3] or s.shape != parent.shape:
+        raise ValueError(
+            f"parent and s must have the fields' leading shape (..., N) = {tuple(t_v.shape[:-3])}, "
+            f"got parent {tuple(parent.shape)} and s {tuple(s.shape)}"
+        )
+    local, axis = blockwise(lambda a, b: _surface_kernel(a, b, True), t_u, t_v)
+    return _apply_shift(local, _placement_shift(axis, parent, s, mask, origin), mask)
