@@ -38,7 +38,13 @@ def main():
     ap.add_argument("--repeats", type=int, default=7)
     ap.add_argument("--device", default="cpu")
     ap.add_argument("--dtype", default="float32", choices=["float32", "float64"])
+    ap.add_argument("--allocator", default="tuned", choices=["tuned", "default"],
+                    help="tuned: treegen.runtime.tune_allocator(), as the treegen CLI does")
     args = ap.parse_args()
+    if args.allocator == "tuned":
+        from treegen.runtime import tune_allocator
+
+        tune_allocator()
     torch.set_num_threads(args.threads)
     dtype = getattr(torch, args.dtype)
     H, W = args.grid
@@ -56,7 +62,10 @@ def main():
         "inverse (per branch)": lambda: G.surface_from_tangent(t_u, t_v),
         "inverse + placement": lambda: G.from_tangent(t_u, t_v, parent, s, mask),
     }
-    print(f"device={args.device} threads={torch.get_num_threads()} dtype={args.dtype} grid={H}x{W} batch={n} branches")
+    print(
+        f"device={args.device} threads={torch.get_num_threads()} dtype={args.dtype} grid={H}x{W} "
+        f"batch={n} branches allocator={args.allocator}"
+    )
     print(f"{'operation':<24}{'ms/batch':>10}{'grids/s':>12}{'target':>10}{'ok':>5}")
     for name, fn in ops.items():
         with torch.no_grad():

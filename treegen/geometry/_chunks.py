@@ -17,7 +17,7 @@ from typing import Callable
 
 import torch
 
-BLOCK = 64
+BLOCK = 128
 
 
 def planes(x: torch.Tensor) -> torch.Tensor:

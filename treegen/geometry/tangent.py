@@ -62,7 +62,7 @@ def _solver(H: int, W: int, dtype: torch.dtype, device: torch.device) -> dict[st
     ``mu``) and the periodic ``L_v`` (eigenvectors ``U``, values ``lam``)
     diagonalise them. So ``F = P ((Q_u A U + Q_v B V_v) / (mu + lam)) U^T``
     with every grid operator folded into the small matrices below. The
-    translation mode ``mu = lam = 0`` is dropped, then fixed by centring ring 0.
+    translation mode ``mu = lam = 0`` is set so that ring 0 is centred.
     """
     du, dv = grid_steps(H, W)
     f64 = torch.float64
@@ -78,7 +78,7 @@ def _solver(H: int, W: int, dtype: torch.dtype, device: torch.device) -> dict[st
     mu, V = torch.linalg.eigh(c_isqrt[:, None] * (Du.T @ Du) * c_isqrt[None, :])
     lam, U = torch.linalg.eigh(Dv.T @ Dv)
     inv = 1.0 / (mu[:, None] + lam[None, :])
-    inv[0, 0] = 0.0  # translations: fixed afterwards
+    inv[0, 0] = 0.0  # translations: set by the caller
     Q = V.T * c_isqrt[None, :]  # V^T C^(-1/2)
     mats = {
         "Qu": Q @ Du.T,  # (H, H-1): rows of A
@@ -92,6 +92,11 @@ def _solver(H: int, W: int, dtype: torch.dtype, device: torch.device) -> dict[st
     return {k: v.to(dtype=dtype, device=device) for k, v in mats.items()}
 
 
+def _norm(x: torch.Tensor) -> torch.Tensor:
+    """Pointwise length of plane-layout vectors ``(3, ...)`` -> ``(...)``."""
+    return (x * x).sum(0).sqrt()
+
+
 def _surface_kernel(f_u: torch.Tensor, f_v: torch.Tensor, squared: bool) -> tuple[torch.Tensor, torch.Tensor]:
     """Surfaces ``(3, n, H, W)`` and medial axes ``(3, n, H)`` from fields ``(n, H-1, W, 3)``, ``(n, H, W, 3)``.
 
@@ -101,14 +106,19 @@ def _surface_kernel(f_u: torch.Tensor, f_v: torch.Tensor, squared: bool) -> tupl
     H, W = f_v.shape[-3], f_v.shape[-2]
     m = _solver(H, W, f_v.dtype, f_v.device)
     a, b = planes(f_u), planes(f_v)  # (3, n, H-1, W), (3, n, H, W)
+    # Without autograd, reuse buffers: fewer fresh allocations, less memory traffic.
+    inplace = not (torch.is_grad_enabled() and (f_u.requires_grad or f_v.requires_grad))
     if squared:
-        a = a * (a * a).sum(0).sqrt()
-        b = b * (b * b).sum(0).sqrt()
-    y = torch.matmul(m["Qu"], a @ m["Uu"]) + torch.matmul(m["Qv"], b @ m["Uv"])
-    f = torch.matmul(m["P"], y * m["inv"]) @ m["Ut"]
-    axis = f.mean(-1)
-    f = f - axis[..., :1, None]  # centre the base ring
-    axis = axis - axis[..., :1]
+        a = a.mul_(_norm(a)) if inplace else a * _norm(a)
+        b = b.mul_(_norm(b)) if inplace else b * _norm(b)
+    z = torch.matmul(m["Qu"], a @ m["Uu"])
+    zv = torch.matmul(m["Qv"], b @ m["Uv"])
+    z = z.add_(zv).mul_(m["inv"]) if inplace else (z + zv) * m["inv"]
+    # The dropped translation mode: choose it so the base ring's centroid is 0
+    # (only the constant mode around v moves ring centroids).
+    z[..., 0, 0] = -(z[..., 1:, 0] @ m["P"][0, 1:]) / m["P"][0, 0]
+    f = torch.matmul(m["P"], z) @ m["Ut"]
+    axis = (z[..., :, 0] @ m["P"].T) * m["Ut"][0, 0]
     return f, axis
 
 

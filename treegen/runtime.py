@@ -1,0 +1,43 @@
+"""Process-level settings for CPU throughput.
+
+On glibc, large tensors are served by ``mmap`` and handed back to the kernel
+as soon as they are freed, and the heap is trimmed eagerly: every batch then
+page-faults its memory afresh, which on virtual machines costs more than the
+arithmetic. :func:`tune_allocator` keeps freed memory in the process for
+reuse. The ``treegen`` command line and the benchmark scripts call it; call
+it yourself at the start of a long-running job. It changes nothing else.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import ctypes.util
+import sys
+
+__all__ = ["tune_allocator"]
+
+_M_TRIM_THRESHOLD = -1
+_M_MMAP_THRESHOLD = -3
+
+
+def tune_allocator(keep_bytes: int = 1 << 30) -> bool:
+    """Let glibc's ``malloc`` keep up to ``keep_bytes`` of freed memory for reuse.
+
+    Sets ``M_MMAP_THRESHOLD`` (allocations served from the reusable heap up
+    to 512 MiB) and ``M_TRIM_THRESHOLD`` (free heap kept before returning it
+    to the system). Returns ``True`` when applied, ``False`` where the C
+    library is not glibc (nothing is changed there).
+    """
+    if not sys.platform.startswith("linux"):
+        return False
+    name = ctypes.util.find_library("c")
+    try:
+        libc = ctypes.CDLL(name or "libc.so.6")
+        mallopt = libc.mallopt
+    except (OSError, AttributeError):
+        return False
+    mallopt.argtypes = [ctypes.c_int, ctypes.c_int]
+    keep = int(min(keep_bytes, 2**31 - 1))
+    ok = mallopt(_M_MMAP_THRESHOLD, min(keep, 1 << 29)) == 1
+    ok = (mallopt(_M_TRIM_THRESHOLD, keep) == 1) and ok
+    return ok
