@@ -1,0 +1,184 @@
+"""The ``treegen`` command line.
+
+Every subcommand reads and writes the files of the design contract (tree
+``.npz`` files, meshes, PNG previews); ``--json`` prints machine-readable
+results on standard output.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+__all__ = ["main", "build_parser"]
+
+
+def _emit(args, payload: dict, lines: list[str]) -> None:
+    if getattr(args, "json", False):
+        print(json.dumps(payload, indent=2, sort_keys=True))
+    else:
+        print("\n".join(lines))
+
+
+def _load(path):
+    from .io.trees import load
+
+    return load(path)
+
+
+def _tree_index(trees, index: int, arg: str = "--index") -> int:
+    if not -len(trees) <= index < len(trees):
+        raise SystemExit(f"{arg} must be in [0, {len(trees) - 1}] for a file of {len(trees)} trees, got {index}")
+    return index % len(trees)
+
+
+def cmd_info(args) -> int:
+    trees = _load(args.tree)
+    H, W = trees.grid_size
+    lo, hi = trees.extent()
+    payload = {
+        "file": str(args.tree),
+        "trees": len(trees),
+        "slots": trees.num_slots,
+        "grid": [H, W],
+        "branches": trees.num_branches_per_tree().tolist(),
+        "depth": [int(d.max()) for d in (trees.depth() * trees.mask)],
+        "extent": (hi - lo).tolist(),
+    }
+    lines = [f"{args.tree}: {len(trees)} tree(s), {trees.num_slots} slots, grid {H}x{W}"]
+    for b in range(len(trees)):
+        lines.append(f"  tree {b}: {payload['branches'][b]} branches, depth {payload['depth'][b]}")
+    _emit(args, payload, lines)
+    return 0
+
+
+def cmd_export(args) -> int:
+    from .io.mesh import export_mesh
+
+    trees = _load(args.tree)
+    index = _tree_index(trees, args.index)
+    path = export_mesh(trees, args.out, index=index, colors=args.color_by)
+    _emit(args, {"mesh": str(path), "tree": index}, [f"wrote {path}"])
+    return 0
+
+
+def cmd_render(args) -> int:
+    from .render import render_trees
+
+    trees = _load(args.tree)
+    if args.index is not None:
+        trees = trees[_tree_index(trees, args.index)]
+    render_trees(trees, path=args.out, size=tuple(args.size), layout=args.layout,
+                 columns=args.columns, color_by=None if args.color_by == "none" else args.color_by)
+    _emit(args, {"image": str(args.out), "trees": len(trees)}, [f"wrote {args.out}"])
+    return 0
+
+
+def cmd_demo(args) -> int:
+    """Main job on built-in data: an example tree, its tangent round trip, a mesh and a preview."""
+    import torch
+
+    from . import example_tree
+    from .geometry import srnf_norm, tangent_norm
+    from .io.mesh import export_mesh
+    from .io.trees import save
+
+    out = Path(args.out)
+    t0 = time.perf_counter()
+    tree = example_tree(depth=args.depth, seed=args.seed, dtype=torch.float64)
+    q = tree.srnf()
+    t_u, t_v = tree.tangent()
+    back = type(tree).from_tangent(t_u, t_v, tree.parent, tree.s, tree.mask)
+    err = float((back.points - tree.points).abs().max())
+    tree_file = save(out / "example.npz", tree)
+    mesh_file = export_mesh(tree, out / "example.glb", colors="depth")
+    obj_file = export_mesh(tree, out / "example.obj")
+    payload = {
+        "tree": str(tree_file),
+        "meshes": [str(mesh_file), str(obj_file)],
+        "branches": int(tree.num_branches_per_tree()[0]),
+        "depth": tree.max_depth(),
+        "srnf_norm_squared": float((srnf_norm(q) ** 2).sum()),
+        "tangent_norm": float(tangent_norm((t_u, t_v)).pow(2).sum().sqrt()),
+        "round_trip_max_error": err,
+    }
+    lines = [
+        f"example tree: {payload['branches']} branches on {payload['depth'] + 1} levels",
+        f"||q||^2 (surface area) = {payload['srnf_norm_squared']:.4f}",
+        f"tangent round trip max error = {err:.2e}",
+        f"wrote {tree_file}, {mesh_file}, {obj_file}",
+    ]
+    if not args.no_render:
+        from .render import render_trees
+
+        png = out / "example.png"
+        render_trees(tree, path=png, size=(640, 640))
+        payload["preview"] = str(png)
+        lines.append(f"wrote {png}")
+    payload["seconds"] = time.perf_counter() - t0
+    _emit(args, payload, lines)
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="treegen", description="Statistical shape analysis and generation of 3D trees.")
+    parser.add_argument("--version", action="version", version=f"treegen {_version()}")
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+
+    p = sub.add_parser("demo", help="run the main job on the built-in example tree")
+    p.add_argument("--out", type=Path, default=Path("runs/demo"), help="output folder (default runs/demo)")
+    p.add_argument("--depth", type=int, default=3)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--no-render", action="store_true", help="skip the PNG preview")
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=cmd_demo)
+
+    p = sub.add_parser("info", help="summarise a tree file")
+    p.add_argument("tree", type=Path)
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=cmd_info)
+
+    p = sub.add_parser("export", help="export one tree of a file as a mesh (OBJ, PLY, GLB, STL, OFF)")
+    p.add_argument("tree", type=Path)
+    p.add_argument("--out", type=Path, required=True, help="mesh file; the suffix picks the format")
+    p.add_argument("--index", type=int, default=0, help="which tree of the file (default 0)")
+    p.add_argument("--color-by", choices=["depth", "branch"], default=None, help="vertex colours")
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=cmd_export)
+
+    p = sub.add_parser("render", help="render trees offscreen to a PNG")
+    p.add_argument("tree", type=Path)
+    p.add_argument("--out", type=Path, required=True, help="PNG file")
+    p.add_argument("--index", type=int, default=None, help="render only this tree (default: all, one tile each)")
+    p.add_argument("--size", type=int, nargs=2, default=(640, 480), metavar=("WIDTH", "HEIGHT"), help="tile size")
+    p.add_argument("--layout", choices=["grid", "strip"], default="grid")
+    p.add_argument("--columns", type=int, default=None)
+    p.add_argument("--color-by", choices=["depth", "branch", "none"], default="depth")
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=cmd_render)
+    return parser
+
+
+def _version() -> str:
+    from . import __version__
+
+    return __version__
+
+
+def main(argv: list[str] | None = None) -> int:
+    from .runtime import tune_allocator
+
+    tune_allocator()
+    args = build_parser().parse_args(argv)
+    try:
+        return args.func(args)
+    except (ValueError, FileNotFoundError, RuntimeError) as exc:
+        print(f"treegen {args.command}: error: {exc}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())
