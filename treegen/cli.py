@@ -13,10 +13,11 @@ import sys
 import time
 from pathlib import Path
 
-__all__ = ["main", "build_parser"]
+__all__ = ["main", "build_parser", "emit"]
 
 
-def _emit(args, payload: dict, lines: list[str]) -> None:
+def emit(args, payload: dict, lines: list[str]) -> None:
+    """Print ``payload`` as JSON with ``--json``, else the human-readable ``lines``."""
     if getattr(args, "json", False):
         print(json.dumps(payload, indent=2, sort_keys=True))
     else:
@@ -51,7 +52,7 @@ def cmd_info(args) -> int:
     lines = [f"{args.tree}: {len(trees)} tree(s), {trees.num_slots} slots, grid {H}x{W}"]
     for b in range(len(trees)):
         lines.append(f"  tree {b}: {payload['branches'][b]} branches, depth {payload['depth'][b]}")
-    _emit(args, payload, lines)
+    emit(args, payload, lines)
     return 0
 
 
@@ -61,7 +62,7 @@ def cmd_export(args) -> int:
     trees = _load(args.tree)
     index = _tree_index(trees, args.index)
     path = export_mesh(trees, args.out, index=index, colors=args.color_by)
-    _emit(args, {"mesh": str(path), "tree": index}, [f"wrote {path}"])
+    emit(args, {"mesh": str(path), "tree": index}, [f"wrote {path}"])
     return 0
 
 
@@ -73,7 +74,7 @@ def cmd_render(args) -> int:
         trees = trees[_tree_index(trees, args.index)]
     render_trees(trees, path=args.out, size=tuple(args.size), layout=args.layout,
                  columns=args.columns, color_by=None if args.color_by == "none" else args.color_by)
-    _emit(args, {"image": str(args.out), "trees": len(trees)}, [f"wrote {args.out}"])
+    emit(args, {"image": str(args.out), "trees": len(trees)}, [f"wrote {args.out}"])
     return 0
 
 
@@ -119,7 +120,7 @@ def cmd_demo(args) -> int:
         payload["preview"] = str(png)
         lines.append(f"wrote {png}")
     payload["seconds"] = time.perf_counter() - t0
-    _emit(args, payload, lines)
+    emit(args, payload, lines)
     return 0
 
 
@@ -159,6 +160,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--color-by", choices=["depth", "branch", "none"], default="depth")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_render)
+
+    from .commands import command_modules
+
+    for module in command_modules():
+        module.add_commands(sub)
     return parser
 
 
