@@ -27,6 +27,7 @@ def example_tree(
     grid: tuple[int, int] = (32, 32),
     seed: int = 0,
     dtype: torch.dtype = torch.float32,
+    ridges: float = 0.05,
 ) -> TreeBatch:
     """A deterministic example tree (one tree, ``B = 1``).
 
@@ -35,6 +36,7 @@ def example_tree(
         children: side branches per branch at the first level (one fewer per level below, at least 1).
         grid: ``(H, W)`` grid of every branch.
         seed: seed of the random choices (positions, angles, bends, section shapes).
+        ridges: relative amplitude of the bark ridges (7 around each ring).
 
     Returns:
         a ``TreeBatch`` with ``+z`` up, the trunk's base centroid at the origin,
@@ -55,8 +57,8 @@ def example_tree(
         base = 1.0 + flare * np.exp(-12.0 * u)
         phase = rng.uniform(0, 2 * np.pi)
         ellipse = 0.18 * np.cos(2 * (v[None, :] - phase))
-        ridges = 0.05 * np.cos(7 * v[None, :] + 3.0 * u)
-        return taper * base * (1.0 + ellipse + ridges)
+        ridge = ridges * np.cos(7 * v[None, :] + 3.0 * u)
+        return taper * base * (1.0 + ellipse + ridge)
 
     def grow(start, direction, length, r0, level, parent, s):
         bend = np.array([0.0, 0.0, -0.25 * level]) + rng.normal(0, 0.15, 3)

@@ -1,0 +1,402 @@
+"""Registration of two trees: rotation, shifts, local reparameterisations and branch matching.
+
+Minimises over the source's rotation ``O`` in SO(3), a matching of branches
+at every node (null branches padding the smaller side), a cyclic shift and a
+local reparameterisation ``gamma`` of every matched branch:
+
+    E = sum over matched pairs  lambda_s^depth (lambda_m ||q1 - (O q2, gamma)||^2 + lambda_p (s1 - s2)^2)
+      + sum over unmatched branches  lambda_s^depth lambda_m ||q||^2
+
+(paper eq. 7 unrolled from the leaves up; a null branch borrows its
+counterpart's ``s``, so an unmatched branch costs exactly its own SRNF
+norm). The distance is ``sqrt(E)`` between the two trees of the resulting
+common layout.
+
+Stages, each batched over branches (and over tree pairs in
+:func:`register_pairs`):
+
+1. rotation search: from several starts (identity and the principal-axis
+   alignments), alternate the matching with closed-form Procrustes on the
+   matched SRNFs; keep the best;
+2. matching: exact dynamic programming when the trees are small enough,
+   else the pruned top-down matching (``strategy``);
+3. local reparameterisation of every matched pair (one batched graph);
+4. the common layout: target slots first, then the source's unmatched
+   branches; the source moved onto the target (rotated, shifted,
+   reparameterised, re-attached).
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+
+from ..geometry import place_branches, srnf
+from ..structures import TreeBatch
+from .reparam import ReparamBasis, invert_gamma, mean_u_map, optimize_reparam, sample_surface, warp_srnf
+from .rotation import procrustes, start_rotations
+from .tree import Matching, Tree, Weights, match_exhaustive, match_in_order, match_pruned
+
+__all__ = ["register", "register_pairs", "RegistrationResult", "layout_energy"]
+
+STRATEGIES = ("auto", "exhaustive", "pruned")
+ROTATIONS = ("so3", "upright", "none")
+
+
+@dataclass
+class RegistrationResult:
+    """What :func:`register` found for one (target, source) pair.
+
+    All positions are in the normalised frame (each tree's root base centroid
+    at the origin; scaled into the unit sphere when ``scale=True``).
+
+    Attributes:
+        rotation: ``(3, 3)`` applied to the source, ``x -> R x``.
+        pairs: ``(P, 2) int64``: matched (target slot, source slot), slots of the input trees.
+        shift: ``(P,) int64`` cyclic shift of each pair (source ``j + shift`` faces target ``j``).
+        coef: ``(P, C)`` local reparameterisation coefficients (``basis``).
+        distance_before: unregistered distance (no rotation, children in given order, no reparameterisation).
+        distance: registered distance, between the two trees of ``layout``.
+        layout: ``TreeBatch`` of 2 trees in one common layout: ``[target, source moved onto it]``.
+        target_slot: ``(N_layout,)`` input slot of the target branch in each layout slot (``-1``: none).
+        source_slot: ``(N_layout,)`` input slot of the source branch in each layout slot (``-1``: none).
+    """
+
+    rotation: torch.Tensor
+    pairs: np.ndarray
+    shift: torch.Tensor
+    coef: torch.Tensor
+    basis: ReparamBasis
+    distance_before: float
+    distance: float
+    layout: TreeBatch
+    target_slot: np.ndarray
+    source_slot: np.ndarray
+    strategy: str
+    seconds: float = 0.0
+    energy_terms: dict = field(default_factory=dict)
+    _grid: tuple = (0, 0)
+
+    @property
+    def target(self) -> TreeBatch:
+        return self.layout[0]
+
+    @property
+    def aligned_source(self) -> TreeBatch:
+        """The source moved onto the target (rotated, matched, reparameterised), in the common layout."""
+        return self.layout[1]
+
+    def matching(self) -> dict[int, int | None]:
+        """Target slot -> matched source slot (``None`` where the target branch has no counterpart)."""
+        out = {int(t): None for t in self.target_slot if t >= 0}
+        out.update({int(a): int(b) for a, b in self.pairs})
+        return out
+
+    def map_points(self, branch, u, v):
+        """Map source points ``(branch, u, v)`` to the target.
+
+        Args:
+            branch: ``(M,) int64`` source slots; ``u``: ``(M,)`` in ``[0, 1]``; ``v``: ``(M,)`` radians.
+
+        Returns:
+            ``(target_branch (M,) int64, u' (M,), v' (M,), matched (M,) bool)``:
+            the target slot and parameters facing each source point; where the
+            source branch has no counterpart, ``target_branch`` is ``-1``.
+        """
+        branch = torch.as_tensor(branch, dtype=torch.int64)
+        u = torch.as_tensor(u, dtype=self.coef.dtype)
+        v = torch.as_tensor(v, dtype=self.coef.dtype)
+        pair_of = torch.full((int(self.pairs[:, 1].max()) + 1 if len(self.pairs) else 1,), -1, dtype=torch.int64)
+        pair_of[torch.as_tensor(self.pairs[:, 1])] = torch.arange(len(self.pairs))
+        inside = (branch >= 0) & (branch < len(pair_of))
+        p = torch.where(inside, pair_of[branch.clamp(0, len(pair_of) - 1)], -1)
+        matched = p >= 0
+        ps = p.clamp(min=0)
+        uu, vv = invert_gamma(self.coef[ps], self.shift[ps], self.basis, self._grid[1], u, v)
+        target = torch.as_tensor(self.pairs[:, 0])[ps]
+        return (torch.where(matched, target, -1), torch.where(matched, uu, u), torch.where(matched, vv, v), matched)
+
+    def to_dict(self) -> dict:
+        """JSON-ready summary."""
+        return {
+            "distance_before": self.distance_before,
+            "distance": self.distance,
+            "rotation": self.rotation.tolist(),
+            "matching": [[int(a), int(b)] for a, b in self.pairs],
+            "strategy": self.strategy,
+            "seconds": self.seconds,
+            "energy_terms": self.energy_terms,
+        }
+
+
+def _check_pair_input(trees, name: str) -> None:
+    if not isinstance(trees, TreeBatch):
+        raise TypeError(f"{name} must be a TreeBatch, got {type(trees).__name__}")
+    if trees.batch_size != 1:
+        raise ValueError(f"{name} must hold one tree (B = 1), got B = {trees.batch_size}; index it, e.g. {name}[0]")
+
+
+def _depth_weights(depth: np.ndarray, lambda_s: float, device, dtype) -> torch.Tensor:
+    return torch.as_tensor(float(lambda_s) ** depth.astype(np.float64), dtype=dtype, device=device)
+
+
+def matching_energy(t1: Tree, t2: Tree, pairs: np.ndarray, branch_cost: torch.Tensor, w: Weights, max_depth=None) -> torch.Tensor:
+    """Energy of a matching with per-pair branch costs (shift-optimal, no local reparameterisation)."""
+    dev, dt = t1.q.device, t1.q.dtype
+    a, b = torch.as_tensor(pairs[:, 0], device=dev), torch.as_tensor(pairs[:, 1], device=dev)
+    lam1 = _depth_weights(t1.depth, w.lambda_s, dev, dt)
+    lam2 = _depth_weights(t2.depth, w.lambda_s, dev, dt)
+    nonroot = torch.as_tensor(t1.parent[pairs[:, 0]] >= 0, device=dev)
+    matched_terms = lam1[a] * (w.lambda_m * branch_cost + w.lambda_p * (t1.s[a] - t2.s[b]).square() * nonroot)
+    un1 = np.ones(len(t1), dtype=bool)
+    un1[pairs[:, 0]] = False
+    un2 = np.ones(len(t2), dtype=bool)
+    un2[pairs[:, 1]] = False
+    if max_depth is not None:
+        un1 &= t1.depth <= max_depth
+        un2 &= t2.depth <= max_depth
+    u1 = torch.as_tensor(un1, device=dev)
+    u2 = torch.as_tensor(un2, device=dev)
+    return matched_terms.sum() + w.lambda_m * ((lam1 * t1.sq)[u1].sum() + (lam2 * t2.sq)[u2].sum())
+
+
+def layout_energy(layout: TreeBatch, w: Weights) -> tuple[torch.Tensor, dict]:
+    """Energy between the two trees of a common layout ``(2, N, H, W, 3)``, and its terms."""
+    q = srnf(layout.points) * layout.mask[:, :, None, None, None].to(layout.dtype)
+    H, W = layout.grid_size
+    cell = (1.0 / (H - 1)) * (2.0 * math.pi / W)
+    lam = float(w.lambda_s) ** layout.depth()[0].to(layout.dtype)
+    shape = w.lambda_m * cell * (q[0] - q[1]).square().sum((1, 2, 3))
+    nonroot = (layout.parent[0] >= 0).to(layout.dtype)
+    bif = w.lambda_p * (layout.s[0] - layout.s[1]).square() * nonroot
+    terms = {"shape": float((lam * shape).sum()), "bifurcation": float((lam * bif).sum())}
+    return (lam * (shape + bif)).sum(), terms
+
+
+def _rotate_q(q: torch.Tensor, O: torch.Tensor) -> torch.Tensor:
+    return q @ O.T
+
+
+def _match(t1, t2, q2, w, strategy, max_depth=None) -> Matching:
+    if strategy == "exhaustive":
+        return match_exhaustive(t1, t2, q2, w)
+    return match_pruned(t1, t2, q2, w, max_depth=max_depth)
+
+
+def _search_rotation(t1: Tree, t2: Tree, w: Weights, rotation: str, iterations: int, max_depth):
+    starts = start_rotations(t1.points, t2.points, upright=rotation == "upright")
+    best = None
+    for O in starts:
+        for _ in range(iterations):
+            m = match_pruned(t1, t2, _rotate_q(t2.q, O), w, max_depth=max_depth)
+            a = torch.as_tensor(m.pairs[:, 0], device=t1.q.device)
+            b = torch.as_tensor(m.pairs[:, 1], device=t1.q.device)
+            O_new = procrustes(t1.q[a], t2.q[b], m.shift, upright=rotation == "upright")
+            converged = bool((O_new - O).abs().max() < 1e-7)
+            O = O_new
+            if converged:
+                break
+        m = match_pruned(t1, t2, _rotate_q(t2.q, O), w, max_depth=max_depth)
+        e = float(matching_energy(t1, t2, m.pairs, m.branch_cost, w, max_depth=max_depth))
+        if best is None or e < best[0]:
+            best = (e, O)
+    return best[1]
+
+
+def _resolve_strategy(t1: Tree, t2: Tree, strategy: str, max_exhaustive_pairs: int) -> str:
+    if strategy not in STRATEGIES:
+        raise ValueError(f"strategy must be one of {STRATEGIES}, got {strategy!r}")
+    if strategy != "auto":
+        return strategy
+    n = sum(len(a) * len(b) for a, b in zip(t1.levels, t2.levels))
+    return "exhaustive" if n <= max_exhaustive_pairs else "pruned"
+
+
+@dataclass
+class _Stage:
+    t1: Tree
+    t2: Tree
+    O: torch.Tensor
+    matching: Matching
+    strategy: str
+    before: float
+    t0: float
+
+
+def _prepare(target, source, w, rotation, strategy, scale, rotation_iterations, max_exhaustive_pairs, rotation_depth) -> _Stage:
+    t0 = time.perf_counter()
+    _check_pair_input(target, "target")
+    _check_pair_input(source, "source")
+    if target.grid_size != source.grid_size:
+        raise ValueError(f"target and source must share a grid (H, W), got {target.grid_size} and {source.grid_size}")
+    if rotation not in ROTATIONS:
+        raise ValueError(f"rotation must be one of {ROTATIONS}, got {rotation!r}")
+    t1, t2 = Tree(target, scale=scale), Tree(source, scale=scale)
+    in_order = match_in_order(t1, t2)
+    a, b = torch.as_tensor(in_order[:, 0]), torch.as_tensor(in_order[:, 1])
+    plain = (t1.q[a] - t2.q[b]).square().sum((1, 2, 3)) * (t1.sq[a] / t1.q[a].square().sum((1, 2, 3)).clamp(min=1e-300))
+    before = float(matching_energy(t1, t2, in_order, plain, w).clamp(min=0).sqrt())
+    strategy = _resolve_strategy(t1, t2, strategy, max_exhaustive_pairs)
+    O = torch.eye(3, dtype=t1.q.dtype, device=t1.q.device)
+    if rotation != "none":
+        if rotation_depth is None:
+            rotation_depth = None if len(t1) + len(t2) <= 4000 else 2
+        O = _search_rotation(t1, t2, w, rotation, rotation_iterations, rotation_depth)
+    m = _match(t1, t2, _rotate_q(t2.q, O), w, strategy)
+    return _Stage(t1, t2, O, m, strategy, before, t0)
+
+
+def _finish(st: _Stage, coef: torch.Tensor, basis: ReparamBasis, w: Weights) -> RegistrationResult:
+    t1, t2, O, m = st.t1, st.t2, st.O, st.matching
+    n1, n2 = len(t1), len(t2)
+    pairs = m.pairs
+    matched2 = np.zeros(n2, dtype=bool)
+    matched2[pairs[:, 1]] = True
+    extra = np.nonzero(~matched2)[0]  # source branches without a counterpart, in source order
+    N = n1 + len(extra)
+    slot_of_2 = np.full(n2, -1, dtype=np.int64)
+    slot_of_2[pairs[:, 1]] = pairs[:, 0]
+    slot_of_2[extra] = n1 + np.arange(len(extra))
+    parent = np.concatenate([t1.parent, np.where(t2.parent[extra] >= 0, slot_of_2[t2.parent[extra]], -1)])
+    src_of_slot = np.full(N, -1, dtype=np.int64)
+    src_of_slot[pairs[:, 0]] = pairs[:, 1]
+    src_of_slot[n1 + np.arange(len(extra))] = extra
+    dev, dt = t1.q.device, t1.q.dtype
+    H, W = t1.points.shape[1:3]
+    # source geometry: rotated; matched branches shifted and reparameterised
+    p2 = t2.points @ O.T
+    moved = p2.clone()
+    b = torch.as_tensor(pairs[:, 1], device=dev)
+    if len(pairs):
+        moved[b] = sample_surface(p2[b], coef, m.shift, basis)
+    # a child's s on its (reparameterised) parent: invert the ring-averaged u-map
+    s2 = t2.s.clone()
+    pair_of_2 = np.full(n2, -1, dtype=np.int64)
+    pair_of_2[pairs[:, 1]] = np.arange(len(pairs))
+    kids = np.nonzero((t2.parent >= 0))[0]
+    kids = kids[pair_of_2[t2.parent[kids]] >= 0]
+    if len(kids):
+        grid_u, ubar = mean_u_map(coef, basis)
+        rows = ubar[torch.as_tensor(pair_of_2[t2.parent[kids]], device=dev)]  # (k, S)
+        s_k = t2.s[torch.as_tensor(kids, device=dev)]
+        idx = torch.searchsorted(rows, s_k[:, None].contiguous()).squeeze(1).clamp(1, rows.shape[1] - 1)
+        lo, hi = rows.gather(1, (idx - 1)[:, None]).squeeze(1), rows.gather(1, idx[:, None]).squeeze(1)
+        frac = ((s_k - lo) / (hi - lo).clamp(min=1e-12)).clamp(0, 1)
+        s2[torch.as_tensor(kids, device=dev)] = (grid_u[idx - 1] + frac * (grid_u[idx] - grid_u[idx - 1])).clamp(0, 1)
+    has2 = torch.as_tensor(src_of_slot >= 0, device=dev)
+    src = torch.as_tensor(src_of_slot.clip(min=0), device=dev)
+    has1 = torch.zeros(N, dtype=torch.bool, device=dev)
+    has1[:n1] = True
+    s_src = torch.where(has2, s2[src], torch.cat([t1.s, t1.s.new_zeros(len(extra))]))
+    s_tgt = torch.cat([t1.s, t2.s[torch.as_tensor(extra, device=dev)]]) if len(extra) else t1.s.clone()
+    s_tgt = torch.where(has1, s_tgt, s_src)  # null target branches borrow the source's s
+    s_src = torch.where(has2, s_src, s_tgt)  # and null source branches the target's
+    parent_t = torch.as_tensor(parent, device=dev)
+    pts_src = torch.where(has2[:, None, None, None], moved[src], 0.0)
+    pts_src = place_branches(pts_src, parent_t, s_src, has2)
+    pts_tgt = torch.cat([t1.points, t1.points.new_zeros(len(extra), H, W, 3)])
+    layout = TreeBatch(
+        torch.stack([pts_tgt, pts_src]),
+        parent_t.expand(2, N).contiguous(),
+        torch.stack([s_tgt, s_src]),
+        torch.stack([has1, has2]),
+    )
+    energy, terms = layout_energy(layout, w)
+    target_slot = np.concatenate([t1.slots, np.full(len(extra), -1)])
+    source_slot = np.where(src_of_slot >= 0, t2.slots[src_of_slot.clip(min=0)], -1)
+    pairs_in = np.stack([t1.slots[pairs[:, 0]], t2.slots[pairs[:, 1]]], 1)
+    return RegistrationResult(
+        rotation=O,
+        pairs=pairs_in,
+        shift=m.shift,
+        coef=coef,
+        basis=basis,
+        distance_before=st.before,
+        distance=float(energy.clamp(min=0).sqrt()),
+        layout=layout,
+        target_slot=target_slot,
+        source_slot=source_slot,
+        strategy=st.strategy,
+        seconds=time.perf_counter() - st.t0,
+        energy_terms=terms,
+        _grid=(H, W),
+    )
+
+
+def register_pairs(
+    targets,
+    sources,
+    *,
+    lambda_m: float = 1.0,
+    lambda_p: float = 1.0,
+    lambda_s: float = 1.0,
+    rotation: str = "so3",
+    strategy: str = "auto",
+    reparam: bool = True,
+    basis: ReparamBasis = ReparamBasis(),
+    reparam_iterations: int = 60,
+    scale: bool = False,
+    rotation_iterations: int = 4,
+    rotation_depth: int | None = None,
+    max_exhaustive_pairs: int = 200_000,
+    refine_rounds: int = 3,
+) -> list[RegistrationResult]:
+    """Register ``sources[i]`` onto ``targets[i]`` for every ``i``; see :func:`register`.
+
+    The local reparameterisations of all matched branch pairs of all tree
+    pairs are optimised in one batched graph.
+    """
+    targets, sources = list(targets), list(sources)
+    if len(targets) != len(sources):
+        raise ValueError(f"targets and sources must have the same length, got {len(targets)} and {len(sources)}")
+    w = Weights(lambda_m, lambda_p, lambda_s)
+    stages = [
+        _prepare(t, s, w, rotation, strategy, scale, rotation_iterations, max_exhaustive_pairs, rotation_depth)
+        for t, s in zip(targets, sources)
+    ]
+    coefs = []
+    if stages:
+        qt = [st.t1.q[torch.as_tensor(st.matching.pairs[:, 0])] for st in stages]
+        qs = [_rotate_q(st.t2.q[torch.as_tensor(st.matching.pairs[:, 1])], st.O) for st in stages]
+        sh = torch.cat([st.matching.shift for st in stages])
+        qt_all, qs_all = torch.cat(qt), torch.cat(qs)
+        sizes = [len(st.matching.pairs) for st in stages]
+        coef_all = qt_all.new_zeros(len(sh), basis.num_coefficients)
+        for round_ in range(refine_rounds if reparam else 0):
+            coef_all, _, _ = optimize_reparam(qt_all, qs_all, sh, basis, iterations=reparam_iterations, init=coef_all)
+            if rotation == "none" or round_ == refine_rounds - 1:
+                break
+            # the rotation seen through the reparameterised branches (warping commutes with rotation)
+            qs = []
+            for st, c in zip(stages, torch.split(coef_all, sizes)):
+                raw = st.t2.q[torch.as_tensor(st.matching.pairs[:, 1])]
+                warped = warp_srnf(raw, c, st.matching.shift, basis)
+                q1 = st.t1.q[torch.as_tensor(st.matching.pairs[:, 0])]
+                st.O = procrustes(q1, warped, torch.zeros_like(st.matching.shift), upright=rotation == "upright")
+                qs.append(_rotate_q(raw, st.O))
+            qs_all = torch.cat(qs)
+        coefs = torch.split(coef_all, sizes)
+    return [_finish(st, c, basis, w) for st, c in zip(stages, coefs)]
+
+
+def register(target: TreeBatch, source: TreeBatch, **options) -> RegistrationResult:
+    """Register ``source`` onto ``target`` (both ``TreeBatch`` with ``B = 1``).
+
+    Args:
+        lambda_m, lambda_p, lambda_s: weights of the branch shape, bifurcation and subtree terms.
+        rotation: ``"so3"`` (any rotation), ``"upright"`` (about ``z`` only) or ``"none"``.
+        strategy: ``"exhaustive"`` (exact dynamic programming over same-depth pairs),
+            ``"pruned"`` (top-down, children of matched pairs only: near-linear
+            cost, for large trees) or ``"auto"`` (exhaustive below ``max_exhaustive_pairs``).
+        reparam: optimise local reparameterisations of matched branches.
+        basis, reparam_iterations: size of the reparameterisation basis and the number of steps.
+        scale: scale both trees into the unit sphere first.
+
+    Returns:
+        a :class:`RegistrationResult`.
+    """
+    return register_pairs([target], [source], **options)[0]

@@ -1,0 +1,272 @@
+"""Reparameterisations of the cylinder and their action on SRNFs.
+
+A reparameterisation is ``gamma(u, v) = (u + du(u, v), v + 2 pi (shift / W + dv(u, v)))``
+with smooth displacement fields from a small basis:
+
+- ``du = sum a_mn sin(pi m u) f_n(v)``, ``m = 1..M``: zero on both end rings,
+  so the end rings are kept as sets;
+- ``dv = sum b_mn cos(pi m u) f_n(v)``, ``m = 0..M``: periodic around ``v``
+  (``f_n`` in ``1, cos v, sin v, ..., cos Kv, sin Kv``), in units of turns.
+
+It acts on an SRNF by ``(q o gamma) * sqrt(det D gamma)``. Coefficients are
+optimised for many branch pairs at once by gradient descent with autograd,
+with a per-pair step that backs off whenever a step would not lower that
+pair's energy or would fold the grid (``det D gamma <= det_min`` at any cell
+or node), so every accepted ``gamma`` is orientation preserving on the grid.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from functools import lru_cache
+
+import torch
+import torch.nn.functional as F
+
+__all__ = ["ReparamBasis", "warp_srnf", "sample_surface", "optimize_reparam", "jacobian_det"]
+
+
+@dataclass(frozen=True)
+class ReparamBasis:
+    """Sizes of the basis: ``u_modes`` (M) and ``v_harmonics`` (K)."""
+
+    u_modes: int = 3
+    v_harmonics: int = 2
+
+    @property
+    def n_v(self) -> int:
+        return 2 * self.v_harmonics + 1
+
+    @property
+    def num_coefficients(self) -> int:
+        """``M * (2K+1)`` for ``du`` plus ``(M+1) * (2K+1)`` for ``dv``."""
+        return (2 * self.u_modes + 1) * self.n_v
+
+
+@lru_cache(maxsize=64)
+def _tables(basis: ReparamBasis, u_key: tuple, v_key: tuple, dtype: torch.dtype, device: torch.device):
+    """Basis values and derivatives at points ``(u, v)``: each ``(C, P)`` with ``C`` coefficients, ``P`` points."""
+    u = torch.tensor(u_key, dtype=torch.float64)
+    v = torch.tensor(v_key, dtype=torch.float64)
+    M, K = basis.u_modes, basis.v_harmonics
+    fv = [torch.ones_like(v)]
+    dfv = [torch.zeros_like(v)]
+    for k in range(1, K + 1):
+        fv += [torch.cos(k * v), torch.sin(k * v)]
+        dfv += [-k * torch.sin(k * v), k * torch.cos(k * v)]
+    fv, dfv = torch.stack(fv), torch.stack(dfv)  # (n_v, P)
+    m_u = torch.arange(1, M + 1, dtype=torch.float64)[:, None]
+    m_v = torch.arange(0, M + 1, dtype=torch.float64)[:, None]
+    su, dsu = torch.sin(math.pi * m_u * u), math.pi * m_u * torch.cos(math.pi * m_u * u)
+    cv, dcv = torch.cos(math.pi * m_v * u), -math.pi * m_v * torch.sin(math.pi * m_v * u)
+
+    def outer(a, b):
+        return (a[:, None, :] * b[None, :, :]).reshape(-1, a.shape[-1])
+
+    two_pi = 2.0 * math.pi
+    tables = {
+        # du and its derivatives (u in [0,1], v in radians)
+        "du": outer(su, fv), "du_u": outer(dsu, fv), "du_v": outer(su, dfv),
+        # dv in turns; derivatives of the angle 2 pi dv
+        "dv": outer(cv, fv), "dv_u": two_pi * outer(dcv, fv), "dv_v": two_pi * outer(cv, dfv),
+    }
+    return {k: t.to(dtype=dtype, device=device) for k, t in tables.items()}
+
+
+def _points(kind: str, H: int, W: int) -> tuple[tuple, tuple]:
+    """Flattened ``(u, v)`` of grid cells (``kind="cell"``) or nodes (``"node"``), as hashable tuples."""
+    if kind == "cell":
+        u = (torch.arange(H - 1, dtype=torch.float64) + 0.5) / (H - 1)
+        v = (torch.arange(W, dtype=torch.float64) + 0.5) * (2 * math.pi / W)
+    else:
+        u = torch.arange(H, dtype=torch.float64) / (H - 1)
+        v = torch.arange(W, dtype=torch.float64) * (2 * math.pi / W)
+    uu, vv = torch.meshgrid(u, v, indexing="ij")
+    return tuple(uu.flatten().tolist()), tuple(vv.flatten().tolist())
+
+
+def basis_at(basis: ReparamBasis, u: torch.Tensor, v: torch.Tensor) -> dict[str, torch.Tensor]:
+    """Basis values and derivatives at per-point ``(u, v)`` ``(P,)``: each ``(P, C_part)``."""
+    M, K = basis.u_modes, basis.v_harmonics
+    fv, dfv = [torch.ones_like(v)], [torch.zeros_like(v)]
+    for k in range(1, K + 1):
+        fv += [torch.cos(k * v), torch.sin(k * v)]
+        dfv += [-k * torch.sin(k * v), k * torch.cos(k * v)]
+    fv, dfv = torch.stack(fv, -1), torch.stack(dfv, -1)  # (P, n_v)
+    m_u = torch.arange(1, M + 1, dtype=u.dtype, device=u.device)
+    m_v = torch.arange(0, M + 1, dtype=u.dtype, device=u.device)
+    su = torch.sin(math.pi * m_u * u[:, None])
+    dsu = math.pi * m_u * torch.cos(math.pi * m_u * u[:, None])
+    cv = torch.cos(math.pi * m_v * u[:, None])
+    dcv = -math.pi * m_v * torch.sin(math.pi * m_v * u[:, None])
+
+    def outer(a, b):
+        return (a[:, :, None] * b[:, None, :]).flatten(1)
+
+    two_pi = 2.0 * math.pi
+    return {
+        "du": outer(su, fv), "du_u": outer(dsu, fv), "du_v": outer(su, dfv),
+        "dv": outer(cv, fv), "dv_u": two_pi * outer(dcv, fv), "dv_v": two_pi * outer(cv, dfv),
+    }
+
+
+def invert_gamma(coef: torch.Tensor, shift: torch.Tensor, basis: ReparamBasis, W: int, u: torch.Tensor, v: torch.Tensor, steps: int = 12):
+    """Points ``x`` with ``gamma(x) = (u, v)``, one ``gamma`` per point: ``coef (P, C)``, ``shift, u, v (P,)``.
+
+    Newton's method from ``(u, v - shift)``; ``u`` clamped to ``[0, 1]``, ``v`` in ``[0, 2 pi)``.
+    """
+    a, b = _split(coef, basis)
+    x_u = u.clone()
+    x_v = v - 2.0 * math.pi * shift.to(u.dtype) / W
+    for _ in range(steps):
+        t = basis_at(basis, x_u, x_v)
+        ru = x_u + (a * t["du"]).sum(1) - u
+        rv = x_v + 2.0 * math.pi * (shift.to(u.dtype) / W + (b * t["dv"]).sum(1)) - v
+        rv = torch.remainder(rv + math.pi, 2.0 * math.pi) - math.pi
+        j11 = 1.0 + (a * t["du_u"]).sum(1)
+        j12 = (a * t["du_v"]).sum(1)
+        j21 = (b * t["dv_u"]).sum(1)
+        j22 = 1.0 + (b * t["dv_v"]).sum(1)
+        det = j11 * j22 - j12 * j21
+        x_u = (x_u - (j22 * ru - j12 * rv) / det).clamp(0.0, 1.0)
+        x_v = x_v - (-j21 * ru + j11 * rv) / det
+    return x_u, torch.remainder(x_v, 2.0 * math.pi)
+
+
+def mean_u_map(coef: torch.Tensor, basis: ReparamBasis, samples: int = 257) -> tuple[torch.Tensor, torch.Tensor]:
+    """Ring-averaged ``u``-component of ``gamma``: grid ``u (S,)`` and ``mean_v gamma_u (P, S)``, increasing."""
+    u = torch.linspace(0.0, 1.0, samples, dtype=coef.dtype, device=coef.device)
+    a, _ = _split(coef, basis)
+    m_u = torch.arange(1, basis.u_modes + 1, dtype=coef.dtype, device=coef.device)
+    # the mean over v keeps only the constant v-function (index 0 of each u-mode block)
+    a0 = a[:, :: basis.n_v]  # (P, M)
+    return u, u + a0 @ torch.sin(math.pi * m_u[:, None] * u[None, :])
+
+
+def _split(coef: torch.Tensor, basis: ReparamBasis) -> tuple[torch.Tensor, torch.Tensor]:
+    n_u = basis.u_modes * basis.n_v
+    return coef[:, :n_u], coef[:, n_u:]
+
+
+def gamma_at(coef: torch.Tensor, shift: torch.Tensor, basis: ReparamBasis, kind: str, H: int, W: int):
+    """``gamma`` at cells or nodes: ``(gu (P, R, W), gv (P, R, W))`` with ``v`` in radians, plus ``det (P, R, W)``.
+
+    Args:
+        coef: ``(P, C)`` coefficients; shift: ``(P,)`` global shift in grid steps around ``v``.
+    """
+    u_key, v_key = _points(kind, H, W)
+    t = _tables(basis, u_key, v_key, coef.dtype, coef.device)
+    a, b = _split(coef, basis)
+    rows = H - 1 if kind == "cell" else H
+    u = torch.tensor(u_key, dtype=coef.dtype, device=coef.device)
+    v = torch.tensor(v_key, dtype=coef.dtype, device=coef.device)
+    gu = u + a @ t["du"]
+    gv = v + 2.0 * math.pi * (shift.to(coef.dtype)[:, None] / W + b @ t["dv"])
+    det = (1.0 + a @ t["du_u"]) * (1.0 + b @ t["dv_v"]) - (a @ t["du_v"]) * (b @ t["dv_u"])
+    shape = (coef.shape[0], rows, W)
+    return gu.reshape(shape), gv.reshape(shape), det.reshape(shape)
+
+
+def jacobian_det(coef: torch.Tensor, basis: ReparamBasis, H: int, W: int) -> torch.Tensor:
+    """Smallest ``det D gamma`` over cells and nodes: ``(P,)``."""
+    zero = torch.zeros(coef.shape[0], dtype=coef.dtype, device=coef.device)
+    return torch.minimum(
+        gamma_at(coef, zero, basis, "cell", H, W)[2].flatten(1).amin(1),
+        gamma_at(coef, zero, basis, "node", H, W)[2].flatten(1).amin(1),
+    )
+
+
+def _sample(field: torch.Tensor, gu: torch.Tensor, gv: torch.Tensor, on_cells: bool) -> torch.Tensor:
+    """Bilinear samples of ``field (P, R, W, 3)`` at ``(gu, gv) (P, r, w)``, periodic in ``v``, clamped in ``u``."""
+    P, R, W, _ = field.shape
+    H = R + 1 if on_cells else R
+    x = field.permute(0, 3, 1, 2)
+    x = torch.cat([x[..., -1:], x, x[..., :1]], dim=-1)  # wrap one column each side
+    turns = torch.remainder(gv / (2.0 * math.pi), 1.0)
+    col = turns * W - (0.5 if on_cells else 0.0) + 1.0  # index into the padded columns
+    row = gu * (H - 1) - (0.5 if on_cells else 0.0)
+    grid = torch.stack([2.0 * col / (W + 1) - 1.0, 2.0 * row / max(R - 1, 1) - 1.0], dim=-1)
+    out = F.grid_sample(x, grid, mode="bilinear", padding_mode="border", align_corners=True)
+    return out.permute(0, 2, 3, 1)
+
+
+def warp_srnf(q: torch.Tensor, coef: torch.Tensor, shift: torch.Tensor, basis: ReparamBasis) -> torch.Tensor:
+    """``(q o gamma) * sqrt(det D gamma)`` on the cells: ``q (P, H-1, W, 3)`` -> ``(P, H-1, W, 3)``."""
+    H, W = q.shape[1] + 1, q.shape[2]
+    gu, gv, det = gamma_at(coef, shift, basis, "cell", H, W)
+    return _sample(q, gu, gv, on_cells=True) * det.clamp(min=0).sqrt()[..., None]
+
+
+def sample_surface(points: torch.Tensor, coef: torch.Tensor, shift: torch.Tensor, basis: ReparamBasis) -> torch.Tensor:
+    """Surfaces ``F o gamma`` on the nodes: ``points (P, H, W, 3)`` -> ``(P, H, W, 3)``."""
+    H, W = points.shape[1], points.shape[2]
+    gu, gv, _ = gamma_at(coef, shift, basis, "node", H, W)
+    return _sample(points, gu, gv, on_cells=False)
+
+
+def optimize_reparam(
+    q_target: torch.Tensor,
+    q_source: torch.Tensor,
+    shift: torch.Tensor,
+    basis: ReparamBasis = ReparamBasis(),
+    iterations: int = 60,
+    step: float = 0.02,
+    det_min: float = 0.05,
+    tol: float = 1e-4,
+    init: torch.Tensor | None = None,
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Local reparameterisations of ``q_source`` onto ``q_target`` for ``P`` pairs at once.
+
+    Args:
+        q_target, q_source: ``(P, H-1, W, 3)`` SRNFs (the source already rotated).
+        shift: ``(P,)`` best cyclic shifts around ``v`` (grid steps), kept fixed.
+        iterations: gradient steps; ``step``: initial step length in coefficient space.
+        det_min: smallest accepted ``det D gamma`` on cells and nodes.
+        tol: stop when no pair lowered its energy by more than ``tol`` (relative) in a step.
+        init: ``(P, C)`` starting coefficients (a warm start; must be fold-free).
+
+    Returns:
+        ``coef (P, C)``, ``energy (P,)`` (the weighted ``||q_t - (q_s, gamma)||^2``),
+        ``energy_start (P,)`` at ``init`` (shift only by default). Every pair's
+        energy is at most its starting energy, and ``det D gamma > det_min``
+        on the grid.
+    """
+    P, R, W, _ = q_target.shape
+    H = R + 1
+    weight = (1.0 / (H - 1)) * (2.0 * math.pi / W)
+    dtype, device = q_target.dtype, q_target.device
+    if P == 0:
+        empty = torch.zeros(0, dtype=dtype, device=device)
+        return torch.zeros(0, basis.num_coefficients, dtype=dtype, device=device), empty, empty
+    qt, qs = q_target.detach(), q_source.detach()
+
+    def energy(c):
+        return weight * (qt - warp_srnf(qs, c, shift, basis)).square().sum((1, 2, 3))
+
+    coef = torch.zeros(P, basis.num_coefficients, dtype=dtype, device=device) if init is None else init.detach().clone()
+    with torch.enable_grad():
+        c = coef.clone().requires_grad_(True)
+        e = energy(c)
+        (g,) = torch.autograd.grad(e.sum(), c)
+    e0 = e.detach()
+    e_cur, g_cur = e0.clone(), g
+    lr = torch.full((P,), step, dtype=dtype, device=device)
+    for _ in range(iterations):
+        direction = g_cur / g_cur.norm(dim=1, keepdim=True).clamp(min=1e-30)
+        trial = coef - lr[:, None] * direction
+        ok_det = jacobian_det(trial, basis, H, W) > det_min
+        with torch.enable_grad():
+            c = trial.clone().requires_grad_(True)
+            e = energy(c)
+            (g,) = torch.autograd.grad(e.sum(), c)
+        e = e.detach()
+        accept = ok_det & (e < e_cur)
+        gain = torch.where(accept, (e_cur - e) / e0.clamp(min=1e-30), torch.zeros_like(e))
+        coef = torch.where(accept[:, None], trial, coef)
+        e_cur = torch.where(accept, e, e_cur)
+        g_cur = torch.where(accept[:, None], g, g_cur)
+        lr = torch.where(accept, lr * 1.3, lr * 0.5)
+        if not bool(((gain > tol) | (lr > step * 1e-2)).any()):
+            break  # no pair is still improving or still trying a sizeable step
+    return coef, e_cur, e0

@@ -1,0 +1,259 @@
+"""Compact trees for registration and the matching of branches at every node.
+
+A ``Tree`` holds one tree with its null branches removed, its SRNFs and the
+per-level structure the matchings need. Two matchings are provided, both
+recursive over any depth and batched level by level:
+
+- :func:`match_exhaustive`: dynamic programming from the leaves up over every
+  pair of branches at the same depth, with the exact recursive cost of every
+  pair of subtrees (paper eq. 7) and an optimal assignment at every node.
+  Cost grows with the product of the level sizes: for small trees.
+- :func:`match_pruned`: from the roots down, the children of matched pairs
+  only, with a cheap cost per candidate pair (the branch term, the
+  bifurcation term and a lower bound of the subtree term). Cost grows with
+  the number of branches times the number of children: for large trees.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from ..geometry import normalize, srnf
+from .assignment import solve_assignments
+from .costs import shift_costs, srnf_sq_norms
+
+__all__ = ["Tree", "Matching", "match_exhaustive", "match_pruned", "match_in_order"]
+
+
+@dataclass
+class Weights:
+    lambda_m: float = 1.0
+    lambda_p: float = 1.0
+    lambda_s: float = 1.0
+
+
+class Tree:
+    """One tree without null branches, translated so its root's base centroid is the origin.
+
+    Attributes:
+        points: ``(N, H, W, 3)``; q: ``(N, H-1, W, 3)`` SRNFs; sq: ``(N,)`` ``||q||^2``.
+        parent: ``(N,) int64 numpy``; s: ``(N,)`` tensor; depth: ``(N,) numpy``.
+        children: ``(N, C) int64 numpy``, children slots padded with ``-1``; n_children ``(N,)``.
+        slots: ``(N,)`` slot of each branch in the input batch.
+    """
+
+    def __init__(self, trees, index: int = 0, scale: bool = False):
+        one = normalize(trees[index], scale=scale)
+        keep = torch.nonzero(one.mask[0]).flatten()
+        compact = one.tree_list()[0]
+        self.slots = keep.cpu().numpy()
+        self.points = compact.points[0]
+        self.s = compact.s[0]
+        self.parent = compact.parent[0].cpu().numpy()
+        self.depth = compact.depth()[0].cpu().numpy()
+        self.q = srnf(self.points)
+        self.sq = srnf_sq_norms(self.q)
+        n = len(self.parent)
+        counts = np.bincount(self.parent[1:], minlength=n) if n > 1 else np.zeros(n, dtype=np.int64)
+        self.n_children = counts
+        width = int(counts.max()) if n > 1 else 0
+        self.children = np.full((n, max(width, 1)), -1, dtype=np.int64)
+        if n > 1:
+            kids = np.arange(1, n)
+            order = np.argsort(self.parent[1:], kind="stable")
+            par = self.parent[1:][order]
+            start = np.concatenate([[0], np.cumsum(counts)])[par]
+            rank = np.arange(len(order)) - start
+            self.children[par, rank] = kids[order]
+        self.levels = [np.nonzero(self.depth == d)[0] for d in range(int(self.depth.max()) + 1)]
+
+    def __len__(self) -> int:
+        return len(self.parent)
+
+    def subtree_costs(self, w: Weights) -> tuple[torch.Tensor, torch.Tensor]:
+        """``null (N,)``: cost of matching each subtree with nothing, ``lambda_m ||q||^2 + lambda_s * sum over children``;
+        ``desc (N,)``: the children's part alone (a lower-bound ingredient)."""
+        null = w.lambda_m * self.sq.clone()
+        desc = torch.zeros_like(null)
+        par = torch.as_tensor(self.parent, device=null.device)
+        for d in range(len(self.levels) - 1, 0, -1):  # one batched step per level
+            lv = torch.as_tensor(self.levels[d], device=null.device)
+            desc.index_add_(0, par[lv], null[lv])
+            up = torch.as_tensor(self.levels[d - 1], device=null.device)
+            null[up] = w.lambda_m * self.sq[up] + w.lambda_s * desc[up]
+        return null, desc
+
+
+@dataclass
+class Matching:
+    """Matched branch pairs (compact indices), with the best cyclic shift of each pair."""
+
+    pairs: np.ndarray  # (P, 2) int64: (target branch, source branch), roots first
+    shift: torch.Tensor  # (P,) int64
+    branch_cost: torch.Tensor  # (P,) shift-optimal ||q1 - q2||^2
+
+
+def _children_block(tree: Tree, nodes: np.ndarray, K: int) -> np.ndarray:
+    """Children of ``nodes`` padded to ``K`` columns with ``-1``: ``(len(nodes), K)``."""
+    out = np.full((len(nodes), K), -1, dtype=np.int64)
+    width = min(K, tree.children.shape[1])
+    out[:, :width] = tree.children[nodes, :width]
+    return out
+
+
+def _assign(ch1, ch2, pair_cost, null1, null2, device, dtype):
+    """Batched assignment of children. ``ch1 (G, K)``, ``ch2 (G, K)`` children (``-1`` pads);
+    ``pair_cost(r1, r2)`` -> costs for real children pairs. Returns ``cols (G, K)``, ``total (G,)``."""
+    G, K = ch1.shape
+    c1 = torch.as_tensor(ch1, device=device)
+    c2 = torch.as_tensor(ch2, device=device)
+    real1, real2 = c1 >= 0, c2 >= 0
+    cost = torch.zeros(G, K, K, dtype=dtype, device=device)
+    both = real1[:, :, None] & real2[:, None, :]
+    g, i, j = torch.nonzero(both, as_tuple=True)
+    if g.numel():
+        cost[g, i, j] = pair_cost(c1[g, i], c2[g, j])
+    n1 = torch.where(real1, null1[c1.clamp(min=0)], torch.zeros((), dtype=dtype, device=device))
+    n2 = torch.where(real2, null2[c2.clamp(min=0)], torch.zeros((), dtype=dtype, device=device))
+    cost = torch.where(real1[:, :, None] & ~real2[:, None, :], n1[:, :, None], cost)
+    cost = torch.where(~real1[:, :, None] & real2[:, None, :], n2[:, None, :], cost)
+    return solve_assignments(cost)
+
+
+def _group_by_width(k1: np.ndarray, k2: np.ndarray):
+    K = np.maximum(k1, k2)
+    for width in np.unique(K):
+        if width > 0:
+            yield int(width), np.nonzero(K == width)[0]
+
+
+def match_exhaustive(t1: Tree, t2: Tree, q2: torch.Tensor, w: Weights) -> Matching:
+    """Optimal recursive matching by dynamic programming over all same-depth pairs (leaves up)."""
+    device, dtype = t1.q.device, t1.q.dtype
+    null1, _ = t1.subtree_costs(w)
+    null2, _ = t2.subtree_costs(w)
+    depth = min(len(t1.levels), len(t2.levels))
+    pos1 = np.zeros(len(t1), dtype=np.int64)
+    pos2 = np.zeros(len(t2), dtype=np.int64)
+    for lv in t1.levels:
+        pos1[lv] = np.arange(len(lv))
+    for lv in t2.levels:
+        pos2[lv] = np.arange(len(lv))
+    pos1_t, pos2_t = torch.as_tensor(pos1, device=device), torch.as_tensor(pos2, device=device)
+    zero_cost = lambda r1, r2: torch.zeros(r1.shape, dtype=dtype, device=device)  # noqa: E731
+    D_next = None
+    matched_children: list = [None] * depth  # per level: (pairs, C) children matched under each pair
+    shifts: list = [None] * depth
+    costs: list = [None] * depth
+    for d in range(depth - 1, -1, -1):
+        a, b = t1.levels[d], t2.levels[d]
+        ia, ib = np.repeat(a, len(b)), np.tile(b, len(a))
+        ta, tb = torch.as_tensor(ia, device=device), torch.as_tensor(ib, device=device)
+        bc, sh = shift_costs(t1.q, q2, ta, tb, t1.sq, t2.sq)
+        D = w.lambda_m * bc
+        if d > 0:
+            D = D + w.lambda_p * (t1.s[ta] - t2.s[tb]).square()
+        if d + 1 < depth:
+            Dn = D_next
+            pair_cost = lambda r1, r2, Dn=Dn: Dn[pos1_t[r1], pos2_t[r2]]  # noqa: E731
+        else:  # no deeper level on one side: every child is unmatched
+            pair_cost = zero_cost
+        k1, k2 = t1.n_children[ia], t2.n_children[ib]
+        width = int(max(k1.max(initial=0), k2.max(initial=0)))
+        M1 = np.full((len(ia), max(width, 1)), -1, dtype=np.int64)
+        M2 = np.full_like(M1, -1)
+        A = torch.zeros_like(D)
+        for K, idx in _group_by_width(k1, k2):  # one batched assignment per children count
+            ch1 = _children_block(t1, ia[idx], K)
+            ch2 = _children_block(t2, ib[idx], K)
+            cols, total = _assign(ch1, ch2, pair_cost, null1, null2, device, dtype)
+            A[torch.as_tensor(idx, device=device)] = total
+            picked = np.take_along_axis(ch2, cols.cpu().numpy(), 1)
+            both = (ch1 >= 0) & (picked >= 0)
+            M1[idx, :K] = np.where(both, ch1, -1)
+            M2[idx, :K] = np.where(both, picked, -1)
+        D = D + w.lambda_s * A
+        D_next = D.reshape(len(a), len(b))
+        matched_children[d] = (M1, M2)
+        shifts[d] = sh.reshape(len(a), len(b))
+        costs[d] = bc.reshape(len(a), len(b))
+    # backtrack from the roots, level by level, over the matched pairs only
+    frontier = np.array([[t1.levels[0][0], t2.levels[0][0]]], dtype=np.int64)
+    pairs, out_shift, out_cost = [frontier], [shifts[0][0, :1]], [costs[0][0, :1]]
+    for d in range(depth - 1):
+        M1, M2 = matched_children[d]
+        gi = pos1[frontier[:, 0]] * len(t2.levels[d]) + pos2[frontier[:, 1]]
+        c1, c2 = M1[gi].ravel(), M2[gi].ravel()
+        keep = c1 >= 0
+        frontier = np.stack([c1[keep], c2[keep]], 1)
+        if not len(frontier):
+            break
+        r, c = torch.as_tensor(pos1[frontier[:, 0]]), torch.as_tensor(pos2[frontier[:, 1]])
+        pairs.append(frontier)
+        out_shift.append(shifts[d + 1][r, c])
+        out_cost.append(costs[d + 1][r, c])
+    return Matching(np.concatenate(pairs), torch.cat(out_shift), torch.cat(out_cost))
+
+
+def match_pruned(t1: Tree, t2: Tree, q2: torch.Tensor, w: Weights, max_depth: int | None = None) -> Matching:
+    """Greedy recursive matching from the roots down, children of matched pairs only.
+
+    The candidate cost of two children is their shift-optimal branch term,
+    their bifurcation term, and ``lambda_s (sqrt(desc1) - sqrt(desc2))^2``,
+    a lower bound of the cost of matching their own children (triangle
+    inequality on the stacked descendant SRNFs).
+    """
+    device, dtype = t1.q.device, t1.q.dtype
+    null1, desc1 = t1.subtree_costs(w)
+    null2, desc2 = t2.subtree_costs(w)
+    r1, r2 = int(t1.levels[0][0]), int(t2.levels[0][0])
+    root = torch.tensor([r1], device=device), torch.tensor([r2], device=device)
+    bc, sh = shift_costs(t1.q, q2, root[0], root[1], t1.sq, t2.sq)
+    pairs, shifts, costs = [np.array([[r1, r2]])], [sh], [bc]
+    frontier = np.array([[r1, r2]])
+    depth = min(len(t1.levels), len(t2.levels)) if max_depth is None else min(max_depth + 1, len(t1.levels), len(t2.levels))
+    sd1, sd2 = desc1.sqrt(), desc2.sqrt()
+    for _ in range(depth - 1):
+        k1, k2 = t1.n_children[frontier[:, 0]], t2.n_children[frontier[:, 1]]
+        new_pairs = []
+        for K, idx in _group_by_width(k1, k2):
+            ch1 = _children_block(t1, frontier[idx, 0], K)
+            ch2 = _children_block(t2, frontier[idx, 1], K)
+            def pair_cost(a, b):
+                c, _ = shift_costs(t1.q, q2, a, b, t1.sq, t2.sq)
+                return (w.lambda_m * c + w.lambda_p * (t1.s[a] - t2.s[b]).square()
+                        + w.lambda_s * (sd1[a] - sd2[b]).square())
+
+            cols, _ = _assign(ch1, ch2, pair_cost, null1, null2, device, dtype)
+            c1 = torch.as_tensor(ch1, device=device)
+            c2 = torch.as_tensor(ch2, device=device).gather(1, cols)
+            keep = (c1 >= 0) & (c2 >= 0)
+            if keep.any():
+                new_pairs.append(torch.stack([c1[keep], c2[keep]], 1).cpu().numpy())
+        if not new_pairs:
+            break
+        frontier = np.concatenate(new_pairs)
+        a = torch.as_tensor(frontier[:, 0], device=device)
+        b = torch.as_tensor(frontier[:, 1], device=device)
+        c, s_ = shift_costs(t1.q, q2, a, b, t1.sq, t2.sq)
+        pairs.append(frontier)
+        shifts.append(s_)
+        costs.append(c)
+    return Matching(np.concatenate(pairs), torch.cat(shifts), torch.cat(costs))
+
+
+def match_in_order(t1: Tree, t2: Tree) -> np.ndarray:
+    """The unregistered correspondence: roots together, then the ``i``-th child with the ``i``-th child."""
+    frontier = np.array([[t1.levels[0][0], t2.levels[0][0]]], dtype=np.int64)
+    pairs = [frontier]
+    K = max(t1.children.shape[1], t2.children.shape[1])
+    while len(frontier):
+        c1 = _children_block(t1, frontier[:, 0], K)
+        c2 = _children_block(t2, frontier[:, 1], K)
+        keep = (c1 >= 0) & (c2 >= 0)
+        frontier = np.stack([c1[keep], c2[keep]], 1)
+        pairs.append(frontier)
+    return np.concatenate(pairs)
