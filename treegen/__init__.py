@@ -21,6 +21,7 @@ from .geometry import (
     tangent_norm,
 )
 from .io.trees import load, save
+from .registration import distance, pairwise_distances, register
 from .structures import TreeBatch
 
 __version__ = "0.1.0"
@@ -70,6 +71,9 @@ def __getattr__(name):
 
 __all__ = [
     "TreeBatch",
+    "distance",
+    "pairwise_distances",
+    "register",
     "example_tree",
     "from_tangent",
     "geometry",

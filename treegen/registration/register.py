@@ -338,12 +338,12 @@ def register_pairs(
     strategy: str = "auto",
     reparam: bool = True,
     basis: ReparamBasis = ReparamBasis(),
-    reparam_iterations: int = 60,
+    reparam_iterations: int = 30,
     scale: bool = False,
     rotation_iterations: int = 4,
     rotation_depth: int | None = None,
     max_exhaustive_pairs: int = 200_000,
-    refine_rounds: int = 3,
+    refine_rounds: int = 2,
 ) -> list[RegistrationResult]:
     """Register ``sources[i]`` onto ``targets[i]`` for every ``i``; see :func:`register`.
 
@@ -394,6 +394,8 @@ def register(target: TreeBatch, source: TreeBatch, **options) -> RegistrationRes
             cost, for large trees) or ``"auto"`` (exhaustive below ``max_exhaustive_pairs``).
         reparam: optimise local reparameterisations of matched branches.
         basis, reparam_iterations: size of the reparameterisation basis and the number of steps.
+        refine_rounds: rounds of (reparameterisation, then Procrustes through the
+            reparameterised branches).
         scale: scale both trees into the unit sphere first.
 
     Returns:

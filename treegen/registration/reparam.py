@@ -44,48 +44,6 @@ class ReparamBasis:
         return (2 * self.u_modes + 1) * self.n_v
 
 
-@lru_cache(maxsize=64)
-def _tables(basis: ReparamBasis, u_key: tuple, v_key: tuple, dtype: torch.dtype, device: torch.device):
-    """Basis values and derivatives at points ``(u, v)``: each ``(C, P)`` with ``C`` coefficients, ``P`` points."""
-    u = torch.tensor(u_key, dtype=torch.float64)
-    v = torch.tensor(v_key, dtype=torch.float64)
-    M, K = basis.u_modes, basis.v_harmonics
-    fv = [torch.ones_like(v)]
-    dfv = [torch.zeros_like(v)]
-    for k in range(1, K + 1):
-        fv += [torch.cos(k * v), torch.sin(k * v)]
-        dfv += [-k * torch.sin(k * v), k * torch.cos(k * v)]
-    fv, dfv = torch.stack(fv), torch.stack(dfv)  # (n_v, P)
-    m_u = torch.arange(1, M + 1, dtype=torch.float64)[:, None]
-    m_v = torch.arange(0, M + 1, dtype=torch.float64)[:, None]
-    su, dsu = torch.sin(math.pi * m_u * u), math.pi * m_u * torch.cos(math.pi * m_u * u)
-    cv, dcv = torch.cos(math.pi * m_v * u), -math.pi * m_v * torch.sin(math.pi * m_v * u)
-
-    def outer(a, b):
-        return (a[:, None, :] * b[None, :, :]).reshape(-1, a.shape[-1])
-
-    two_pi = 2.0 * math.pi
-    tables = {
-        # du and its derivatives (u in [0,1], v in radians)
-        "du": outer(su, fv), "du_u": outer(dsu, fv), "du_v": outer(su, dfv),
-        # dv in turns; derivatives of the angle 2 pi dv
-        "dv": outer(cv, fv), "dv_u": two_pi * outer(dcv, fv), "dv_v": two_pi * outer(cv, dfv),
-    }
-    return {k: t.to(dtype=dtype, device=device) for k, t in tables.items()}
-
-
-def _points(kind: str, H: int, W: int) -> tuple[tuple, tuple]:
-    """Flattened ``(u, v)`` of grid cells (``kind="cell"``) or nodes (``"node"``), as hashable tuples."""
-    if kind == "cell":
-        u = (torch.arange(H - 1, dtype=torch.float64) + 0.5) / (H - 1)
-        v = (torch.arange(W, dtype=torch.float64) + 0.5) * (2 * math.pi / W)
-    else:
-        u = torch.arange(H, dtype=torch.float64) / (H - 1)
-        v = torch.arange(W, dtype=torch.float64) * (2 * math.pi / W)
-    uu, vv = torch.meshgrid(u, v, indexing="ij")
-    return tuple(uu.flatten().tolist()), tuple(vv.flatten().tolist())
-
-
 def basis_at(basis: ReparamBasis, u: torch.Tensor, v: torch.Tensor) -> dict[str, torch.Tensor]:
     """Basis values and derivatives at per-point ``(u, v)`` ``(P,)``: each ``(P, C_part)``."""
     M, K = basis.u_modes, basis.v_harmonics
@@ -109,6 +67,20 @@ def basis_at(basis: ReparamBasis, u: torch.Tensor, v: torch.Tensor) -> dict[str,
         "du": outer(su, fv), "du_u": outer(dsu, fv), "du_v": outer(su, dfv),
         "dv": outer(cv, fv), "dv_u": two_pi * outer(dcv, fv), "dv_v": two_pi * outer(cv, dfv),
     }
+
+
+@lru_cache(maxsize=64)
+def _grid_tables(basis: ReparamBasis, kind: str, H: int, W: int, dtype: torch.dtype, device: torch.device):
+    """``(u (P,), v (P,), tables)`` at the cells or nodes of an ``H x W`` grid; each table ``(C_part, P)``."""
+    if kind == "cell":
+        u = (torch.arange(H - 1, dtype=torch.float64) + 0.5) / (H - 1)
+        v = (torch.arange(W, dtype=torch.float64) + 0.5) * (2 * math.pi / W)
+    else:
+        u = torch.arange(H, dtype=torch.float64) / (H - 1)
+        v = torch.arange(W, dtype=torch.float64) * (2 * math.pi / W)
+    uu, vv = (x.flatten() for x in torch.meshgrid(u, v, indexing="ij"))
+    tables = {k: x.T.contiguous().to(dtype=dtype, device=device) for k, x in basis_at(basis, uu, vv).items()}
+    return uu.to(dtype=dtype, device=device), vv.to(dtype=dtype, device=device), tables
 
 
 def invert_gamma(coef: torch.Tensor, shift: torch.Tensor, basis: ReparamBasis, W: int, u: torch.Tensor, v: torch.Tensor, steps: int = 12):
@@ -155,26 +127,26 @@ def gamma_at(coef: torch.Tensor, shift: torch.Tensor, basis: ReparamBasis, kind:
     Args:
         coef: ``(P, C)`` coefficients; shift: ``(P,)`` global shift in grid steps around ``v``.
     """
-    u_key, v_key = _points(kind, H, W)
-    t = _tables(basis, u_key, v_key, coef.dtype, coef.device)
+    u, v, tab = _grid_tables(basis, kind, H, W, coef.dtype, coef.device)
     a, b = _split(coef, basis)
-    rows = H - 1 if kind == "cell" else H
-    u = torch.tensor(u_key, dtype=coef.dtype, device=coef.device)
-    v = torch.tensor(v_key, dtype=coef.dtype, device=coef.device)
-    gu = u + a @ t["du"]
-    gv = v + 2.0 * math.pi * (shift.to(coef.dtype)[:, None] / W + b @ t["dv"])
-    det = (1.0 + a @ t["du_u"]) * (1.0 + b @ t["dv_v"]) - (a @ t["du_v"]) * (b @ t["dv_u"])
-    shape = (coef.shape[0], rows, W)
+    gu = u + a @ tab["du"]
+    gv = v + 2.0 * math.pi * (shift.to(coef.dtype)[:, None] / W + b @ tab["dv"])
+    det = (1.0 + a @ tab["du_u"]) * (1.0 + b @ tab["dv_v"]) - (a @ tab["du_v"]) * (b @ tab["dv_u"])
+    shape = (coef.shape[0], H - 1 if kind == "cell" else H, W)
     return gu.reshape(shape), gv.reshape(shape), det.reshape(shape)
 
 
+def _node_det_min(coef: torch.Tensor, basis: ReparamBasis, H: int, W: int) -> torch.Tensor:
+    _, _, tab = _grid_tables(basis, "node", H, W, coef.dtype, coef.device)
+    a, b = _split(coef, basis)
+    return ((1.0 + a @ tab["du_u"]) * (1.0 + b @ tab["dv_v"]) - (a @ tab["du_v"]) * (b @ tab["dv_u"])).amin(1)
+
+
 def jacobian_det(coef: torch.Tensor, basis: ReparamBasis, H: int, W: int) -> torch.Tensor:
-    """Smallest ``det D gamma`` over cells and nodes: ``(P,)``."""
+    """Smallest ``det D gamma`` over the cells and nodes of an ``H x W`` grid: ``(P,)``."""
     zero = torch.zeros(coef.shape[0], dtype=coef.dtype, device=coef.device)
-    return torch.minimum(
-        gamma_at(coef, zero, basis, "cell", H, W)[2].flatten(1).amin(1),
-        gamma_at(coef, zero, basis, "node", H, W)[2].flatten(1).amin(1),
-    )
+    cells = gamma_at(coef, zero, basis, "cell", H, W)[2].flatten(1).amin(1)
+    return torch.minimum(cells, _node_det_min(coef, basis, H, W))
 
 
 def _sample(field: torch.Tensor, gu: torch.Tensor, gv: torch.Tensor, on_cells: bool) -> torch.Tensor:
@@ -242,30 +214,38 @@ def optimize_reparam(
     qt, qs = q_target.detach(), q_source.detach()
 
     def energy(c):
-        return weight * (qt - warp_srnf(qs, c, shift, basis)).square().sum((1, 2, 3))
+        """Energy ``(P,)`` and the smallest ``det D gamma`` over cells and nodes ``(P,)``."""
+        gu, gv, det = gamma_at(c, shift, basis, "cell", H, W)
+        warped = _sample(qs, gu, gv, on_cells=True) * det.clamp(min=0).sqrt()[..., None]
+        low = torch.minimum(det.detach().flatten(1).amin(1), _node_det_min(c.detach(), basis, H, W))
+        return weight * (qt - warped).square().sum((1, 2, 3)), low
 
     coef = torch.zeros(P, basis.num_coefficients, dtype=dtype, device=device) if init is None else init.detach().clone()
     with torch.enable_grad():
         c = coef.clone().requires_grad_(True)
-        e = energy(c)
+        e, _ = energy(c)
         (g,) = torch.autograd.grad(e.sum(), c)
     e0 = e.detach()
     e_cur, g_cur = e0.clone(), g
+    # per-coefficient RMS of past gradients: weakly determined modes (sliding
+    # along a near-cylinder) get steps as long as the strongly determined ones
+    rms = g.square()
     lr = torch.full((P,), step, dtype=dtype, device=device)
     for _ in range(iterations):
-        direction = g_cur / g_cur.norm(dim=1, keepdim=True).clamp(min=1e-30)
+        scaled = g_cur / (rms.sqrt() + 1e-12 * rms.sqrt().amax(1, keepdim=True) + 1e-30)
+        direction = scaled / scaled.norm(dim=1, keepdim=True).clamp(min=1e-30)
         trial = coef - lr[:, None] * direction
-        ok_det = jacobian_det(trial, basis, H, W) > det_min
         with torch.enable_grad():
             c = trial.clone().requires_grad_(True)
-            e = energy(c)
+            e, low = energy(c)
             (g,) = torch.autograd.grad(e.sum(), c)
         e = e.detach()
-        accept = ok_det & (e < e_cur)
+        accept = (low > det_min) & (e < e_cur)
         gain = torch.where(accept, (e_cur - e) / e0.clamp(min=1e-30), torch.zeros_like(e))
         coef = torch.where(accept[:, None], trial, coef)
         e_cur = torch.where(accept, e, e_cur)
         g_cur = torch.where(accept[:, None], g, g_cur)
+        rms = torch.where(accept[:, None], 0.9 * rms + 0.1 * g.square(), rms)
         lr = torch.where(accept, lr * 1.3, lr * 0.5)
         if not bool(((gain > tol) | (lr > step * 1e-2)).any()):
             break  # no pair is still improving or still trying a sizeable step

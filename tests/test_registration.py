@@ -1,0 +1,153 @@
+import math
+
+import numpy as np
+import pytest
+import torch
+
+import treegen
+from treegen import TreeBatch
+from treegen.registration.reparam import ReparamBasis, _sample, jacobian_det, optimize_reparam
+from treegen.registration.register import Weights, matching_energy, register, register_pairs
+from treegen.registration.tree import Tree, match_exhaustive, match_pruned
+
+from conftest import make_batch, permute_siblings, smooth_pair
+
+
+@pytest.fixture(scope="module")
+def pair():
+    target, source, truth = smooth_pair(amplitude=0.02)
+    return target, source, truth, register(target, source)
+
+
+def _angle(R1, R2):
+    return math.degrees(math.acos(max(-1.0, min(1.0, (float(torch.trace(R1 @ R2.T)) - 1) / 2))))
+
+
+def test_distance_of_a_tree_to_itself_is_zero():
+    tree = treegen.example_tree(depth=3, grid=(16, 16), dtype=torch.float64)
+    r = register(tree, tree)
+    assert r.distance < 1e-10
+    assert torch.allclose(r.rotation, torch.eye(3, dtype=torch.float64), atol=1e-10)
+    assert sorted(map(tuple, r.pairs)) == [(k, k) for k in range(tree.num_slots)]
+
+
+def test_a_rotated_permuted_reparameterised_copy_registers_back(pair):
+    target, source, truth, r = pair
+    assert r.distance <= 0.01 * r.distance_before
+    # permutation recovered exactly: every target slot meets the source slot that came from it
+    old = truth["old_slot"]
+    assert len(r.pairs) == target.num_slots
+    assert all(int(old[b]) == int(a) for a, b in r.pairs)
+    # rotation within one degree (the source was rotated by R: the registration undoes it)
+    assert _angle(r.rotation, truth["rotation"].T) < 1.0
+
+
+def test_mapped_points_land_on_their_true_counterparts(pair):
+    target, source, truth, r = pair
+    H, W = source.grid_size
+    N = source.num_slots
+    u = torch.arange(H, dtype=torch.float64) / (H - 1)
+    v = torch.arange(W, dtype=torch.float64) * (2 * math.pi / W)
+    uu, vv = (x.flatten() for x in torch.meshgrid(u, v, indexing="ij"))
+    branch = torch.arange(N).repeat_interleave(H * W)
+    tb, tu, tv, ok = r.map_points(branch, uu.repeat(N), vv.repeat(N))
+    assert ok.all()
+    old = torch.as_tensor(truth["old_slot"])
+    assert torch.equal(tb, old[branch])
+    # where each source grid point really came from on the target branch
+    gu, gv = truth["gu"][old], truth["gv"][old]  # (N, H, W) parameters on the original branches
+    true_pts = _sample(truth["fine"].points[0][old], gu, gv, on_cells=False).reshape(-1, 3)
+    got = _sample(target.points[0][tb.reshape(N, -1)[:, 0]], tu.reshape(N, H, W), tv.reshape(N, H, W), on_cells=False).reshape(-1, 3)
+    lo, hi = target.extent()
+    size = float((hi - lo).norm())
+    assert float((got - true_pts).norm(dim=1).max()) < 0.01 * size
+
+
+def test_distance_is_nearly_symmetric():
+    a = make_batch(1, seed=11, grid=(16, 16), nulls=False)
+    b_pts = a.points * torch.tensor([1.1, 0.95, 1.05], dtype=a.dtype) + 0.05 * torch.sin(3 * a.points)
+    b = treegen.normalize(a.with_points(b_pts))
+    d_ab, d_ba = treegen.distance(a, b), treegen.distance(b, a)
+    assert d_ab > 0 and abs(d_ab - d_ba) <= 0.05 * max(d_ab, d_ba)
+
+
+def test_removing_a_branch_costs_exactly_that_branch():
+    tree = treegen.example_tree(depth=3, grid=(16, 16), dtype=torch.float64)
+    leaf = int(torch.nonzero(tree.num_children()[0] == 0)[3])
+    keep = [k for k in range(tree.num_slots) if k != leaf]
+    old_to_new = {k: i for i, k in enumerate(keep)}
+    parent = torch.tensor([[old_to_new.get(int(tree.parent[0, k]), -1) for k in keep]])
+    pruned = TreeBatch(tree.points[:, keep], parent, tree.s[:, keep])
+    r = register(tree, pruned)
+    q = treegen.srnf(tree)[0, leaf]
+    want = float(treegen.srnf_norm(q) ** 2)
+    assert r.distance**2 == pytest.approx(want, rel=1e-6)
+    # the missing branch is a null source slot that borrows the target's s
+    slot = int(np.nonzero(r.target_slot == leaf)[0][0])
+    assert not r.layout.mask[1, slot] and r.layout.s[1, slot] == r.layout.s[0, slot]
+
+
+def test_local_reparameterisation_beats_shift_only_and_never_folds(pair):
+    target, source, truth, r = pair
+    r_shift = register(target, source, reparam=False)
+    assert r.distance < 0.7 * r_shift.distance
+    H, W = target.grid_size
+    assert bool((jacobian_det(r.coef, r.basis, H, W) > 0).all())
+    # per pair: never worse than the shift-only start
+    tq = Tree(target)
+    sq = Tree(source)
+    a, b = torch.as_tensor(r.pairs[:, 0]), torch.as_tensor(r.pairs[:, 1])
+    coef, e, e0 = optimize_reparam(tq.q[a], sq.q[b] @ r.rotation.T, r.shift, ReparamBasis(), iterations=20)
+    assert bool((e <= e0).all()) and bool((e < e0).any())
+    assert bool((jacobian_det(coef, ReparamBasis(), H, W) > 0.05).all())
+
+
+def test_batched_registration_equals_per_pair_loop():
+    trees = [make_batch(1, seed=s, grid=(12, 12), nulls=False) for s in (21, 22, 23)]
+    targets, sources = [trees[0], trees[1], trees[2]], [trees[1], trees[2], trees[0]]
+    batched = register_pairs(targets, sources)
+    for t, s, rb in zip(targets, sources, batched):
+        single = register(t, s)
+        assert rb.distance == pytest.approx(single.distance, rel=1e-6, abs=1e-9)
+        assert np.array_equal(rb.pairs, single.pairs)
+    D = treegen.pairwise_distances(trees, progress=False)
+    assert D.shape == (3, 3) and torch.equal(D, D.T) and (D.diagonal() == 0).all()
+    assert D[0, 1] == pytest.approx(treegen.distance(trees[0], trees[1]), rel=1e-6)
+
+
+def test_exhaustive_matching_is_never_worse_than_pruned():
+    w = Weights()
+    for seed in range(3):
+        a = Tree(make_batch(1, seed=30 + seed, grid=(12, 12), nulls=False))
+        b = Tree(make_batch(1, seed=40 + seed, grid=(12, 12), nulls=False))
+        ex = match_exhaustive(a, b, b.q, w)
+        pr = match_pruned(a, b, b.q, w)
+        e_ex = float(matching_energy(a, b, ex.pairs, ex.branch_cost, w))
+        e_pr = float(matching_energy(a, b, pr.pairs, pr.branch_cost, w))
+        assert e_ex <= e_pr + 1e-9
+
+
+def test_upright_registration_rotates_about_z_only():
+    tree = treegen.example_tree(depth=2, grid=(16, 16), dtype=torch.float64)
+    c, s = math.cos(1.1), math.sin(1.1)
+    Rz = torch.tensor([[c, -s, 0], [s, c, 0], [0, 0, 1.0]], dtype=torch.float64)
+    turned, _ = permute_siblings(tree.with_points(tree.points @ Rz.T), seed=4)
+    r = register(tree, turned, rotation="upright")
+    assert r.rotation[2, 2] == pytest.approx(1.0) and r.rotation[:2, 2].abs().max() < 1e-12
+    assert r.distance < 1e-6 * r.distance_before
+    assert _angle(r.rotation, Rz.T) < 1e-6
+
+
+def test_bad_input_is_rejected():
+    tree = treegen.example_tree(depth=2, grid=(8, 8))
+    two = TreeBatch.cat([tree, tree])
+    with pytest.raises(ValueError, match=r"source must hold one tree \(B = 1\), got B = 2"):
+        register(tree, two)
+    with pytest.raises(ValueError, match=r"must share a grid .*\(8, 8\) and \(9, 8\)"):
+        register(tree, treegen.example_tree(depth=2, grid=(9, 8)))
+    with pytest.raises(ValueError, match=r"strategy must be one of .* got 'fast'"):
+        register(tree, tree, strategy="fast")
+    with pytest.raises(ValueError, match=r"rotation must be one of .* got 'z'"):
+        register(tree, tree, rotation="z")
+    with pytest.raises(TypeError, match="target must be a TreeBatch"):
+        register(tree.points, tree)
