@@ -79,14 +79,15 @@ def reparameterize(tree: TreeBatch, seed: int = 0, amplitude: float = 0.05, shif
     return tree.with_points(pts[None]), coef, k
 
 
-def smooth_pair(depth: int = 3, children: int = 3, factor: int = 4, seed: int = 0, amplitude: float = 0.05, rotation_seed: int = 3, ridges: float = 0.0):
+def smooth_pair(depth: int = 3, children: int = 3, factor: int = 4, seed: int = 0, amplitude: float = 0.05, rotation_seed: int = 3, ridges: float = 0.0, copy_seed: int = 0):
     """A tree on a 33x32 grid and a rotated, sibling-permuted, reparameterised copy.
 
     Both are sampled from one fine (1 + 32 factor) x (32 factor) surface, so
     the copy's resampling error is ``factor^2`` times smaller than resampling
     the coarse grid itself would give. Returns ``(target, source, truth)``
     with ``truth`` holding the rotation, the slot permutation ``old_slot``,
-    the coefficients and shifts, and the fine tree.
+    the coefficients and shifts, and the fine tree. ``copy_seed`` draws
+    another copy (reparameterisation and permutation) of the same tree.
     """
     from treegen.geometry import place_branches
     from treegen.registration.reparam import ReparamBasis, jacobian_det, sample_surface
@@ -94,7 +95,7 @@ def smooth_pair(depth: int = 3, children: int = 3, factor: int = 4, seed: int = 
     fine = treegen.example_tree(depth=depth, children=children, grid=(32 * factor + 1, 32 * factor), seed=seed, dtype=torch.float64, ridges=ridges)
     coarse_pts = fine.points[:, :, ::factor, ::factor]
     target = fine.with_points(place_branches(coarse_pts, fine.parent, fine.s, fine.mask))
-    g = torch.Generator().manual_seed(seed + 1)
+    g = torch.Generator().manual_seed(seed + 1 + 1000 * copy_seed)
     basis = ReparamBasis()
     N = fine.num_slots
     coef = amplitude * (2 * torch.rand(N, basis.num_coefficients, generator=g, dtype=torch.float64) - 1)
@@ -108,7 +109,7 @@ def smooth_pair(depth: int = 3, children: int = 3, factor: int = 4, seed: int = 
     src_pts = _sample(fine.points[0], gu, gv, on_cells=False)
     src = target.with_points(src_pts[None])
     R = treegen.random_rotation(generator=torch.Generator().manual_seed(rotation_seed), dtype=torch.float64)
-    src, old = permute_siblings(src, seed=seed + 2)
+    src, old = permute_siblings(src, seed=seed + 2 + 1000 * copy_seed)
     src = treegen.normalize(src.with_points(src.points @ R.T))
     truth = {"rotation": R, "old_slot": old, "coef": coef, "shift": shift, "gu": gu, "gv": gv, "fine": fine}
     return target, src, truth

@@ -41,7 +41,7 @@ from .reparam import ReparamBasis, invert_gamma, mean_u_map, optimize_reparam, s
 from .rotation import procrustes, start_rotations
 from .tree import Matching, Tree, Weights, match_exhaustive, match_in_order, match_pruned
 
-__all__ = ["register", "register_pairs", "RegistrationResult", "layout_energy"]
+__all__ = ["register", "register_pairs", "RegistrationResult", "layout_energy", "unregistered_layout"]
 
 STRATEGIES = ("auto", "exhaustive", "pruned")
 ROTATIONS = ("so3", "upright", "none")
@@ -178,13 +178,14 @@ def layout_energy(layout: TreeBatch, w: Weights) -> tuple[torch.Tensor, dict]:
 
 
 def _rotate_q(q: torch.Tensor, O: torch.Tensor) -> torch.Tensor:
-    return q @ O.T
+    """SRNFs (or their spectra) ``(..., 3)`` of the rotated source."""
+    return q @ O.T.to(q.dtype)
 
 
-def _match(t1, t2, q2, w, strategy, max_depth=None) -> Matching:
+def _match(t1, t2, f2, w, strategy, max_depth=None) -> Matching:
     if strategy == "exhaustive":
-        return match_exhaustive(t1, t2, q2, w)
-    return match_pruned(t1, t2, q2, w, max_depth=max_depth)
+        return match_exhaustive(t1, t2, f2, w)
+    return match_pruned(t1, t2, f2, w, max_depth=max_depth)
 
 
 def _search_rotation(t1: Tree, t2: Tree, w: Weights, rotation: str, iterations: int, max_depth):
@@ -192,7 +193,7 @@ def _search_rotation(t1: Tree, t2: Tree, w: Weights, rotation: str, iterations: 
     best = None
     for O in starts:
         for _ in range(iterations):
-            m = match_pruned(t1, t2, _rotate_q(t2.q, O), w, max_depth=max_depth)
+            m = match_pruned(t1, t2, _rotate_q(t2.spec, O), w, max_depth=max_depth)
             a = torch.as_tensor(m.pairs[:, 0], device=t1.q.device)
             b = torch.as_tensor(m.pairs[:, 1], device=t1.q.device)
             O_new = procrustes(t1.q[a], t2.q[b], m.shift, upright=rotation == "upright")
@@ -200,7 +201,7 @@ def _search_rotation(t1: Tree, t2: Tree, w: Weights, rotation: str, iterations: 
             O = O_new
             if converged:
                 break
-        m = match_pruned(t1, t2, _rotate_q(t2.q, O), w, max_depth=max_depth)
+        m = match_pruned(t1, t2, _rotate_q(t2.spec, O), w, max_depth=max_depth)
         e = float(matching_energy(t1, t2, m.pairs, m.branch_cost, w, max_depth=max_depth))
         if best is None or e < best[0]:
             best = (e, O)
@@ -246,7 +247,7 @@ def _prepare(target, source, w, rotation, strategy, scale, rotation_iterations, 
         if rotation_depth is None:
             rotation_depth = None if len(t1) + len(t2) <= 4000 else 2
         O = _search_rotation(t1, t2, w, rotation, rotation_iterations, rotation_depth)
-    m = _match(t1, t2, _rotate_q(t2.q, O), w, strategy)
+    m = _match(t1, t2, _rotate_q(t2.spec, O), w, strategy)
     return _Stage(t1, t2, O, m, strategy, before, t0)
 
 
@@ -381,6 +382,25 @@ def register_pairs(
             qs_all = torch.cat(qs)
         coefs = torch.split(coef_all, sizes)
     return [_finish(st, c, basis, w) for st, c in zip(stages, coefs)]
+
+
+def unregistered_layout(target: TreeBatch, source: TreeBatch, scale: bool = False) -> TreeBatch:
+    """The two trees in the common layout of the unregistered correspondence.
+
+    No rotation, no shift or reparameterisation, and the ``i``-th child of a
+    branch with the ``i``-th child of its counterpart: what "before
+    registration" means in the paper's tables.
+    """
+    _check_pair_input(target, "target")
+    _check_pair_input(source, "source")
+    t1, t2 = Tree(target, scale=scale), Tree(source, scale=scale)
+    pairs = match_in_order(t1, t2)
+    eye = torch.eye(3, dtype=t1.q.dtype, device=t1.q.device)
+    zeros = torch.zeros(len(pairs), dtype=torch.int64, device=t1.q.device)
+    stage = _Stage(t1, t2, eye, Matching(pairs, zeros, zeros.to(t1.q.dtype)), "in-order", 0.0, time.perf_counter())
+    basis = ReparamBasis()
+    coef = t1.q.new_zeros(len(pairs), basis.num_coefficients)
+    return _finish(stage, coef, basis, Weights()).layout
 
 
 def register(target: TreeBatch, source: TreeBatch, **options) -> RegistrationResult:

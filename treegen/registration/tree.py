@@ -23,7 +23,7 @@ import torch
 
 from ..geometry import normalize, srnf
 from .assignment import solve_assignments
-from .costs import shift_costs, srnf_sq_norms
+from .costs import shift_costs, spectra, srnf_sq_norms
 
 __all__ = ["Tree", "Matching", "match_exhaustive", "match_pruned", "match_in_order"]
 
@@ -56,6 +56,8 @@ class Tree:
         self.depth = compact.depth()[0].cpu().numpy()
         self.q = srnf(self.points)
         self.sq = srnf_sq_norms(self.q)
+        self.spec = spectra(self.q)
+        self.W = self.q.shape[2]
         n = len(self.parent)
         counts = np.bincount(self.parent[1:], minlength=n) if n > 1 else np.zeros(n, dtype=np.int64)
         self.n_children = counts
@@ -130,8 +132,11 @@ def _group_by_width(k1: np.ndarray, k2: np.ndarray):
             yield int(width), np.nonzero(K == width)[0]
 
 
-def match_exhaustive(t1: Tree, t2: Tree, q2: torch.Tensor, w: Weights) -> Matching:
-    """Optimal recursive matching by dynamic programming over all same-depth pairs (leaves up)."""
+def match_exhaustive(t1: Tree, t2: Tree, f2: torch.Tensor, w: Weights) -> Matching:
+    """Optimal recursive matching by dynamic programming over all same-depth pairs (leaves up).
+
+    ``f2``: the source's spectra, rotated (``t2.spec @ O.T``).
+    """
     device, dtype = t1.q.device, t1.q.dtype
     null1, _ = t1.subtree_costs(w)
     null2, _ = t2.subtree_costs(w)
@@ -152,7 +157,7 @@ def match_exhaustive(t1: Tree, t2: Tree, q2: torch.Tensor, w: Weights) -> Matchi
         a, b = t1.levels[d], t2.levels[d]
         ia, ib = np.repeat(a, len(b)), np.tile(b, len(a))
         ta, tb = torch.as_tensor(ia, device=device), torch.as_tensor(ib, device=device)
-        bc, sh = shift_costs(t1.q, q2, ta, tb, t1.sq, t2.sq)
+        bc, sh = shift_costs(t1.spec, f2, ta, tb, t1.sq, t2.sq, t1.W)
         D = w.lambda_m * bc
         if d > 0:
             D = D + w.lambda_p * (t1.s[ta] - t2.s[tb]).square()
@@ -198,7 +203,7 @@ def match_exhaustive(t1: Tree, t2: Tree, q2: torch.Tensor, w: Weights) -> Matchi
     return Matching(np.concatenate(pairs), torch.cat(out_shift), torch.cat(out_cost))
 
 
-def match_pruned(t1: Tree, t2: Tree, q2: torch.Tensor, w: Weights, max_depth: int | None = None) -> Matching:
+def match_pruned(t1: Tree, t2: Tree, f2: torch.Tensor, w: Weights, max_depth: int | None = None) -> Matching:
     """Greedy recursive matching from the roots down, children of matched pairs only.
 
     The candidate cost of two children is their shift-optimal branch term,
@@ -211,7 +216,7 @@ def match_pruned(t1: Tree, t2: Tree, q2: torch.Tensor, w: Weights, max_depth: in
     null2, desc2 = t2.subtree_costs(w)
     r1, r2 = int(t1.levels[0][0]), int(t2.levels[0][0])
     root = torch.tensor([r1], device=device), torch.tensor([r2], device=device)
-    bc, sh = shift_costs(t1.q, q2, root[0], root[1], t1.sq, t2.sq)
+    bc, sh = shift_costs(t1.spec, f2, root[0], root[1], t1.sq, t2.sq, t1.W)
     pairs, shifts, costs = [np.array([[r1, r2]])], [sh], [bc]
     frontier = np.array([[r1, r2]])
     depth = min(len(t1.levels), len(t2.levels)) if max_depth is None else min(max_depth + 1, len(t1.levels), len(t2.levels))
@@ -223,7 +228,7 @@ def match_pruned(t1: Tree, t2: Tree, q2: torch.Tensor, w: Weights, max_depth: in
             ch1 = _children_block(t1, frontier[idx, 0], K)
             ch2 = _children_block(t2, frontier[idx, 1], K)
             def pair_cost(a, b):
-                c, _ = shift_costs(t1.q, q2, a, b, t1.sq, t2.sq)
+                c, _ = shift_costs(t1.spec, f2, a, b, t1.sq, t2.sq, t1.W)
                 return (w.lambda_m * c + w.lambda_p * (t1.s[a] - t2.s[b]).square()
                         + w.lambda_s * (sd1[a] - sd2[b]).square())
 
@@ -238,7 +243,7 @@ def match_pruned(t1: Tree, t2: Tree, q2: torch.Tensor, w: Weights, max_depth: in
         frontier = np.concatenate(new_pairs)
         a = torch.as_tensor(frontier[:, 0], device=device)
         b = torch.as_tensor(frontier[:, 1], device=device)
-        c, s_ = shift_costs(t1.q, q2, a, b, t1.sq, t2.sq)
+        c, s_ = shift_costs(t1.spec, f2, a, b, t1.sq, t2.sq, t1.W)
         pairs.append(frontier)
         shifts.append(s_)
         costs.append(c)

@@ -1,0 +1,51 @@
+import pytest
+import torch
+
+import treegen
+from treegen.karcher import karcher_mean, sequential_mean
+
+from conftest import smooth_pair
+
+
+@pytest.fixture(scope="module")
+def copies():
+    out = []
+    for k in range(4):
+        tree, copy, _ = smooth_pair(depth=2, children=3, seed=0, amplitude=0.02, rotation_seed=10 + k, factor=2, copy_seed=k)
+        out.append(copy)
+    return tree, out
+
+
+@pytest.fixture(scope="module")
+def result(copies):
+    return karcher_mean(copies[1], iterations=4, progress=False)
+
+
+def test_the_mean_of_copies_of_one_tree_is_that_tree(copies, result):
+    tree, items = copies
+    before = treegen.register(tree, items[0]).distance_before
+    assert treegen.distance(tree, result.mean) < 0.02 * before
+    assert result.mean.num_branches_per_tree().item() == tree.num_slots
+
+
+def test_energy_never_rises(result):
+    e = result.energies
+    assert len(e) >= 2
+    assert all(b <= a + 1e-12 for a, b in zip(e, e[1:]))
+    assert e[-1] < e[0]
+
+
+def test_the_mean_does_not_depend_on_the_order(copies, result):
+    _, items = copies
+    reversed_mean = karcher_mean(items[::-1], iterations=4, progress=False).mean
+    assert treegen.distance(result.mean, reversed_mean) < 1e-6
+    one_pass = treegen.distance(sequential_mean(items), sequential_mean(items[::-1]))
+    assert one_pass > 100 * max(treegen.distance(result.mean, reversed_mean), 1e-9)
+
+
+def test_registered_trees_share_the_mean_layout(copies, result):
+    _, items = copies
+    reg = result.registered
+    assert reg.batch_size == len(items)
+    assert torch.equal(reg.parent[0], reg.parent[-1])
+    assert reg.num_slots >= result.mean.num_slots

@@ -1,0 +1,262 @@
+"""The iterative Karcher mean of a collection of trees, and the paper's one-pass mean for comparison.
+
+Each iteration registers every tree onto the current mean, puts all of them
+into one common layout (the mean's branches, then every branch that some
+tree could not match, each as a new slot: the layout grows to the union of
+the structures), averages the tangent fields and bifurcation parameters,
+and inverts the average. The energy ``sum_i d(mean, tree_i)^2`` never rises:
+a step that would raise it is halved (at most ``max_halvings`` times), and
+the iteration stops when the mean stops moving.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+
+from .geometry import from_tangent, tangent_inner
+from .structures import TreeBatch
+
+__all__ = ["KarcherResult", "karcher_mean", "sequential_mean", "common_layout", "initial_mean"]
+
+
+@dataclass
+class KarcherResult:
+    """Result of :func:`karcher_mean`.
+
+    Attributes:
+        mean: the mean tree (``B = 1``).
+        registered: every input tree registered onto the mean, ``(n, N, H, W, 3)`` in one common layout with it.
+        energies: ``sum_i d(mean, tree_i)^2`` at the start of each iteration (never rising).
+        iterations: iterations run; converged: whether the mean stopped moving.
+    """
+
+    mean: TreeBatch
+    registered: TreeBatch
+    energies: list[float]
+    iterations: int
+    converged: bool
+    seconds: float = 0.0
+    history: list[dict] = field(default_factory=list)
+
+
+def _items(trees) -> list[TreeBatch]:
+    if isinstance(trees, TreeBatch):
+        return [trees[i] for i in range(trees.batch_size)]
+    out = []
+    for i, t in enumerate(trees):
+        if not isinstance(t, TreeBatch):
+            raise TypeError(f"trees[{i}] must be a TreeBatch, got {type(t).__name__}")
+        out.extend(t[j] for j in range(t.batch_size))
+    if not out:
+        raise ValueError("trees must hold at least one tree, got none")
+    return out
+
+
+def common_layout(mean: TreeBatch, results) -> TreeBatch:
+    """All registered trees in one layout: the mean's slots, then each tree's unmatched branches.
+
+    Args:
+        mean: ``B = 1``, ``N`` slots (all of ``results`` registered onto it).
+        results: ``RegistrationResult`` per tree; each ``layout`` has the mean's
+            ``N`` slots first and that tree's extra branches after.
+
+    Returns:
+        ``TreeBatch (n, N + sum U_i, H, W, 3)``; slot ``k < N`` is the mean's slot ``k``.
+    """
+    N = mean.num_slots
+    extras = [r.layout.num_slots - N for r in results]
+    offsets = np.concatenate([[0], np.cumsum(extras)])
+    total = N + int(offsets[-1])
+    n = len(results)
+    H, W = mean.grid_size
+    ref = results[0].layout
+    points = ref.points.new_zeros(n, total, H, W, 3)
+    s = ref.s.new_zeros(n, total)
+    mask = torch.zeros(n, total, dtype=torch.bool, device=ref.device)
+    parent = torch.full((total,), -1, dtype=torch.int64, device=ref.device)
+    parent[:N] = mean.parent[0]
+    s_default = torch.zeros(total, dtype=ref.dtype, device=ref.device)
+    s_default[:N] = mean.s[0]
+    for i, r in enumerate(results):  # one block copy per tree, not per branch
+        lay = r.layout
+        U = extras[i]
+        idx = torch.cat([torch.arange(N), N + offsets[i] + torch.arange(U)]).to(ref.device)
+        points[i, idx] = lay.points[1]
+        s[i, idx] = lay.s[1]
+        mask[i, idx] = lay.mask[1]
+        if U:
+            local_parent = lay.parent[0, N:]
+            parent[N + offsets[i] : N + offsets[i] + U] = torch.where(local_parent < N, local_parent, local_parent - N + N + offsets[i])
+            s_default[N + offsets[i] : N + offsets[i] + U] = lay.s[1, N:]
+    # a tree without a branch in a slot borrows the slot's s (from the mean or from its owner)
+    s = torch.where(mask, s, s_default)
+    return TreeBatch(points, parent.expand(n, total).contiguous(), s, mask)
+
+
+def _mean_of(layout: TreeBatch, weights: torch.Tensor | None = None) -> TreeBatch:
+    """Tangent-space average of a common layout: ``(n, N, ...)`` -> ``B = 1``."""
+    t_u, t_v = layout.tangent()
+    n = layout.batch_size
+    w = torch.full((n,), 1.0 / n, dtype=layout.dtype, device=layout.device) if weights is None else weights
+    f_u = torch.einsum("i,i...->...", w, t_u)[None]
+    f_v = torch.einsum("i,i...->...", w, t_v)[None]
+    s = torch.einsum("i,in->n", w, layout.s)[None].clamp(0, 1)
+    mask = layout.mask.any(0, keepdim=True)
+    parent = layout.parent[:1]
+    return TreeBatch(from_tangent(f_u, f_v, parent, s, mask), parent, s, mask)
+
+
+def initial_mean(items: list[TreeBatch]) -> int:
+    """Index of an order-independent starting tree: the median by (area, branch count)."""
+    keys = []
+    for t in items:
+        q = t.srnf()
+        keys.append((float(q.square().sum()), int(t.num_branches_per_tree()[0])))
+    order = sorted(range(len(items)), key=lambda i: keys[i])
+    return order[len(order) // 2]
+
+
+def _register_all(mean, items, backend, options):
+    from .registration import register_pairs
+
+    if backend is None:
+        return register_pairs([mean] * len(items), items, **options)
+    return backend.map(_register_one, [(mean, t, options) for t in items])
+
+
+def _register_one(args):
+    from .registration import register
+
+    mean, tree, options = args
+    return register(mean, tree, **options)
+
+
+def _compact(mean: TreeBatch) -> TreeBatch:
+    return mean.tree_list()[0]
+
+
+def karcher_mean(
+    trees,
+    *,
+    iterations: int = 10,
+    tol: float = 1e-3,
+    max_halvings: int = 3,
+    backend=None,
+    checkpoint=None,
+    progress: bool = True,
+    **options,
+) -> KarcherResult:
+    """Iterative Karcher mean of trees (a ``TreeBatch`` or a list of them).
+
+    Args:
+        iterations: most iterations; tol: stop when the mean moves less than
+            ``tol`` times the mean's norm (tangent space).
+        max_halvings: how often a step that would raise the energy is halved before stopping.
+        backend: a :mod:`treegen.parallel` backend to register the trees with (default: in-process, batched).
+        checkpoint: a :class:`treegen.parallel.Checkpoint` (or folder): state saved after
+            every iteration and resumed from when present.
+        options: passed on to :func:`treegen.register` (weights, rotation, ...).
+
+    Returns:
+        a :class:`KarcherResult`. The result does not depend on the order of the trees.
+    """
+    t0 = time.perf_counter()
+    items = _items(trees)
+    if isinstance(checkpoint, (str, bytes)) or hasattr(checkpoint, "__fspath__"):
+        from .parallel.checkpoint import Checkpoint
+
+        checkpoint = Checkpoint(checkpoint)
+    mean = items[initial_mean(items)]
+    energies: list[float] = []
+    start = 0
+    if checkpoint is not None:
+        state = checkpoint.load_latest()
+        if state is not None:
+            start, saved = state
+            mean, energies = saved["mean"], list(saved["energies"])
+    bar = None
+    if progress:
+        from tqdm.auto import tqdm
+
+        bar = tqdm(total=iterations, initial=start, desc="karcher mean", unit="it")
+    results = _register_all(mean, items, backend, options)
+    energy = float(sum(r.distance**2 for r in results))
+    if not energies:
+        energies.append(energy)
+    converged = False
+    history = []
+    it = start
+    for it in range(start, iterations):
+        layout = common_layout(mean, results)
+        target = _mean_of(layout)
+        # the current mean in the same layout (its slots come first)
+        current = mean.pad_to(layout.num_slots)
+        current = TreeBatch(current.points, layout.parent[:1], torch.where(current.mask, current.s, layout.s[:1]),
+                            current.mask, validate=False)
+        step = 1.0
+        accepted = False
+        for _ in range(max_halvings + 1):
+            candidate = target if step == 1.0 else _blend(current, target, step)
+            cand_results = _register_all(_compact(candidate), items, backend, options)
+            cand_energy = float(sum(r.distance**2 for r in cand_results))
+            if cand_energy <= energy:
+                accepted = True
+                break
+            step *= 0.5
+        movement = _movement(current, candidate)
+        history.append({"iteration": it, "energy": energy, "step": step if accepted else 0.0, "movement": movement})
+        if not accepted:
+            converged = True  # no step lowers the energy: a (local) minimum
+            break
+        mean, results, energy = _compact(candidate), cand_results, cand_energy
+        energies.append(energy)
+        if checkpoint is not None:
+            checkpoint.save(it + 1, {"mean": mean, "energies": energies})
+        if bar is not None:
+            bar.update(1)
+            bar.set_postfix(energy=f"{energy:.4g}")
+        if movement < tol:
+            converged = True
+            break
+    if bar is not None:
+        bar.close()
+    registered = common_layout(mean, results)
+    return KarcherResult(mean, registered, energies, it + 1 - start if iterations > start else 0, converged,
+                         time.perf_counter() - t0, history)
+
+
+def _blend(a: TreeBatch, b: TreeBatch, step: float) -> TreeBatch:
+    """``a + step (b - a)`` in tangent space, for two ``B = 1`` trees in one layout."""
+    both = TreeBatch(torch.cat([a.points, b.points]), torch.cat([a.parent, b.parent]), torch.cat([a.s, b.s]),
+                     torch.cat([a.mask, b.mask]), validate=False)
+    w = torch.tensor([1.0 - step, step], dtype=a.dtype, device=a.device)
+    return _mean_of(both, w)
+
+
+def _movement(a: TreeBatch, b: TreeBatch) -> float:
+    """Tangent-space distance between two ``B = 1`` trees in one layout, relative to ``b``'s norm."""
+    (au, av), (bu, bv) = a.tangent(), b.tangent()
+    d = tangent_inner((au - bu, av - bv), (au - bu, av - bv)).sum()
+    nb = tangent_inner((bu, bv), (bu, bv)).sum()
+    return float((d / nb.clamp(min=1e-30)).sqrt())
+
+
+def sequential_mean(trees, **options) -> TreeBatch:
+    """The paper's one-pass mean: register tree ``i`` onto the running mean, then ``mean += (tree - mean) / i``.
+
+    Depends on the order of the trees (kept as the baseline that
+    :func:`karcher_mean` improves on).
+    """
+    from .registration import register
+
+    items = _items(trees)
+    mean = items[0]
+    for i, tree in enumerate(items[1:], start=2):
+        r = register(mean, tree, **options)
+        both = r.layout
+        mean = _compact(_mean_of(both, torch.tensor([1.0 - 1.0 / i, 1.0 / i], dtype=both.dtype)))
+    return mean
