@@ -26,8 +26,8 @@ def test_endpoints_are_the_registered_inputs(path):
 
 
 def test_length_equals_the_registered_distance(path):
-    want = layout_tangent_distance(path.registration.layout)
-    assert path.length == pytest.approx(want, rel=1e-9)
+    assert path.length == pytest.approx(path.registration.tangent_distance, rel=1e-9)
+    assert path.registration.tangent_distance == pytest.approx(layout_tangent_distance(path.registration.layout))
     steps = path.step_lengths()
     assert torch.allclose(steps, steps.mean().expand_as(steps), rtol=1e-9)  # constant speed
     # intermediate trees are the least-squares surfaces of the interpolated fields

@@ -36,6 +36,7 @@ import numpy as np
 import torch
 
 from ..geometry import place_branches, srnf
+from ..metrics.registration import layout_tangent_distance
 from ..structures import TreeBatch
 from .reparam import ReparamBasis, invert_gamma, mean_u_map, optimize_reparam, sample_surface, warp_srnf
 from .rotation import procrustes, start_rotations
@@ -60,7 +61,9 @@ class RegistrationResult:
         shift: ``(P,) int64`` cyclic shift of each pair (source ``j + shift`` faces target ``j``).
         coef: ``(P, C)`` local reparameterisation coefficients (``basis``).
         distance_before: unregistered distance (no rotation, children in given order, no reparameterisation).
-        distance: registered distance, between the two trees of ``layout``.
+        distance: registered elastic (SRNF) distance, between the two trees of ``layout``.
+        tangent_distance: the same pair's distance in the tangent representation
+            (paper eq. 8): the length of the geodesic between them.
         layout: ``TreeBatch`` of 2 trees in one common layout: ``[target, source moved onto it]``.
         target_slot: ``(N_layout,)`` input slot of the target branch in each layout slot (``-1``: none).
         source_slot: ``(N_layout,)`` input slot of the source branch in each layout slot (``-1``: none).
@@ -73,6 +76,7 @@ class RegistrationResult:
     basis: ReparamBasis
     distance_before: float
     distance: float
+    tangent_distance: float
     layout: TreeBatch
     target_slot: np.ndarray
     source_slot: np.ndarray
@@ -125,6 +129,7 @@ class RegistrationResult:
         return {
             "distance_before": self.distance_before,
             "distance": self.distance,
+            "tangent_distance": self.tangent_distance,
             "rotation": self.rotation.tolist(),
             "matching": [[int(a), int(b)] for a, b in self.pairs],
             "strategy": self.strategy,
@@ -318,6 +323,7 @@ def _finish(st: _Stage, coef: torch.Tensor, basis: ReparamBasis, w: Weights) -> 
         basis=basis,
         distance_before=st.before,
         distance=float(energy.clamp(min=0).sqrt()),
+        tangent_distance=layout_tangent_distance(layout, w.lambda_m, w.lambda_p, w.lambda_s),
         layout=layout,
         target_slot=target_slot,
         source_slot=source_slot,

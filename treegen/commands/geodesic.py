@@ -1,0 +1,68 @@
+"""``treegen geodesic``: the trees along the geodesic between two trees, and a preview strip."""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+
+def cmd_geodesic(args) -> int:
+    import torch
+
+    from ..cli import emit
+    from ..geodesic import geodesic
+    from ..io.trees import load, save
+
+    dtype = torch.float64 if args.float64 else torch.float32
+    a, b = load(args.a, dtype=dtype), load(args.b, dtype=dtype)
+    for name, t, index in (("A", a, args.a_index), ("B", b, args.b_index)):
+        if not 0 <= index < len(t):
+            raise SystemExit(f"--{name.lower()}-index must be in [0, {len(t) - 1}] for {name} with {len(t)} trees, got {index}")
+    t0 = time.perf_counter()
+    path = geodesic(a[args.a_index], b[args.b_index], steps=args.steps, rotation=args.rotation,
+                    lambda_m=args.lambda_m, lambda_p=args.lambda_p, lambda_s=args.lambda_s)
+    seconds = time.perf_counter() - t0
+    out = Path(args.out)
+    files = [str(save(out / "geodesic.npz", path.trees))]
+    for k in range(len(path.trees)):
+        files.append(str(save(out / f"step_{k:02d}.npz", path.trees[k])))
+    payload = {
+        "length": path.length,
+        "distance_before": path.registration.distance_before,
+        "distance": path.registration.distance,
+        "tangent_distance": path.registration.tangent_distance,
+        "steps": args.steps,
+        "seconds": seconds,
+        "files": files,
+    }
+    lines = [f"geodesic of {args.steps} trees, length {path.length:.6g} (tangent metric), "
+             f"registered elastic distance {path.registration.distance:.6g}, {seconds:.2f} s",
+             f"wrote {out / 'geodesic.npz'} and {args.steps} step files"]
+    if not args.no_render:
+        from ..render import render_trees
+
+        png = out / "geodesic.png"
+        render_trees(path.trees, path=png, size=tuple(args.size), layout="strip")
+        payload["preview"] = str(png)
+        lines.append(f"wrote {png}")
+    emit(args, payload, lines)
+    return 0
+
+
+def add_commands(sub) -> None:
+    p = sub.add_parser("geodesic", help="trees along the geodesic from A to B, and a preview strip")
+    p.add_argument("a", type=Path, help="tree file of the start")
+    p.add_argument("b", type=Path, help="tree file of the end")
+    p.add_argument("--steps", type=int, default=7, help="trees along the path, both ends included (default 7)")
+    p.add_argument("--out", type=Path, required=True, help="output folder")
+    p.add_argument("--a-index", type=int, default=0)
+    p.add_argument("--b-index", type=int, default=0)
+    p.add_argument("--rotation", choices=["so3", "upright", "none"], default="so3")
+    p.add_argument("--lambda-m", type=float, default=1.0)
+    p.add_argument("--lambda-p", type=float, default=1.0)
+    p.add_argument("--lambda-s", type=float, default=1.0)
+    p.add_argument("--size", type=int, nargs=2, default=(240, 320), metavar=("WIDTH", "HEIGHT"), help="tile size")
+    p.add_argument("--no-render", action="store_true")
+    p.add_argument("--float64", action="store_true")
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=cmd_geodesic)
