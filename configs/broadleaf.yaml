@@ -1,0 +1,15 @@
+# Fit a PCA-Gaussian generator to generated 'broadleaf' trees: treegen fit --config configs/broadleaf.yaml
+data:
+  species: broadleaf
+  n: 16            # trees in the collection
+  seed: 0
+  max_branches: 60
+grid: [32, 32]     # H rings x W points per branch
+weights: {lambda_m: 1.0, lambda_p: 1.0, lambda_s: 1.0}
+registration: {rotation: upright, strategy: auto, reparam: true}
+karcher: {iterations: 4, tol: 0.001}
+model: {n_components: 0.95, truncation: 2.0, min_branch_fraction: 0.05}
+samples: 8
+seed: 0
+output: runs/broadleaf
+backend: {name: inprocess, workers: null}

@@ -1,0 +1,57 @@
+"""``treegen fit`` and ``treegen sample``: fit a generative model from a config, sample from a run."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+
+def cmd_fit(args) -> int:
+    from ..cli import emit
+    from ..pipeline import load_config, run_fit
+
+    cfg = load_config(args.config)
+    if args.out is not None:
+        cfg["output"] = str(args.out)
+    if args.no_render:
+        cfg["render"] = False
+    summary = run_fit(cfg, progress=not args.json)
+    out = Path(cfg["output"])
+    lines = [
+        f"fitted {summary['trees']} trees: Karcher energy {summary['karcher_energies'][0]:.4g} -> "
+        f"{summary['karcher_energies'][-1]:.4g} in {summary['karcher_iterations']} iteration(s)",
+        f"{summary['n_components']} components explain {100 * summary['description_length'][-1]:.1f}% of the variance",
+        f"wrote {out}/model.npz, mean.npz, registered.npz, summary.json, previews/, tensorboard/ "
+        f"({summary['seconds']['total']:.1f} s)",
+    ]
+    emit(args, dict(summary, output=str(out)), lines)
+    return 0
+
+
+def cmd_sample(args) -> int:
+    from ..cli import emit
+    from ..pipeline import run_sample
+
+    payload = run_sample(args.model, args.n, args.seed, args.out, truncation=args.truncation,
+                         render=not args.no_render, meshes=not args.no_meshes)
+    emit(args, payload, [f"wrote {args.n} sampled trees to {args.out}" + (f" and {payload['preview']}" if "preview" in payload else "")])
+    return 0
+
+
+def add_commands(sub) -> None:
+    p = sub.add_parser("fit", help="register a collection to its Karcher mean and fit a PCA-Gaussian (from a YAML config)")
+    p.add_argument("--config", type=Path, required=True, help="YAML config (see configs/)")
+    p.add_argument("--out", type=Path, default=None, help="run folder (default: the config's output)")
+    p.add_argument("--no-render", action="store_true", help="skip the previews")
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=cmd_fit)
+
+    p = sub.add_parser("sample", help="sample trees from a fitted run: tree files, OBJ and GLB meshes, a preview grid")
+    p.add_argument("--model", type=Path, required=True, help="run folder (or its model.npz)")
+    p.add_argument("-n", type=int, default=8, help="number of trees")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--out", type=Path, required=True)
+    p.add_argument("--truncation", type=float, default=None, help="bound in standard deviations (default: the model's)")
+    p.add_argument("--no-render", action="store_true")
+    p.add_argument("--no-meshes", action="store_true")
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=cmd_sample)

@@ -1,0 +1,254 @@
+"""End-to-end runs: fit a generative model to a collection, sample from it.
+
+``fit`` reads a YAML config (see ``configs/``), loads or generates the trees,
+registers them to their iterative Karcher mean, fits a PCA-Gaussian to the
+registered tangent fields and writes a run folder::
+
+    RUN/config.yaml       the config, as run
+    RUN/model.npz         the fitted PCAGaussian (no pickle)
+    RUN/mean.npz          the Karcher mean tree
+    RUN/registered.npz    the input trees registered onto the mean (one common layout)
+    RUN/summary.json      energies, explained variance, description length, timings
+    RUN/previews/         mean.png, modes.png (three modes, -1.5..+1.5 sigma), samples.png
+    RUN/tensorboard/      Karcher energy per iteration, explained variance, the previews
+"""
+
+from __future__ import annotations
+
+import copy
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from ._atomic import atomic_write
+from .structures import TreeBatch
+
+__all__ = ["DEFAULT_CONFIG", "load_config", "validate_config", "load_trees", "run_fit", "run_sample"]
+
+DEFAULT_CONFIG = {
+    "data": {"species": "shrub", "folder": None, "n": 16, "seed": 0, "max_branches": 24},
+    "grid": [32, 32],
+    "weights": {"lambda_m": 1.0, "lambda_p": 1.0, "lambda_s": 1.0},
+    "registration": {"rotation": "upright", "strategy": "auto", "reparam": True},
+    "karcher": {"iterations": 4, "tol": 1e-3},
+    "model": {"n_components": 0.95, "truncation": 2.0, "min_branch_fraction": 0.05},
+    "samples": 8,
+    "seed": 0,
+    "output": "runs/fit",
+    "backend": {"name": "inprocess", "workers": None},
+    "render": True,
+}
+
+_MODE_TAUS = [-1.5, -1.0, -0.5, 0.0, 0.5, 1.0, 1.5]
+
+
+def _merge(base: dict, extra: dict, where: str, source: str) -> dict:
+    out = copy.deepcopy(base)
+    for key, value in extra.items():
+        if key not in base:
+            raise ValueError(f"{source}: unknown key {where}{key!r}; expected one of {sorted(base)}")
+        if isinstance(base[key], dict) and base[key] is not None:
+            if not isinstance(value, dict):
+                raise ValueError(f"{source}: {where}{key} must be a mapping, got {type(value).__name__}")
+            out[key] = _merge(base[key], value, f"{where}{key}.", source)
+        else:
+            out[key] = value
+    return out
+
+
+def validate_config(cfg: dict, source: str = "config") -> dict:
+    """Fill defaults and check every value; raises ``ValueError`` naming the key."""
+    cfg = _merge(DEFAULT_CONFIG, cfg or {}, "", source)
+    data = cfg["data"]
+    if (data["species"] is None) == (data["folder"] is None):
+        raise ValueError(f"{source}: data needs exactly one of 'species' or 'folder', got species={data['species']!r}, folder={data['folder']!r}")
+    if data["species"] is not None:
+        from .data.species import list_species
+
+        if data["species"] not in list_species():
+            raise ValueError(f"{source}: data.species must be one of {list_species()}, got {data['species']!r}")
+    for key, low in (("n", 2), ("seed", 0)):
+        if not isinstance(data[key], int) or data[key] < low:
+            raise ValueError(f"{source}: data.{key} must be an integer >= {low}, got {data[key]!r}")
+    g = cfg["grid"]
+    if not (isinstance(g, (list, tuple)) and len(g) == 2 and all(isinstance(x, int) and x >= 3 for x in g)):
+        raise ValueError(f"{source}: grid must be [H, W] with integers >= 3, got {g!r}")
+    for key, value in cfg["weights"].items():
+        if not isinstance(value, (int, float)) or value < 0:
+            raise ValueError(f"{source}: weights.{key} must be a number >= 0, got {value!r}")
+    reg = cfg["registration"]
+    if reg["rotation"] not in ("so3", "upright", "none"):
+        raise ValueError(f"{source}: registration.rotation must be 'so3', 'upright' or 'none', got {reg['rotation']!r}")
+    if reg["strategy"] not in ("auto", "exhaustive", "pruned"):
+        raise ValueError(f"{source}: registration.strategy must be 'auto', 'exhaustive' or 'pruned', got {reg['strategy']!r}")
+    k = cfg["karcher"]
+    if not isinstance(k["iterations"], int) or k["iterations"] < 1:
+        raise ValueError(f"{source}: karcher.iterations must be an integer >= 1, got {k['iterations']!r}")
+    if not isinstance(cfg["samples"], int) or cfg["samples"] < 0:
+        raise ValueError(f"{source}: samples must be an integer >= 0, got {cfg['samples']!r}")
+    return cfg
+
+
+def load_config(path) -> dict:
+    """Read and validate a YAML config file."""
+    import yaml
+
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"{path}: no such config file")
+    try:
+        raw = yaml.safe_load(path.read_text()) or {}
+    except yaml.YAMLError as exc:
+        mark = getattr(exc, "problem_mark", None)
+        where = f" line {mark.line + 1}" if mark is not None else ""
+        raise ValueError(f"{path}{where}: not valid YAML ({exc})") from exc
+    if not isinstance(raw, dict):
+        raise ValueError(f"{path}: a config must be a mapping of keys, got {type(raw).__name__}")
+    return validate_config(raw, str(path))
+
+
+def load_trees(cfg: dict) -> TreeBatch:
+    """The collection a config names: a generated species or every tree in a folder."""
+    data = cfg["data"]
+    grid = tuple(cfg["grid"])
+    if data["species"] is not None:
+        from .data.species import generate_tree, tree_seed
+
+        trees = [generate_tree(data["species"], tree_seed(data["seed"], i), grid=grid, max_branches=data["max_branches"])
+                 for i in range(data["n"])]
+        return TreeBatch.cat(trees)
+    from .datasets import TreeFolderDataset
+
+    ds = TreeFolderDataset(data["folder"])
+    items = [ds[i] for i in range(min(len(ds), data["n"]) if data["n"] else len(ds))]
+    if items[0].grid_size != grid:
+        raise ValueError(f"trees in {data['folder']} have grid {items[0].grid_size}, but the config's grid is {list(grid)}")
+    return TreeBatch.cat(items)
+
+
+def _write_json(path: Path, payload: dict) -> None:
+    with atomic_write(path, "w") as f:
+        json.dump(payload, f, indent=2, sort_keys=True)
+
+
+def _render(trees, path, **kw):
+    from .render import render_trees
+
+    return render_trees(trees, path=path, **kw)
+
+
+def run_fit(cfg: dict, out: Path | None = None, progress: bool = True) -> dict:
+    """Fit a model as a validated config says; returns the summary written to ``summary.json``."""
+    from torch.utils.tensorboard import SummaryWriter
+
+    from .karcher import karcher_mean
+    from .models import PCAGaussian
+
+    cfg = validate_config(cfg)
+    out = Path(out if out is not None else cfg["output"])
+    out.mkdir(parents=True, exist_ok=True)
+    torch.manual_seed(cfg["seed"])
+    t0 = time.perf_counter()
+    trees = load_trees(cfg)
+    t_data = time.perf_counter() - t0
+    backend = None
+    if cfg["backend"]["name"] != "inprocess":
+        from .parallel import get_backend
+
+        backend = get_backend(cfg["backend"])
+    reg = dict(cfg["weights"], **cfg["registration"])
+    try:
+        km = karcher_mean(trees, iterations=cfg["karcher"]["iterations"], tol=cfg["karcher"]["tol"],
+                          backend=backend, progress=progress, **reg)
+    finally:
+        if backend is not None:
+            backend.close()
+    t_mean = time.perf_counter() - t0 - t_data
+    m = cfg["model"]
+    n_comp = m["n_components"]
+    n_max = km.registered.batch_size - 1
+    if isinstance(n_comp, int) and n_comp > n_max:
+        n_comp = n_max
+    model = PCAGaussian(n_components=n_comp, lambda_p=cfg["weights"]["lambda_p"], truncation=m["truncation"],
+                        min_branch_fraction=m["min_branch_fraction"]).fit(km.registered)
+    t_fit = time.perf_counter() - t0 - t_data - t_mean
+    from .io.trees import save
+
+    with atomic_write(out / "config.yaml", "w") as f:
+        import yaml
+
+        yaml.safe_dump(cfg, f, sort_keys=False)
+    model.save(out / "model.npz")
+    save(out / "mean.npz", km.mean)
+    save(out / "registered.npz", km.registered)
+    ratio = model.explained_variance_ratio_.detach().cpu().numpy()
+    summary = {
+        "trees": int(trees.batch_size),
+        "branches": trees.num_branches_per_tree().tolist(),
+        "karcher_energies": km.energies,
+        "karcher_iterations": km.iterations,
+        "karcher_converged": km.converged,
+        "layout_slots": int(km.registered.num_slots),
+        "n_components": int(model.n_components_),
+        "explained_variance_ratio": ratio.tolist(),
+        "description_length": np.cumsum(ratio).tolist(),
+        "seconds": {"data": t_data, "karcher_mean": t_mean, "pca": t_fit},
+    }
+    writer = SummaryWriter(str(out / "tensorboard"))
+    try:
+        for i, e in enumerate(km.energies):
+            writer.add_scalar("karcher/energy", e, i)
+        for i, (r, c) in enumerate(zip(ratio, np.cumsum(ratio))):
+            writer.add_scalar("pca/explained_variance_ratio", float(r), i + 1)
+            writer.add_scalar("pca/cumulative_energy", float(c), i + 1)
+        if cfg["render"]:
+            t_r = time.perf_counter()
+            previews = out / "previews"
+            g = torch.Generator().manual_seed(cfg["seed"])
+            images = {"mean": _render(km.mean, previews / "mean.png", size=(480, 480))}
+            k = min(3, model.n_components_)
+            modes = TreeBatch.cat([model.mode(i, _MODE_TAUS) for i in range(k)])
+            images["modes"] = _render(modes, previews / "modes.png", size=(200, 240), columns=len(_MODE_TAUS))
+            if cfg["samples"]:
+                samples = model.sample(cfg["samples"], generator=g)
+                images["samples"] = _render(samples, previews / "samples.png", size=(240, 240), columns=min(4, cfg["samples"]))
+            for name, img in images.items():
+                writer.add_image(f"previews/{name}", img, dataformats="HWC")
+            summary["seconds"]["previews"] = time.perf_counter() - t_r
+    finally:
+        writer.close()
+    summary["seconds"]["total"] = time.perf_counter() - t0
+    _write_json(out / "summary.json", summary)
+    return summary
+
+
+def run_sample(model_dir, n: int, seed: int, out, truncation: float | None = None, render: bool = True, meshes: bool = True) -> dict:
+    """Sample ``n`` trees from a fitted run (or a model file) into ``out``: tree files, OBJ and GLB meshes, a preview grid."""
+    from .io.mesh import export_mesh
+    from .io.trees import save
+    from .models import TreeGenerator
+
+    model_path = Path(model_dir)
+    if model_path.is_dir():
+        model_path = model_path / "model.npz"
+    model = TreeGenerator.load(model_path)
+    g = torch.Generator().manual_seed(seed)
+    kw = {} if truncation is None else {"truncation": truncation}
+    trees = model.sample(n, generator=g, **kw)
+    out = Path(out)
+    files = [str(save(out / "samples.npz", trees))]
+    for i in range(n):
+        one = trees[i]
+        files.append(str(save(out / f"sample_{i:04d}.npz", one)))
+        if meshes:
+            files.append(str(export_mesh(one, out / f"sample_{i:04d}.obj")))
+            files.append(str(export_mesh(one, out / f"sample_{i:04d}.glb", colors="depth")))
+    payload = {"model": str(model_path), "n": n, "seed": seed, "files": files}
+    if render and n:
+        png = out / "samples.png"
+        _render(trees, png, size=(240, 240), columns=min(4, n))
+        payload["preview"] = str(png)
+    return payload
