@@ -10,11 +10,12 @@ it yourself at the start of a long-running job. It changes nothing else.
 
 from __future__ import annotations
 
+import contextlib
 import ctypes
 import ctypes.util
 import sys
 
-__all__ = ["tune_allocator"]
+__all__ = ["tune_allocator", "torch_threads"]
 
 _M_TRIM_THRESHOLD = -1
 _M_MMAP_THRESHOLD = -3
@@ -41,3 +42,25 @@ def tune_allocator(keep_bytes: int = 1 << 30) -> bool:
     ok = mallopt(_M_MMAP_THRESHOLD, min(keep, 1 << 29)) == 1
     ok = (mallopt(_M_TRIM_THRESHOLD, keep) == 1) and ok
     return ok
+
+
+@contextlib.contextmanager
+def torch_threads(n: int | None):
+    """Run a block with ``n`` intra-op threads (``None``: unchanged), restoring the setting after.
+
+    Registration works on many small tensors, where a second thread only adds
+    synchronisation, and on a loaded machine each parallel region can wait a
+    whole scheduler slice for it (ten times slower seen here); such stages
+    run on one thread.
+    """
+    import torch
+
+    if n is None:
+        yield
+        return
+    before = torch.get_num_threads()
+    torch.set_num_threads(max(1, int(n)))
+    try:
+        yield
+    finally:
+        torch.set_num_threads(before)

@@ -37,6 +37,7 @@ import torch
 
 from ..geometry import place_branches, srnf
 from ..metrics.registration import layout_tangent_distance
+from ..runtime import torch_threads
 from ..structures import TreeBatch
 from .reparam import ReparamBasis, invert_gamma, mean_u_map, optimize_reparam, sample_surface, warp_srnf
 from .rotation import procrustes, start_rotations
@@ -45,6 +46,7 @@ from .tree import Matching, Tree, Weights, match_exhaustive, match_in_order, mat
 __all__ = ["register", "register_pairs", "RegistrationResult", "layout_energy", "unregistered_layout"]
 
 STRATEGIES = ("auto", "exhaustive", "pruned")
+LARGE_BATCH = 2000  # matched pairs from which the reparameterisation uses every intra-op thread
 ROTATIONS = ("so3", "upright", "none")
 
 
@@ -361,10 +363,20 @@ def register_pairs(
     if len(targets) != len(sources):
         raise ValueError(f"targets and sources must have the same length, got {len(targets)} and {len(sources)}")
     w = Weights(lambda_m, lambda_p, lambda_s)
-    stages = [
-        _prepare(t, s, w, rotation, strategy, scale, rotation_iterations, max_exhaustive_pairs, rotation_depth)
-        for t, s in zip(targets, sources)
-    ]
+    with torch_threads(1):  # many small tensors: see treegen.runtime.torch_threads
+        stages = [
+            _prepare(t, s, w, rotation, strategy, scale, rotation_iterations, max_exhaustive_pairs, rotation_depth)
+            for t, s in zip(targets, sources)
+        ]
+    n_pairs = sum(len(st.matching.pairs) for st in stages)
+    with torch_threads(None if n_pairs >= LARGE_BATCH else 1):
+        coefs = _reparameterise(stages, basis, reparam, reparam_iterations, refine_rounds, rotation)
+    with torch_threads(1):
+        return [_finish(st, c, basis, w) for st, c in zip(stages, coefs)]
+
+
+def _reparameterise(stages, basis, reparam, reparam_iterations, refine_rounds, rotation):
+    """Local reparameterisations of every matched pair of every stage, in one batch; refines rotations."""
     coefs = []
     if stages:
         qt = [st.t1.q[torch.as_tensor(st.matching.pairs[:, 0])] for st in stages]
@@ -387,7 +399,7 @@ def register_pairs(
                 qs.append(_rotate_q(raw, st.O))
             qs_all = torch.cat(qs)
         coefs = torch.split(coef_all, sizes)
-    return [_finish(st, c, basis, w) for st, c in zip(stages, coefs)]
+    return coefs
 
 
 def unregistered_layout(target: TreeBatch, source: TreeBatch, scale: bool = False) -> TreeBatch:
