@@ -1,0 +1,80 @@
+import json
+
+import pytest
+import torch
+
+import treegen
+from treegen.cli import main
+from treegen.models import PCAGaussian
+from treegen.pipeline import load_config, validate_config
+
+
+def _tiny(tmp_path):
+    cfg = tmp_path / "tiny.yaml"
+    cfg.write_text(
+        "data: {species: herb, n: 5, seed: 3, max_branches: 6}\n"
+        "grid: [12, 12]\n"
+        "karcher: {iterations: 2}\n"
+        "model: {n_components: 3, truncation: 2.0, min_branch_fraction: 0.0}\n"
+        "samples: 2\n"
+        f"output: {tmp_path / 'run'}\n"
+        "render: false\n"
+    )
+    return cfg
+
+
+def test_fit_writes_a_run_and_sample_reads_it(tmp_path, capsys):
+    cfg = _tiny(tmp_path)
+    assert main(["fit", "--config", str(cfg), "--json"]) == 0
+    summary = json.loads(capsys.readouterr().out)
+    run = tmp_path / "run"
+    for name in ("model.npz", "mean.npz", "registered.npz", "summary.json", "config.yaml"):
+        assert (run / name).is_file(), name
+    assert list((run / "tensorboard").iterdir())
+    e = summary["karcher_energies"]
+    assert all(b <= a + 1e-9 for a, b in zip(e, e[1:]))
+    registered = treegen.load(run / "registered.npz")
+    model = PCAGaussian.load(run / "model.npz")
+    assert registered.batch_size == 5 and model.n_components_ == 3
+    assert torch.equal(model.parent_, registered.parent[0])
+    assert main(["sample", "--model", str(run), "-n", "3", "--seed", "1", "--out", str(tmp_path / "s"), "--no-render", "--json"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert sum(f.endswith(".obj") for f in out["files"]) == 3 and sum(f.endswith(".glb") for f in out["files"]) == 3
+    a = treegen.load(tmp_path / "s" / "samples.npz")
+    assert main(["sample", "--model", str(run), "-n", "3", "--seed", "1", "--out", str(tmp_path / "t"), "--no-render", "--no-meshes"]) == 0
+    assert torch.equal(a.points, treegen.load(tmp_path / "t" / "samples.npz").points)
+
+
+@pytest.mark.parametrize(
+    "text, message",
+    [
+        ("data: {species: oak}\n", r"data.species must be one of .* got 'oak'"),
+        ("data: {species: herb, folder: x}\n", r"exactly one of 'species' or 'folder'"),
+        ("grid: [2, 32]\n", r"grid must be \[H, W\] with integers >= 3"),
+        ("karcher: {iterations: 0}\n", r"karcher.iterations must be an integer >= 1"),
+        ("colour: red\n", r"unknown key 'colour'"),
+        ("karcher: {step: 1}\n", r"unknown key karcher.'step'"),
+        ("data: [1, 2]\n", r"data must be a mapping"),
+        ("grid: [32, 32\n", r"line \d+: not valid YAML"),
+    ],
+)
+def test_bad_configs_name_the_key(tmp_path, text, message):
+    path = tmp_path / "bad.yaml"
+    path.write_text(text)
+    with pytest.raises(ValueError, match=message) as info:
+        load_config(path)
+    assert "bad.yaml" in str(info.value)
+
+
+def test_every_shipped_config_is_valid():
+    from pathlib import Path
+
+    from treegen.data.species import list_species
+
+    configs = sorted(Path(__file__).resolve().parents[1].joinpath("configs").glob("*.yaml"))
+    names = {p.stem for p in configs}
+    assert set(list_species()) <= names
+    for p in configs:
+        cfg = load_config(p)
+        assert cfg["data"]["species"] == p.stem
+    assert validate_config({})["data"]["species"] == "shrub"
