@@ -120,8 +120,9 @@ def test_exhaustive_matching_is_never_worse_than_pruned():
     for seed in range(3):
         a = Tree(make_batch(1, seed=30 + seed, grid=(12, 12), nulls=False))
         b = Tree(make_batch(1, seed=40 + seed, grid=(12, 12), nulls=False))
-        ex = match_exhaustive(a, b, b.spec, w)
-        pr = match_pruned(a, b, b.spec, w)
+        eye = torch.eye(3, dtype=a.q.dtype)
+        ex = match_exhaustive(a, b, eye, w)
+        pr = match_pruned(a, b, eye, w)
         e_ex = float(matching_energy(a, b, ex.pairs, ex.branch_cost, w))
         e_pr = float(matching_energy(a, b, pr.pairs, pr.branch_cost, w))
         assert e_ex <= e_pr + 1e-9

@@ -6,7 +6,7 @@ import math
 
 import torch
 
-__all__ = ["shift_costs", "spectra", "srnf_sq_norms"]
+__all__ = ["candidate_costs", "coarse_spectra", "shift_costs", "spectra", "srnf_sq_norms"]
 
 
 def srnf_sq_norms(q: torch.Tensor) -> torch.Tensor:
@@ -22,6 +22,33 @@ def spectra(q: torch.Tensor) -> torch.Tensor:
     so a tree's spectra are computed once, whatever rotation is tried.
     """
     return torch.fft.rfft(q, dim=2)
+
+
+def coarse_spectra(spec: torch.Tensor, rings: int = 4, harmonics: int = 6) -> torch.Tensor:
+    """Low-pass spectra for cheap candidate costs: rings averaged in groups of ``rings``, harmonics up to ``harmonics``.
+
+    ``(N, R, K, 3)`` -> ``(N, ceil(R / rings), harmonics + 1, 3)``, scaled so that
+    ``||.||^2`` sums match the full spectra's for fields that are smooth along ``u``.
+    """
+    N, R, K, C = spec.shape
+    pad = (-R) % rings
+    s = spec[:, :, : harmonics + 1]
+    if pad:
+        s = torch.cat([s, s[:, -1:].expand(N, pad, *s.shape[2:])], 1)
+    return s.reshape(N, -1, rings, s.shape[2], C).mean(2) * math.sqrt(rings)
+
+
+def candidate_costs(c1: torch.Tensor, c2: torch.Tensor, i1, i2, sq1, sq2, W: int, chunk: int = 16384) -> torch.Tensor:
+    """Approximate :func:`shift_costs` from :func:`coarse_spectra`, for pruning candidate pairs: ``(P,)``."""
+    R = c1.shape[1]
+    w = (1.0 / (R * 4)) * (2.0 * math.pi / W)
+    out = torch.empty(i1.shape[0], dtype=sq1.dtype, device=sq1.device)
+    for start in range(0, i1.shape[0], chunk):
+        a, b = i1[start : start + chunk], i2[start : start + chunk]
+        spectrum = (c1[a].conj() * c2[b]).sum((1, 3))
+        corr = torch.fft.irfft(spectrum, n=W, dim=1)
+        out[start : start + chunk] = sq1[a] + sq2[b] - 2.0 * w * corr.amax(1)
+    return out.clamp(min=0)
 
 
 def shift_costs(f1: torch.Tensor, f2: torch.Tensor, i1, i2, sq1: torch.Tensor, sq2: torch.Tensor, W: int, chunk: int = 4096):

@@ -47,6 +47,7 @@ __all__ = ["register", "register_pairs", "RegistrationResult", "layout_energy", 
 
 STRATEGIES = ("auto", "exhaustive", "pruned")
 LARGE_BATCH = 2000  # matched pairs from which the reparameterisation uses every intra-op thread
+LARGE_TREE = 2000  # matched pairs of one registration from which the large-tree settings apply
 ROTATIONS = ("so3", "upright", "none")
 
 
@@ -189,10 +190,10 @@ def _rotate_q(q: torch.Tensor, O: torch.Tensor) -> torch.Tensor:
     return q @ O.T.to(q.dtype)
 
 
-def _match(t1, t2, f2, w, strategy, max_depth=None) -> Matching:
+def _match(t1, t2, O, w, strategy, max_depth=None) -> Matching:
     if strategy == "exhaustive":
-        return match_exhaustive(t1, t2, f2, w)
-    return match_pruned(t1, t2, f2, w, max_depth=max_depth)
+        return match_exhaustive(t1, t2, O, w)
+    return match_pruned(t1, t2, O, w, max_depth=max_depth)
 
 
 def _search_rotation(t1: Tree, t2: Tree, w: Weights, rotation: str, iterations: int, max_depth):
@@ -200,7 +201,7 @@ def _search_rotation(t1: Tree, t2: Tree, w: Weights, rotation: str, iterations: 
     best = None
     for O in starts:
         for _ in range(iterations):
-            m = match_pruned(t1, t2, _rotate_q(t2.spec, O), w, max_depth=max_depth)
+            m = match_pruned(t1, t2, O, w, max_depth=max_depth)
             a = torch.as_tensor(m.pairs[:, 0], device=t1.q.device)
             b = torch.as_tensor(m.pairs[:, 1], device=t1.q.device)
             O_new = procrustes(t1.q[a], t2.q[b], m.shift, upright=rotation == "upright")
@@ -208,7 +209,7 @@ def _search_rotation(t1: Tree, t2: Tree, w: Weights, rotation: str, iterations: 
             O = O_new
             if converged:
                 break
-        m = match_pruned(t1, t2, _rotate_q(t2.spec, O), w, max_depth=max_depth)
+        m = match_pruned(t1, t2, O, w, max_depth=max_depth)
         e = float(matching_energy(t1, t2, m.pairs, m.branch_cost, w, max_depth=max_depth))
         if best is None or e < best[0]:
             best = (e, O)
@@ -251,10 +252,10 @@ def _prepare(target, source, w, rotation, strategy, scale, rotation_iterations, 
     strategy = _resolve_strategy(t1, t2, strategy, max_exhaustive_pairs)
     O = torch.eye(3, dtype=t1.q.dtype, device=t1.q.device)
     if rotation != "none":
-        if rotation_depth is None:
-            rotation_depth = None if len(t1) + len(t2) <= 4000 else 2
+        if rotation_depth is None:  # large trees: the trunk and main limbs decide the rotation
+            rotation_depth = None if len(t1) + len(t2) <= 1000 else 2
         O = _search_rotation(t1, t2, w, rotation, rotation_iterations, rotation_depth)
-    m = _match(t1, t2, _rotate_q(t2.spec, O), w, strategy)
+    m = _match(t1, t2, O, w, strategy)
     return _Stage(t1, t2, O, m, strategy, before, t0)
 
 
@@ -352,7 +353,7 @@ def register_pairs(
     rotation_iterations: int = 4,
     rotation_depth: int | None = None,
     max_exhaustive_pairs: int = 200_000,
-    refine_rounds: int = 2,
+    refine_rounds: int | None = None,
 ) -> list[RegistrationResult]:
     """Register ``sources[i]`` onto ``targets[i]`` for every ``i``; see :func:`register`.
 
@@ -376,7 +377,14 @@ def register_pairs(
 
 
 def _reparameterise(stages, basis, reparam, reparam_iterations, refine_rounds, rotation):
-    """Local reparameterisations of every matched pair of every stage, in one batch; refines rotations."""
+    """Local reparameterisations of every matched pair of every stage, in one batch; refines rotations.
+
+    For trees with ``LARGE_TREE`` or more matched pairs, one refinement round and
+    the energy on every other cell along ``u`` and ``v`` (4 times less work).
+    """
+    large = max((len(st.matching.pairs) for st in stages), default=0) >= LARGE_TREE
+    if refine_rounds is None:
+        refine_rounds = 1 if large else 2
     coefs = []
     if stages:
         qt = [st.t1.q[torch.as_tensor(st.matching.pairs[:, 0])] for st in stages]
@@ -386,7 +394,8 @@ def _reparameterise(stages, basis, reparam, reparam_iterations, refine_rounds, r
         sizes = [len(st.matching.pairs) for st in stages]
         coef_all = qt_all.new_zeros(len(sh), basis.num_coefficients)
         for round_ in range(refine_rounds if reparam else 0):
-            coef_all, _, _ = optimize_reparam(qt_all, qs_all, sh, basis, iterations=reparam_iterations, init=coef_all)
+            coef_all, _, _ = optimize_reparam(qt_all, qs_all, sh, basis, iterations=reparam_iterations, init=coef_all,
+                                              stride=2 if large else 1)
             if rotation == "none" or round_ == refine_rounds - 1:
                 break
             # the rotation seen through the reparameterised branches (warping commutes with rotation)
@@ -433,7 +442,8 @@ def register(target: TreeBatch, source: TreeBatch, **options) -> RegistrationRes
         reparam: optimise local reparameterisations of matched branches.
         basis, reparam_iterations: size of the reparameterisation basis and the number of steps.
         refine_rounds: rounds of (reparameterisation, then Procrustes through the
-            reparameterised branches).
+            reparameterised branches); default 2, or 1 for trees of more than
+            ``LARGE_TREE`` matched branches.
         scale: scale both trees into the unit sphere first.
 
     Returns:

@@ -177,7 +177,27 @@ def sample_surface(points: torch.Tensor, coef: torch.Tensor, shift: torch.Tensor
     return _sample(points, gu, gv, on_cells=False)
 
 
-def optimize_reparam(
+def optimize_reparam(q_target: torch.Tensor, q_source: torch.Tensor, shift: torch.Tensor, basis: "ReparamBasis" = None,
+                     *, chunk: int = 4096, **kw) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Local reparameterisations of ``q_source`` onto ``q_target`` for ``P`` pairs at once.
+
+    Pairs are independent, so they are optimised in chunks of ``chunk`` pairs
+    (bounded memory, same result); see :func:`_optimize_block` for the arguments.
+    """
+    basis = ReparamBasis() if basis is None else basis
+    init = kw.pop("init", None)
+    P = q_target.shape[0]
+    if P <= chunk:
+        return _optimize_block(q_target, q_source, shift, basis, init=init, **kw)
+    parts = [
+        _optimize_block(q_target[i : i + chunk], q_source[i : i + chunk], shift[i : i + chunk], basis,
+                        init=None if init is None else init[i : i + chunk], **kw)
+        for i in range(0, P, chunk)
+    ]
+    return tuple(torch.cat(x) for x in zip(*parts))
+
+
+def _optimize_block(
     q_target: torch.Tensor,
     q_source: torch.Tensor,
     shift: torch.Tensor,
@@ -187,6 +207,7 @@ def optimize_reparam(
     det_min: float = 0.05,
     tol: float = 1e-4,
     init: torch.Tensor | None = None,
+    stride: int = 1,
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """Local reparameterisations of ``q_source`` onto ``q_target`` for ``P`` pairs at once.
 
@@ -197,6 +218,9 @@ def optimize_reparam(
         det_min: smallest accepted ``det D gamma`` on cells and nodes.
         tol: stop when no pair lowered its energy by more than ``tol`` (relative) in a step.
         init: ``(P, C)`` starting coefficients (a warm start; must be fold-free).
+        stride: evaluate the energy on every ``stride``-th cell along ``u`` and ``v``
+            (a coarser quadrature, for very large trees); the fold check always
+            uses every cell and node.
 
     Returns:
         ``coef (P, C)``, ``energy (P,)`` (the weighted ``||q_t - (q_s, gamma)||^2``),
@@ -213,12 +237,15 @@ def optimize_reparam(
         return torch.zeros(0, basis.num_coefficients, dtype=dtype, device=device), empty, empty
     qt, qs = q_target.detach(), q_source.detach()
 
+    qt_eval = qt[:, ::stride, ::stride]
+
     def energy(c):
-        """Energy ``(P,)`` and the smallest ``det D gamma`` over cells and nodes ``(P,)``."""
+        """Energy ``(P,)`` (on every ``stride``-th cell) and the smallest ``det D gamma`` over all cells and nodes ``(P,)``."""
         gu, gv, det = gamma_at(c, shift, basis, "cell", H, W)
-        warped = _sample(qs, gu, gv, on_cells=True) * det.clamp(min=0).sqrt()[..., None]
         low = torch.minimum(det.detach().flatten(1).amin(1), _node_det_min(c.detach(), basis, H, W))
-        return weight * (qt - warped).square().sum((1, 2, 3)), low
+        gu, gv, det = gu[:, ::stride, ::stride], gv[:, ::stride, ::stride], det[:, ::stride, ::stride]
+        warped = _sample(qs, gu, gv, on_cells=True) * det.clamp(min=0).sqrt()[..., None]
+        return weight * stride**2 * (qt_eval - warped).square().sum((1, 2, 3)), low
 
     coef = torch.zeros(P, basis.num_coefficients, dtype=dtype, device=device) if init is None else init.detach().clone()
     with torch.enable_grad():

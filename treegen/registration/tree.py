@@ -23,7 +23,7 @@ import torch
 
 from ..geometry import normalize, srnf
 from .assignment import solve_assignments
-from .costs import shift_costs, spectra, srnf_sq_norms
+from .costs import candidate_costs, coarse_spectra, shift_costs, spectra, srnf_sq_norms
 
 __all__ = ["Tree", "Matching", "match_exhaustive", "match_pruned", "match_in_order"]
 
@@ -57,6 +57,7 @@ class Tree:
         self.q = srnf(self.points)
         self.sq = srnf_sq_norms(self.q)
         self.spec = spectra(self.q)
+        self.coarse = coarse_spectra(self.spec)
         self.W = self.q.shape[2]
         n = len(self.parent)
         counts = np.bincount(self.parent[1:], minlength=n) if n > 1 else np.zeros(n, dtype=np.int64)
@@ -132,12 +133,17 @@ def _group_by_width(k1: np.ndarray, k2: np.ndarray):
             yield int(width), np.nonzero(K == width)[0]
 
 
-def match_exhaustive(t1: Tree, t2: Tree, f2: torch.Tensor, w: Weights) -> Matching:
+def _rotated(spec: torch.Tensor, O: torch.Tensor) -> torch.Tensor:
+    return spec @ O.T.to(spec.dtype)
+
+
+def match_exhaustive(t1: Tree, t2: Tree, O: torch.Tensor, w: Weights) -> Matching:
     """Optimal recursive matching by dynamic programming over all same-depth pairs (leaves up).
 
-    ``f2``: the source's spectra, rotated (``t2.spec @ O.T``).
+    ``O``: the rotation applied to the source.
     """
     device, dtype = t1.q.device, t1.q.dtype
+    f2 = _rotated(t2.spec, O)
     null1, _ = t1.subtree_costs(w)
     null2, _ = t2.subtree_costs(w)
     depth = min(len(t1.levels), len(t2.levels))
@@ -203,51 +209,50 @@ def match_exhaustive(t1: Tree, t2: Tree, f2: torch.Tensor, w: Weights) -> Matchi
     return Matching(np.concatenate(pairs), torch.cat(out_shift), torch.cat(out_cost))
 
 
-def match_pruned(t1: Tree, t2: Tree, f2: torch.Tensor, w: Weights, max_depth: int | None = None) -> Matching:
+def match_pruned(t1: Tree, t2: Tree, O: torch.Tensor, w: Weights, max_depth: int | None = None) -> Matching:
     """Greedy recursive matching from the roots down, children of matched pairs only.
 
-    The candidate cost of two children is their shift-optimal branch term,
-    their bifurcation term, and ``lambda_s (sqrt(desc1) - sqrt(desc2))^2``,
-    a lower bound of the cost of matching their own children (triangle
-    inequality on the stacked descendant SRNFs).
+    The candidate cost of two children is their branch term from low-pass
+    spectra (:func:`~treegen.registration.costs.candidate_costs`), their
+    bifurcation term, and ``lambda_s (sqrt(desc1) - sqrt(desc2))^2``, a lower
+    bound of the cost of matching their own children (triangle inequality on
+    the stacked descendant SRNFs). Exact shift-optimal costs are computed for
+    the matched pairs only.
     """
     device, dtype = t1.q.device, t1.q.dtype
     null1, desc1 = t1.subtree_costs(w)
     null2, desc2 = t2.subtree_costs(w)
+    c2 = _rotated(t2.coarse, O)
     r1, r2 = int(t1.levels[0][0]), int(t2.levels[0][0])
-    root = torch.tensor([r1], device=device), torch.tensor([r2], device=device)
-    bc, sh = shift_costs(t1.spec, f2, root[0], root[1], t1.sq, t2.sq, t1.W)
-    pairs, shifts, costs = [np.array([[r1, r2]])], [sh], [bc]
-    frontier = np.array([[r1, r2]])
+    pairs = [np.array([[r1, r2]])]
+    frontier = pairs[0]
     depth = min(len(t1.levels), len(t2.levels)) if max_depth is None else min(max_depth + 1, len(t1.levels), len(t2.levels))
     sd1, sd2 = desc1.sqrt(), desc2.sqrt()
+
+    def pair_cost(a, b):
+        c = candidate_costs(t1.coarse, c2, a, b, t1.sq, t2.sq, t1.W)
+        return w.lambda_m * c + w.lambda_p * (t1.s[a] - t2.s[b]).square() + w.lambda_s * (sd1[a] - sd2[b]).square()
+
     for _ in range(depth - 1):
         k1, k2 = t1.n_children[frontier[:, 0]], t2.n_children[frontier[:, 1]]
         new_pairs = []
-        for K, idx in _group_by_width(k1, k2):
+        for K, idx in _group_by_width(k1, k2):  # one batched assignment per children count
             ch1 = _children_block(t1, frontier[idx, 0], K)
             ch2 = _children_block(t2, frontier[idx, 1], K)
-            def pair_cost(a, b):
-                c, _ = shift_costs(t1.spec, f2, a, b, t1.sq, t2.sq, t1.W)
-                return (w.lambda_m * c + w.lambda_p * (t1.s[a] - t2.s[b]).square()
-                        + w.lambda_s * (sd1[a] - sd2[b]).square())
-
             cols, _ = _assign(ch1, ch2, pair_cost, null1, null2, device, dtype)
-            c1 = torch.as_tensor(ch1, device=device)
-            c2 = torch.as_tensor(ch2, device=device).gather(1, cols)
-            keep = (c1 >= 0) & (c2 >= 0)
+            picked = np.take_along_axis(ch2, cols.cpu().numpy(), 1)
+            keep = (ch1 >= 0) & (picked >= 0)
             if keep.any():
-                new_pairs.append(torch.stack([c1[keep], c2[keep]], 1).cpu().numpy())
+                new_pairs.append(np.stack([ch1[keep], picked[keep]], 1))
         if not new_pairs:
             break
         frontier = np.concatenate(new_pairs)
-        a = torch.as_tensor(frontier[:, 0], device=device)
-        b = torch.as_tensor(frontier[:, 1], device=device)
-        c, s_ = shift_costs(t1.spec, f2, a, b, t1.sq, t2.sq, t1.W)
         pairs.append(frontier)
-        shifts.append(s_)
-        costs.append(c)
-    return Matching(np.concatenate(pairs), torch.cat(shifts), torch.cat(costs))
+    pairs = np.concatenate(pairs)
+    b = torch.as_tensor(pairs[:, 1], device=device)
+    cost, shift = shift_costs(t1.spec, _rotated(t2.spec[b], O), torch.as_tensor(pairs[:, 0], device=device),
+                              torch.arange(len(pairs), device=device), t1.sq, t2.sq[b], t1.W)
+    return Matching(pairs, shift, cost)
 
 
 def match_in_order(t1: Tree, t2: Tree) -> np.ndarray:
