@@ -1,0 +1,375 @@
+"""PCAGaussian: fitting, sampling statistics, truncation, likelihood, files, devices and dtypes."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import numpy as np
+import pytest
+import torch
+
+import treegen
+from test_pca import base_tree, perturbed_copies
+from treegen import TreeBatch
+from treegen.models import ModelFileError, NotFittedError, PCAGaussian, TreeGenerator, generator_class, truncated_normal
+from treegen.models import pca_gaussian as pg
+from treegen.stats import TangentPCA
+
+N_SAMPLES = 4000
+
+
+@pytest.fixture(scope="module")
+def trees() -> TreeBatch:
+    return perturbed_copies(base_tree(), 30, seed=5)
+
+
+@pytest.fixture(scope="module")
+def model(trees) -> PCAGaussian:
+    return PCAGaussian(n_components=0.95).fit(trees)
+
+
+def gen(seed=0):
+    return torch.Generator().manual_seed(seed)
+
+
+# ---------------------------------------------------------------- fitting
+def test_fit_matches_tangent_pca_and_picks_smallest_k(trees, model):
+    pca = TangentPCA(0.95).fit(trees)
+    cum = TangentPCA().fit(trees).description_length()
+    k = model.n_components_
+    assert k == pca.n_components_
+    assert float(cum[k - 1]) >= 0.95 > float(cum[k - 2])
+    torch.testing.assert_close(model.components_, pca.components_)
+    torch.testing.assert_close(model.explained_variance_, pca.explained_variance_)
+    assert torch.equal(model.parent_, trees.parent[0])
+    assert torch.equal(model.mask_, trees.mask.any(0))
+    assert model.grid_.tolist() == list(trees.grid_size)
+    assert int(model.n_samples_) == trees.batch_size
+    assert model.fit(trees) is model
+
+
+def test_fit_rejects_trees_not_in_a_common_layout():
+    mixed = TreeBatch.cat([base_tree(), base_tree(children=2, seed=4)])
+    with pytest.raises(ValueError, match=r"not in a common layout.*register them first.*treegen\.karcher_mean"):
+        PCAGaussian().fit(mixed)
+
+
+def test_fit_rejects_components_without_variance(trees):
+    with pytest.raises(ValueError, match=r"n_components=8 keeps 1 component\(s\) with no variance.*n_components <= 7"):
+        PCAGaussian(n_components=8).fit(trees[:8])
+
+
+def test_fit_accepts_a_dataset(trees, model):
+    class Items(torch.utils.data.Dataset):
+        def __len__(self):
+            return trees.batch_size
+
+        def __getitem__(self, i):
+            return trees[i]
+
+    other = PCAGaussian(n_components=0.95).fit(Items())
+    for name in PCAGaussian._buffer_names:
+        torch.testing.assert_close(getattr(other, name), getattr(model, name))
+
+
+@pytest.mark.parametrize(
+    "kwargs, message",
+    [
+        (dict(n_components=None), r"n_components must be an int >= 1 or a float in \(0, 1\], got None"),
+        (dict(n_components=2.0), r"n_components=2.0 as a float is a fraction"),
+        (dict(lambda_p=-1), r"lambda_p must be a finite number > 0"),
+        (dict(truncation=0), r"truncation must be None or a number of standard deviations > 0, got 0"),
+        (dict(min_branch_fraction=-0.1), r"min_branch_fraction must be a number >= 0, got -0.1"),
+    ],
+)
+def test_hyper_parameter_errors(kwargs, message):
+    with pytest.raises(ValueError, match=message):
+        PCAGaussian(**kwargs)
+
+
+def test_not_fitted():
+    with pytest.raises(NotFittedError, match=r"this PCAGaussian is not fitted yet: call fit\(X\) first"):
+        PCAGaussian().sample(3)
+
+
+def test_registry_and_params(model):
+    assert generator_class("PCAGaussian") is PCAGaussian
+    assert model.get_params() == dict(n_components=0.95, lambda_p=1.0, truncation=None, min_branch_fraction=0.0)
+
+    class Constant(TreeGenerator):  # another generator plugs in by subclassing
+        _buffer_names = ("points_",)
+
+        def __init__(self):
+            super().__init__()
+            self._declare_buffers()
+
+    assert generator_class("Constant") is Constant
+    assert not Constant().is_fitted
+
+
+# --------------------------------------------------------------- sampling
+def test_latent_samples_match_the_model(model):
+    z = model.sample_latent(N_SAMPLES, gen(1))
+    lam = model.explained_variance_
+    k = lam.shape[0]
+    assert z.shape == (N_SAMPLES, k)
+    std = z / lam.sqrt()
+    n = N_SAMPLES
+    # mean within 4 standard errors of 0
+    assert bool((std.mean(0).abs() < 4 / math.sqrt(n)).all())
+    # variances: (n-1) s^2 ~ chi2(n-1), spread sqrt(2 / (n-1)) around 1
+    var = std.var(0, unbiased=True)
+    assert bool(((var - 1).abs() < 5 * math.sqrt(2 / (n - 1))).all())
+    # uncorrelated coordinates: sample correlations of spread 1 / sqrt(n)
+    corr = torch.corrcoef(std.T) - torch.eye(k, dtype=std.dtype)
+    assert float(corr.abs().max()) < 5 / math.sqrt(n)
+
+
+def test_sample_features_match_the_model(model):
+    z = model.sample_latent(N_SAMPLES, gen(2))
+    x = model.decode_features(z)
+    lam = model.explained_variance_
+    # E ||x_bar - mean||^2 = sum(lambda) / n, with spread sqrt(2 sum(lambda^2)) / n
+    dev = (x.mean(0) - model.mean_).square().sum()
+    bound = (lam.sum() + 6 * (2 * lam.square().sum()).sqrt()) / N_SAMPLES
+    assert float(dev) < float(bound)
+    # all of the sample lies in the principal subspace through the mean
+    assert float(model.residual(x).max()) < 1e-24 * float(lam.sum())
+    # and its coordinates are the drawn ones
+    zc = (x - model.mean_) @ model.components_.T
+    torch.testing.assert_close(zc, z, rtol=0, atol=1e-10)
+
+
+def test_sample_is_decode_of_latent_and_valid(model, trees):
+    out = model.sample(50, gen(3))
+    ref = model.decode(model.sample_latent(50, gen(3)))
+    assert torch.equal(out.points, ref.points) and torch.equal(out.mask, ref.mask)
+    TreeBatch(out.points, out.parent, out.s, out.mask)  # a valid batch
+    assert out.points.shape == (50, *trees.points.shape[1:])
+    assert bool((out.s >= 0).all() and (out.s <= 1).all())
+    assert torch.equal(out.parent, trees.parent[:1].expand(50, -1))
+    assert torch.equal(out.mask, model.mask_.expand(50, -1))
+    # children sit on their parents' medial axes
+    axis = out.medial_axis()
+    kids = out.parent[0] >= 0
+    attach = treegen.geometry.interpolate_axis(axis[:, out.parent[0].clamp(min=0)], out.s)
+    torch.testing.assert_close(axis[:, kids, 0], attach[:, kids], rtol=0, atol=1e-10)
+
+
+def test_samples_reproducible_and_batched_decode_equals_blocks(model, monkeypatch):
+    a = model.sample(20, gen(7))
+    b = model.sample(20, gen(7))
+    assert torch.equal(a.points, b.points)
+    z = model.sample_latent(20, gen(8))
+    whole = model.decode(z)
+    monkeypatch.setattr(pg, "_DECODE_ELEMENTS", model.mean_.shape[0] * 3)  # blocks of 3 trees
+    blocks = model.decode(z)
+    torch.testing.assert_close(blocks.points, whole.points, rtol=0, atol=1e-12)
+    single = TreeBatch.cat([model.decode(z[i : i + 1]) for i in range(3)])
+    torch.testing.assert_close(single.points, whole.points[:3], rtol=0, atol=1e-12)
+
+
+@pytest.mark.parametrize("bound", [0.5, 1.0, 2.0])
+def test_truncation_is_respected_with_the_truncated_normal_variance(model, bound):
+    z = model.sample_latent(N_SAMPLES, gen(4), truncation=bound)
+    std = z / model.explained_variance_.sqrt()
+    assert float(std.abs().max()) <= bound * (1 + 1e-12)
+    # symmetric truncation to [-c, c]: m2 = 1 - 2 c phi(c) / Z, m4 = 3 m2 - 2 c^3 phi(c) / Z
+    phi = math.exp(-0.5 * bound**2) / math.sqrt(2 * math.pi)
+    Z = math.erf(bound / math.sqrt(2))
+    m2 = 1 - 2 * bound * phi / Z
+    m4 = 3 * m2 - 2 * bound**3 * phi / Z
+    se = math.sqrt((m4 - m2**2) / N_SAMPLES)
+    var = std.square().mean(0)
+    assert bool(((var - m2).abs() < 5 * se).all())
+    assert bool((std.mean(0).abs() < 5 * math.sqrt(m2 / N_SAMPLES)).all())
+
+
+def test_truncation_default_from_init_and_extreme_bounds(trees):
+    m = PCAGaussian(n_components=3, truncation=1.5).fit(trees)
+    assert torch.equal(m.sample_latent(100, gen(0)), m.sample_latent(100, gen(0), truncation=1.5))
+    std = m.sample_latent(2000, gen(0)) / m.explained_variance_.sqrt()
+    assert float(std.abs().max()) <= 1.5 * (1 + 1e-12)
+    for bound in (1e-3, 8.0, 40.0):  # tiny and far tails stay finite and inside the bound
+        x = truncated_normal((20000,), bound, gen(1), dtype=torch.float64)
+        assert bool(torch.isfinite(x).all()) and float(x.abs().max()) <= bound
+    x = truncated_normal((20000,), 40.0, gen(1), dtype=torch.float64)
+    assert abs(float(x.var()) - 1) < 5 * math.sqrt(2 / 20000)
+
+
+def test_min_branch_fraction_drops_weak_branches_with_descendants(trees):
+    m = PCAGaussian(n_components=0.95, min_branch_fraction=0.5).fit(trees)
+    out = m.sample(300, gen(5))
+    TreeBatch(out.points, out.parent, out.s, out.mask)  # no real branch under a null one
+    assert not bool(out.mask.all())
+    assert bool(out.mask[:, 0].all())  # the root stays
+    assert bool((out.mask <= m.mask_).all())
+    # the rule itself: a slot survives iff its energy and every ancestor's pass the threshold
+    x = m.decode_features(m.sample_latent(300, gen(5)))
+    H, W = trees.grid_size
+    from treegen.stats import slot_energy
+
+    ok = (slot_energy(x, trees.num_slots, H, W) >= 0.5 * m.slot_energy_) | (m.parent_ < 0)
+    parent = m.parent_.tolist()
+    for b in range(0, 300, 37):
+        for k in range(trees.num_slots):
+            alive, j = True, k
+            while j >= 0:
+                alive &= bool(ok[b, j]) and bool(m.mask_[j])
+                j = parent[j]
+            assert bool(out.mask[b, k]) == alive
+    everything = PCAGaussian(n_components=0.95, min_branch_fraction=1e9).fit(trees).sample(5, gen(0))
+    assert everything.mask.sum(1).tolist() == [1] * 5
+
+
+# ------------------------------------------------------------- likelihood
+def test_log_likelihood_is_the_gaussian_of_the_coordinates(model, trees):
+    z = model.encode(trees)
+    ref = torch.distributions.Normal(0.0, model.explained_variance_.sqrt()).log_prob(z).sum(1)
+    torch.testing.assert_close(model.log_likelihood(trees), ref, rtol=1e-12, atol=1e-10)
+    # batched == per tree
+    for b in (0, 7):
+        torch.testing.assert_close(model.encode(trees[b]), z[b : b + 1], rtol=1e-12, atol=1e-12)
+    # the residual outside the subspace is ignored, and reported by residual()
+    x = model.features(trees)
+    r = torch.randn(x.shape[1], generator=gen(0), dtype=x.dtype)
+    r = r - model.components_.T @ (model.components_ @ r)
+    torch.testing.assert_close(model.log_likelihood(x + r), model.log_likelihood(x), rtol=1e-10, atol=1e-8)
+    expected = model.residual(x) + float(r @ r) + 2 * (x - model.mean_) @ r
+    torch.testing.assert_close(model.residual(x + r), expected, rtol=1e-9, atol=1e-9)
+
+
+def test_log_likelihood_highest_at_the_mean_and_decreasing_along_modes(model, trees):
+    at_mean = model.log_likelihood(model.mean_[None])
+    assert bool((model.log_likelihood(trees) < at_mean).all())
+    assert bool((model.log_likelihood(model.mean_tree()) < at_mean).all())
+    assert float(model.log_likelihood(model.mean_tree())) > float(model.log_likelihood(trees).max())
+    taus = torch.tensor([0.0, 0.5, 1.0, 2.0, 3.0], dtype=torch.float64)
+    for i in range(min(3, model.n_components_)):
+        e = model.components_[i]
+        x = model.mean_ + taus[:, None] * model.explained_variance_[i].sqrt() * e
+        ll = model.log_likelihood(x)
+        torch.testing.assert_close(ll[0] - ll, 0.5 * taus.square(), rtol=1e-10, atol=1e-10)
+        for sign in (1.0, -1.0):
+            ll_trees = model.log_likelihood(model.mode(i, sign * taus))
+            assert bool((ll_trees[1:] < ll_trees[:-1]).all())
+
+
+def test_encode_checks_the_layout(model, trees):
+    with pytest.raises(ValueError, match=r"not in the model's common layout: tree 0 has parent"):
+        model.encode(base_tree(children=2, seed=4).pad_to(trees.num_slots))
+    with pytest.raises(ValueError, match=r"feature tensor must have shape \(B, D\)"):
+        model.encode(torch.zeros(2, 5, dtype=torch.float64))
+
+
+# ------------------------------------------------------- dtypes, devices
+def test_to_float64_and_back(trees):
+    m32 = PCAGaussian(n_components=4).fit(trees.to(dtype=torch.float32))
+    assert m32.mean_.dtype == torch.float32
+    z = m32.sample_latent(10, gen(0))
+    t32 = m32.decode(z)
+    m64 = m32.to(torch.float64)
+    assert m64 is m32 and m64.components_.dtype == torch.float64
+    assert m64.parent_.dtype == torch.int64 and m64.mask_.dtype == torch.bool and m64.grid_.dtype == torch.int64
+    t64 = m64.decode(z.double())
+    assert t64.points.dtype == torch.float64 and m64.sample(3, gen(0)).points.dtype == torch.float64
+    torch.testing.assert_close(t64.points, t32.points.double(), rtol=1e-4, atol=1e-4)
+    m64.to("cpu")
+
+
+# ------------------------------------------------------------------ files
+def test_save_load_round_trip(model, tmp_path):
+    path = model.save(tmp_path / "model.npz")
+    loaded = PCAGaussian.load(path)
+    also = TreeGenerator.load(path)
+    assert type(also) is PCAGaussian
+    assert loaded.get_params() == model.get_params()
+    for name in PCAGaussian._buffer_names:
+        a, b = getattr(model, name), getattr(loaded, name)
+        assert a.dtype == b.dtype and torch.equal(a, b), name
+    a, b = model.sample(25, gen(11)), loaded.sample(25, gen(11))
+    assert torch.equal(a.points, b.points) and torch.equal(a.mask, b.mask) and torch.equal(a.s, b.s)
+    assert [p.name for p in tmp_path.iterdir()] == ["model.npz"]  # no temporary left behind
+
+
+def _rewrite(src, dst, **changes):
+    with np.load(src, allow_pickle=False) as f:
+        arrays = {k: f[k] for k in f.files}
+    for k, v in changes.items():
+        if v is None:
+            arrays.pop(k)
+        else:
+            arrays[k] = v
+    with open(dst, "wb") as out:
+        np.savez(out, **arrays)
+    return dst
+
+
+def test_load_rejects_bad_files(model, trees, tmp_path):
+    good = model.save(tmp_path / "good.npz")
+    k = model.n_components_
+    cases = {
+        "shape.npz": (dict(components_=np.zeros((k, 7))), r"shape\.npz: components_ has shape \(\d+, 7\), expected"),
+        "mean.npz": (dict(mean_=np.zeros(3)), r"mean\.npz: mean_ has shape \(3,\), expected"),
+        "missing.npz": (dict(explained_variance_=None), r"missing\.npz: missing key\(s\) \['explained_variance_'\]"),
+        "extra.npz": (dict(bonus=np.zeros(2)), r"extra\.npz: unexpected key\(s\) \['bonus'\]"),
+        "class.npz": (dict(**{"class": np.array("Other")}), r"class\.npz: unknown generator class 'Other'"),
+        "version.npz": (dict(version=np.array(9)), r"version\.npz: unknown version 9"),
+        "format.npz": (dict(format=np.array("something-else")), r"format\.npz: format must be 'treegen-model'"),
+        "params.npz": (dict(params=np.array("{not json")), r"params\.npz: params must be a JSON object"),
+        "hyper.npz": (dict(params=np.array(json.dumps({"n_components": 3.5}))), r"hyper\.npz: bad hyper-parameters"),
+        "dtype.npz": (dict(mask_=np.zeros(10, dtype=np.int64)), r"dtype\.npz: mask_ must have a bool dtype"),
+        "variance.npz": (dict(explained_variance_=-np.ones(k)), r"variance\.npz: explained_variance_ must be > 0"),
+    }
+    for name, (changes, message) in cases.items():
+        path = _rewrite(good, tmp_path / name, **changes)
+        with pytest.raises(ModelFileError, match=message):
+            PCAGaussian.load(path)
+    # a pickled (object) array
+    with np.load(good, allow_pickle=False) as f:
+        arrays = {k: f[k] for k in f.files}
+    arrays["mean_"] = np.array([{"evil": 1}], dtype=object)
+    with open(tmp_path / "pickled.npz", "wb") as out:
+        np.savez(out, **arrays)
+    with pytest.raises(ModelFileError, match=r"pickled\.npz: key 'mean_' holds pickled objects, which are refused"):
+        PCAGaussian.load(tmp_path / "pickled.npz")
+    # a foreign .npz: a tree file, and an arbitrary archive
+    treegen.save(tmp_path / "trees.npz", trees)
+    with pytest.raises(ModelFileError, match=r"trees\.npz: format must be 'treegen-model', got"):
+        PCAGaussian.load(tmp_path / "trees.npz")
+    np.savez(tmp_path / "foreign.npz", a=np.zeros(3))
+    with pytest.raises(ModelFileError, match=r"foreign\.npz: not a treegen model file \(no 'format' key"):
+        PCAGaussian.load(tmp_path / "foreign.npz")
+    (tmp_path / "text.npz").write_text("hello")
+    with pytest.raises(ModelFileError, match=r"text\.npz: not a treegen \.npz model file"):
+        PCAGaussian.load(tmp_path / "text.npz")
+    with pytest.raises(FileNotFoundError, match=r"nothing\.npz: no such model file"):
+        PCAGaussian.load(tmp_path / "nothing.npz")
+
+
+def test_load_rejects_another_generator_class(model, tmp_path):
+    class Other(TreeGenerator):
+        _buffer_names = ("mean_",)
+
+        def __init__(self):
+            super().__init__()
+            self._declare_buffers()
+
+    o = Other()
+    o.mean_ = torch.zeros(3)
+    path = o.save(tmp_path / "other.npz")
+    with pytest.raises(ModelFileError, match=r"other\.npz: holds a Other model, not a PCAGaussian"):
+        PCAGaussian.load(path)
+    assert type(TreeGenerator.load(path)) is Other
+
+
+@pytest.mark.parametrize("fraction", [0.0, 0.4])
+def test_fast_decode_equals_the_feature_path(trees, fraction):
+    m = PCAGaussian(n_components=0.95, lambda_p=2.0, min_branch_fraction=fraction).fit(trees)
+    z = m.sample_latent(40, gen(12))
+    fast = m.decode(z)
+    slow = m.features_to_trees(m.decode_features(z))
+    assert torch.equal(fast.mask, slow.mask)
+    torch.testing.assert_close(fast.points, slow.points, rtol=1e-10, atol=1e-12)
+    torch.testing.assert_close(fast.s, slow.s, rtol=1e-12, atol=1e-14)
