@@ -21,6 +21,8 @@ from .geometry import (
     tangent_norm,
 )
 from .io.trees import load, save
+from .geodesic import geodesic
+from .karcher import karcher_mean, sequential_mean
 from .registration import distance, pairwise_distances, register
 from .structures import TreeBatch
 
@@ -57,7 +59,27 @@ def from_tangent(t_u, t_v, parent=None, s=None, mask=None, origin=None):
     return TreeBatch.from_tangent(t_u, t_v, parent, s, mask, origin)
 
 
+_LAZY = {
+    # learning layers: imported on first use, so geometry never pulls them in
+    "PCAGaussian": ("models", "PCAGaussian"),
+    "TreeGenerator": ("models", "TreeGenerator"),
+    "TangentPCA": ("stats", "TangentPCA"),
+    "tree_features": ("stats", "tree_features"),
+    "features_to_tangent": ("stats", "features_to_tangent"),
+    "ElasticTreeLoss": ("losses", "ElasticTreeLoss"),
+    "elastic_distance": ("losses", "elastic_distance"),
+    "TreeFolderDataset": ("datasets", "TreeFolderDataset"),
+    "SpeciesDataset": ("datasets", "SpeciesDataset"),
+    "collate_trees": ("datasets", "collate_trees"),
+}
+
+
 def __getattr__(name):
+    if name in _LAZY:
+        import importlib
+
+        module, attr = _LAZY[name]
+        return getattr(importlib.import_module(f"{__name__}.{module}"), attr)
     if name == "render_trees":
         from .render import render_trees
 
@@ -71,6 +93,10 @@ def __getattr__(name):
 
 __all__ = [
     "TreeBatch",
+    "geodesic",
+    "karcher_mean",
+    "sequential_mean",
+    *_LAZY,
     "distance",
     "pairwise_distances",
     "register",
