@@ -1,0 +1,284 @@
+import json
+import warnings
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+import trimesh
+
+import treegen
+from treegen import TreeBatch
+from treegen.cli import main
+from treegen.data.tubes import tube_surface
+from treegen.geometry import interpolate_axis
+from treegen.io.mesh import tree_to_mesh
+from treegen.io.mesh_import import MeshImportError, load_parts, mesh_to_tree, parts_to_tree
+from treegen.io.raycast import TriangleIndex
+from treegen.io.swc import Skeleton, read_swc, skeleton_to_tree, tree_paths, tree_to_skeleton, write_swc
+from treegen.metrics import representation_error
+
+DATA = Path(__file__).parent / "data"
+NEURON_MESH = DATA / "neuron_1734350788.obj"
+NEURON_SWC = DATA / "neuron_1734350788.swc"
+
+
+def lobed_tube(H=96, W=96):
+    """One branch: a tapering, elliptic and lobed section along a circular-arc axis (uniform in arc length)."""
+    u = np.linspace(0.0, 1.0, H)
+    v = 2 * np.pi * np.arange(W) / W
+    th = 1.2 * u
+    axis = np.stack([2 * (1 - np.cos(th)), 0.3 * u, 2 * np.sin(th)], 1)
+    radius = 0.3 * (1 - 0.4 * u)[:, None] * (1 + 0.3 * np.cos(2 * v)[None] + 0.08 * np.cos(5 * v + 2 * u[:, None]))
+    surf = tube_surface(axis, radius)
+    return TreeBatch(torch.tensor(surf)[None, None], torch.tensor([[-1]]), torch.zeros(1, 1, dtype=torch.float64))
+
+
+def y_tree(H=64, W=64):
+    """A trunk with two elliptic children leaving near its tip (ground truth of a Y-shaped mesh)."""
+    u = np.linspace(0.0, 1.0, H)
+    v = 2 * np.pi * np.arange(W) / W
+    trunk_axis = np.stack([np.zeros(H), np.zeros(H), 3 * u], 1)
+    trunk = tube_surface(trunk_axis, 0.35 * (1 + 0.15 * np.cos(2 * v))[None].repeat(H, 0))
+    surfs, parents, ss = [trunk], [-1], [0.0]
+    for sign in (1, -1):
+        s = 0.85
+        base = np.array([0.0, 0.0, 3 * s])
+        d = np.array([sign * np.sin(0.7), 0.0, np.cos(0.7)])
+        axis = base + 2.0 * u[:, None] * d
+        r = 0.22 * (1 - 0.3 * u)[:, None] * (1 + 0.2 * np.cos(2 * v + 1.0))[None]
+        surf = tube_surface(axis, r)
+        surf = surf - surf[0].mean(0) + base  # base centroid on the trunk axis
+        surfs.append(surf)
+        parents.append(0)
+        ss.append(s)
+    return TreeBatch(torch.tensor(np.stack(surfs))[None], torch.tensor([parents]), torch.tensor([ss], dtype=torch.float64))
+
+
+def welded(tree: TreeBatch) -> trimesh.Trimesh:
+    """The mesh of a tree with the parts of each tube that lie inside another tube removed (a union with seams)."""
+    mesh = tree_to_mesh(tree)
+    pts = tree.points[0].numpy()
+    axis = pts.mean(2)
+    rad = np.linalg.norm(pts - axis[:, :, None], axis=3).mean(2)
+    c = mesh.triangles_center
+    branch = mesh.face_attributes["branch"]
+    inside = np.zeros(len(c), bool)
+    for b in range(len(axis)):
+        a0, a1 = axis[b, :-1], axis[b, 1:]
+        ab = a1 - a0
+        w = (np.einsum("fsc,sc->fs", c[:, None] - a0[None], ab) / (ab * ab).sum(1)).clip(0, 1)
+        d = np.linalg.norm(c[:, None] - (a0[None] + w[..., None] * ab[None]), axis=2)
+        k = d.argmin(1)
+        r = rad[b, k] * 0.97
+        inside |= (branch != b) & (d[np.arange(len(c)), k] < r)
+    return trimesh.Trimesh(mesh.vertices, mesh.faces[~inside], process=False)
+
+
+def outward(tree: TreeBatch) -> float:
+    """Share of grid cells whose F_u x F_v points away from the ring centroid."""
+    p = tree.points[0].to(torch.float64)
+    ax = p.mean(2)
+    n = torch.cross(p[:, 1:, :-1] - p[:, :-1, :-1], p[:, :-1, 1:] - p[:, :-1, :-1], dim=-1)
+    return float(((n * (p[:, :-1, :-1] - ax[:, :-1, None])).sum(-1) > 0).double().mean())
+
+
+def attached_exactly(tree: TreeBatch) -> float:
+    axis = tree.medial_axis()[0].to(torch.float64)
+    kids = torch.nonzero(tree.parent[0] >= 0).flatten()
+    target = interpolate_axis(axis[tree.parent[0, kids]], tree.s[0, kids].to(torch.float64))
+    return float((axis[kids, 0] - target).norm(dim=-1).max())
+
+
+def test_lobed_tube_is_recovered_and_beats_the_skeleton_baseline():
+    truth = lobed_tube()
+    mesh = tree_to_mesh(truth)
+    skel = tree_paths(truth)
+    tree, report = mesh_to_tree(mesh, skel, grid=(32, 32), smooth=0, dtype=torch.float64)
+    assert report.refused == 0
+    # every grid point lies on the mesh, rings normal to the axis, outward
+    d = TriangleIndex(mesh.vertices, mesh.faces).closest(tree.points[0, 0].reshape(-1, 3).numpy())[0]
+    assert d.max() < 1e-9
+    assert outward(tree) == 1.0
+    ours = representation_error(mesh, tree, samples=6000)
+    base = representation_error(mesh, skeleton_to_tree(skel, grid=(32, 32), smooth=0, dtype=torch.float64), samples=6000)
+    assert ours["mean"] < 0.1 * base["mean"]
+    assert ours["mean"] < 2e-3 and ours["max"] < 0.05  # the 32x32 grid's own discretisation of the lobes
+
+
+def test_y_mesh_refuses_the_other_branches_at_the_junction():
+    truth = y_tree()
+    skel = tree_paths(truth)
+    for mesh in (tree_to_mesh(truth), welded(truth)):
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            tree, report = mesh_to_tree(mesh, skel, grid=(24, 24), smooth=0, dtype=torch.float64)
+        assert tree.parent[0].tolist() == [-1, 0, 0]
+        assert report.foreign[0] > 0 and report.filled_ring[0] > 0  # the trunk's rings where the children leave
+        assert report.filled_u[1:].min() > 0  # the children's bases inside the trunk
+        assert attached_exactly(tree) < 1e-12
+        assert outward(tree) > 0.95  # a few cells fold where a child leaves the trunk's wall
+        ours = representation_error(mesh, tree, samples=5000)
+        base = representation_error(mesh, skeleton_to_tree(skel, grid=(24, 24), smooth=0, dtype=torch.float64), samples=5000)
+        assert ours["mean"] < 0.5 * base["mean"] and ours["mean"] < 3e-3
+
+
+def test_example_tree_mesh_round_trip_keeps_the_hierarchy():
+    truth = treegen.example_tree(grid=(40, 40), dtype=torch.float64)
+    mesh = tree_to_mesh(truth)
+    tree, report = mesh_to_tree(mesh, tree_paths(truth), grid=(24, 24), smooth=0, dtype=torch.float64)
+    assert tree.parent.tolist() == truth.parent.tolist()
+    assert attached_exactly(tree) < 1e-12
+    assert outward(tree) > 0.99
+    ours = representation_error(mesh, tree, samples=5000)
+    base = representation_error(mesh, skeleton_to_tree(tree_paths(truth), grid=(24, 24), smooth=0), samples=5000)
+    assert ours["mean"] < 0.5 * base["mean"]
+
+
+def test_a_skeleton_that_leaves_the_mesh_is_an_error_or_a_warning_with_the_count():
+    truth = lobed_tube(H=48, W=48)
+    mesh = tree_to_mesh(truth)
+    skel = tree_to_skeleton(truth)
+    away = Skeleton.from_arrays(skel.xyz + [5.0, 0, 0], skel.radius, skel.parent)
+    with pytest.raises(MeshImportError, match=r"the skeleton leaves the mesh: (\d+) of \1 rays \(100%\) found no surface"):
+        mesh_to_tree(mesh, away, grid=(16, 16), recenter=False)
+    # the last third of the skeleton sticks out of the tube's end
+    xyz = skel.xyz.copy()
+    tail = np.arange(len(xyz)) > 0.6 * len(xyz)
+    xyz[tail] += (np.arange(tail.sum()) + 1)[:, None] * (xyz[-1] - xyz[-2]) * 1.5
+    longer = Skeleton.from_arrays(xyz, skel.radius, skel.parent)
+    with pytest.warns(UserWarning, match=r"\d+ of 256 rays \(\d+\.\d%\) found no surface around the axis \(\d+ rings mostly outside"):
+        tree, report = mesh_to_tree(mesh, longer, grid=(16, 16), recenter=False)
+    assert 0 < report.missed.sum() < 128 and report.outside_rings.sum() > 0
+    assert outward(tree) > 0.95
+
+
+def test_recentering_moves_a_grazing_skeleton_inside():
+    truth = lobed_tube(H=48, W=48)
+    mesh = tree_to_mesh(truth)
+    skel = tree_to_skeleton(truth)
+    k = np.arange(skel.num_nodes)
+    bump = np.sin(np.pi * ((k - 0.3 * len(k)) / (0.4 * len(k))).clip(0, 1)) * 1.4  # the middle 40% bulges out
+    off = Skeleton.from_arrays(skel.xyz + (bump * skel.radius)[:, None] * np.array([0.0, 1.0, 0.0]), skel.radius, skel.parent)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        _, plain = mesh_to_tree(mesh, off, grid=(16, 16), recenter=False)
+        tree, moved = mesh_to_tree(mesh, off, grid=(16, 16), recenter=True)
+    assert moved.missed.sum() < 0.25 * plain.missed.sum()
+    assert moved.extra["recentered_rings"] > 0
+    assert outward(tree) > 0.95
+
+
+def split_tree_mesh(truth):
+    """Per-branch components (tree_to_mesh does not weld branches)."""
+    return tree_to_mesh(truth)
+
+
+def match_branches(result: TreeBatch, truth: TreeBatch) -> np.ndarray:
+    """For each result branch, the truth branch whose medial axis its ring centroids follow."""
+    a = result.medial_axis()[0].double().numpy()
+    b = truth.medial_axis()[0].double().numpy()
+    d = np.linalg.norm(a[:, None, :, None] - b[None, :, None, :], axis=-1).min(-1).mean(-1)  # (R, R')
+    return d.argmin(1)
+
+
+def arc_fraction(axis: np.ndarray, s: float) -> float:
+    seg = np.linalg.norm(np.diff(axis, axis=0), axis=1)
+    arc = np.concatenate([[0.0], np.cumsum(seg)])
+    return float(np.interp(s * (len(axis) - 1), np.arange(len(axis)), arc) / arc[-1])
+
+
+def test_parts_recover_the_branch_count_and_hierarchy(tmp_path):
+    truth = treegen.example_tree(grid=(40, 40), dtype=torch.float64)
+    mesh = split_tree_mesh(truth)
+    for source in (mesh, _scene_file(truth, tmp_path)):
+        tree, report = parts_to_tree(source, grid=(20, 20), dtype=torch.float64)
+        R = int(truth.mask.sum())
+        assert tree.num_slots == R and report.extra["parts"] == R
+        match = match_branches(tree, truth)
+        assert sorted(match.tolist()) == list(range(R))  # one-to-one
+        par, tpar = tree.parent[0].numpy(), truth.parent[0].numpy()
+        for k in range(R):
+            assert (par[k] < 0 and tpar[match[k]] < 0) or match[par[k]] == tpar[match[k]]
+        # s as an arc-length fraction of the parent, like the importer's
+        taxis = truth.medial_axis()[0].numpy()
+        for k in np.nonzero(par >= 0)[0]:
+            t = match[k]
+            assert abs(float(tree.s[0, k]) - arc_fraction(taxis[tpar[t]], float(truth.s[0, t]))) < 0.03
+        assert attached_exactly(tree) < 1e-12
+        assert outward(tree) > 0.99
+        assert representation_error(mesh, tree, samples=4000)["mean"] < 2e-3
+
+
+def _scene_file(truth, tmp_path):
+    """The same tree as a GLB scene with one geometry per branch."""
+    scene = trimesh.Scene()
+    mesh = tree_to_mesh(truth)
+    for b in np.unique(mesh.face_attributes["branch"]):
+        sub = mesh.submesh([np.nonzero(mesh.face_attributes["branch"] == b)[0]], append=True)
+        scene.add_geometry(sub, node_name=f"branch{b}")
+    path = tmp_path / "parts.glb"
+    scene.export(path)
+    return path
+
+
+def test_load_parts_errors(tmp_path):
+    with pytest.raises(FileNotFoundError, match="missing.glb: no such mesh file"):
+        load_parts(tmp_path / "missing.glb")
+    with pytest.raises(MeshImportError, match="no part with at least 50 triangles"):
+        load_parts(trimesh.creation.box(), min_faces=50)
+
+
+def test_real_neuron_converts_and_beats_the_baseline():
+    mesh = trimesh.load(NEURON_MESH)
+    skel = read_swc(NEURON_SWC)
+    assert skel.num_nodes > 4000 and len(mesh.vertices) > 6000
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # the decimated mesh misses part of the thin skeleton
+        tree, report = mesh_to_tree(mesh, skel, grid=(16, 16))
+    assert isinstance(tree, TreeBatch) and tree.num_slots > 300
+    assert report.missed.sum() < 0.5 * report.rays
+    assert attached_exactly(tree) < 1e-6 * float(np.linalg.norm(mesh.extents))
+    ours = representation_error(mesh, tree, samples=4000)
+    base = representation_error(mesh, skeleton_to_tree(skel, grid=(16, 16)), samples=4000)
+    assert ours["mean"] < base["mean"]
+
+
+def test_cli_convert_round_trips_and_writes_nothing_on_failure(tmp_path, capsys):
+    truth = y_tree(H=32, W=32)
+    mesh_path = tmp_path / "y.ply"
+    tree_to_mesh(truth).export(mesh_path)
+    swc = write_swc(tmp_path / "y.swc", tree_to_skeleton(truth))
+    out = tmp_path / "tube.npz"
+    assert main(["convert", str(swc), "--out", str(out), "--grid", "12", "10", "--json"]) == 0
+    payload = json.loads(capsys.readouterr().out)
+    assert payload["representation"] == "skeleton" and payload["grid"] == [12, 10]
+    loaded = treegen.load(out, dtype=torch.float64)
+    expected = skeleton_to_tree(swc, grid=(12, 10))
+    assert loaded.parent.tolist() == expected.parent.tolist()
+    torch.testing.assert_close(loaded.points, expected.points.double(), atol=1e-5, rtol=0)
+
+    out2 = tmp_path / "surface.npz"
+    assert main(["convert", str(mesh_path), "--skeleton", str(swc), "--out", str(out2), "--grid", "16", "16", "--error", "--json"]) == 0
+    payload = json.loads(capsys.readouterr().out)
+    assert payload["branches"] == treegen.load(out2).num_slots
+    assert payload["rays"]["rays"] == payload["branches"] * 256
+    assert 0 <= payload["error"]["mean"] < 0.01
+
+    out3 = tmp_path / "parts.npz"
+    assert main(["convert", str(mesh_path), "--parts", "--out", str(out3), "--grid", "8", "8"]) == 0
+    assert "3 branches" in capsys.readouterr().out
+
+    # failures: a skeleton far from the mesh, and bad option combinations; no file appears
+    far = Skeleton.from_arrays(read_swc(swc).xyz + 50.0, read_swc(swc).radius, read_swc(swc).parent)
+    far_swc = write_swc(tmp_path / "far.swc", far)
+    bad = tmp_path / "bad.npz"
+    assert main(["convert", str(mesh_path), "--skeleton", str(far_swc), "--out", str(bad)]) == 2
+    assert "the skeleton leaves the mesh" in capsys.readouterr().err
+    assert main(["convert", str(mesh_path), "--out", str(bad)]) == 2
+    assert "give its skeleton with --skeleton SWC, or --parts" in capsys.readouterr().err
+    assert main(["convert", str(swc), "--representation", "surface", "--out", str(bad)]) == 2
+    assert "--representation surface needs a mesh INPUT" in capsys.readouterr().err
+    assert main(["convert", str(tmp_path / "none.swc"), "--out", str(bad)]) == 2
+    assert "none.swc: no such input file" in capsys.readouterr().err
+    assert not bad.exists() and not list(tmp_path.glob(".bad.npz.*"))
