@@ -152,7 +152,7 @@ def test_gradcheck_srnf_and_inverse():
     surf = make_batch(1, seed=1, grid=(4, 5), nulls=False)
     pts = surf.points[0, :2].clone().requires_grad_(True)
     assert torch.autograd.gradcheck(G.srnf, (pts,), eps=1e-6, atol=1e-5)
-    tree = make_batch(1, seed=2, grid=(4, 5), nulls=False)
+    tree = treegen.example_tree(depth=2, children=2, grid=(4, 5), dtype=torch.float64)  # three branches
     t_u, t_v = tree.tangent()
     t_u = (t_u + 0.01 * torch.randn(t_u.shape, generator=g, dtype=t_u.dtype)).requires_grad_(True)
     t_v = t_v.clone().requires_grad_(True)
