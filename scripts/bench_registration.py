@@ -10,7 +10,9 @@ Prints three tables:
    source -> target -> source, trees in the unit sphere) over 16 pairs of one
    species, and over 16 synthetic ground-truth pairs (a tree and a rotated,
    sibling-permuted, reparameterised copy);
-3. geodesic length after / before registration over the same 16 pairs.
+3. geodesic length after / before registration over the same 16 pairs;
+4. the loss of the pruned (large-tree) matching against the exhaustive one
+   on the same pairs.
 """
 
 from __future__ import annotations
@@ -91,6 +93,21 @@ def _quality(pairs, label: str) -> None:
           f"median {statistics.median(ratios):.3f}, std {statistics.pstdev(ratios):.3f} (paper: 0.49)")
 
 
+def _strategy_loss(pairs) -> None:
+    from treegen.registration import register
+
+    rel, speed = [], []
+    for t1, t2 in pairs:
+        ex = register(t1, t2, strategy="exhaustive")
+        pr = register(t1, t2, strategy="pruned")
+        rel.append(pr.distance / ex.distance - 1.0)
+        speed.append(ex.seconds / max(pr.seconds, 1e-9))
+    print(f"\npruned (large-tree) matching against exhaustive, {len(pairs)} pairs small enough for both")
+    print(f"  distance increase: mean {100 * statistics.mean(rel):.2f}%, median {100 * statistics.median(rel):.2f}%, "
+          f"max {100 * max(rel):.2f}% (negative: pruned found a lower distance after reparameterisation)")
+    print(f"  exhaustive / pruned time: mean {statistics.mean(speed):.2f}x")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--sizes", type=int, nargs="*", default=list(SIZES), choices=list(SIZES))
@@ -117,6 +134,7 @@ def main() -> None:
     if args.pairs:
         _quality(_pairs(args.species, args.pairs, (32, 32)), f"random pairs of '{args.species}'")
         _quality(_synthetic_pairs(args.pairs), "synthetic ground truth (tree vs rotated, permuted, reparameterised copy)")
+        _strategy_loss(_pairs(args.species, args.pairs, (32, 32)))
 
 
 if __name__ == "__main__":
