@@ -49,3 +49,30 @@ def test_registered_trees_share_the_mean_layout(copies, result):
     assert reg.batch_size == len(items)
     assert torch.equal(reg.parent[0], reg.parent[-1])
     assert reg.num_slots >= result.mean.num_slots
+
+
+def test_an_interrupted_mean_resumes_with_the_same_result(copies, tmp_path):
+    from treegen.parallel import Checkpoint
+
+    _, items = copies
+    items = [t.to(dtype=torch.float32) for t in items]
+    full = karcher_mean(items, iterations=3, tol=0.0, progress=False)
+    ck = Checkpoint(tmp_path / "ck")
+    first = karcher_mean(items, iterations=1, tol=0.0, progress=False, checkpoint=ck)
+    assert ck.load_latest()[0] == 1
+    resumed = karcher_mean(items, iterations=3, tol=0.0, progress=False, checkpoint=ck)
+    assert resumed.energies[: len(first.energies)] == pytest.approx(first.energies)
+    assert resumed.energies == pytest.approx(full.energies, rel=1e-5)
+    assert torch.allclose(resumed.mean.points, full.mean.points, atol=1e-5)
+
+
+def test_a_process_backend_gives_the_same_mean(copies):
+    from treegen.parallel import get_backend
+
+    _, items = copies
+    items = items[:3]
+    here = karcher_mean(items, iterations=2, progress=False)
+    with get_backend("processes", workers=2) as backend:
+        there = karcher_mean(items, iterations=2, progress=False, backend=backend)
+    assert there.energies == pytest.approx(here.energies, rel=1e-6)
+    assert torch.allclose(there.mean.points, here.mean.points, atol=1e-8)

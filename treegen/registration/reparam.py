@@ -258,6 +258,7 @@ def _optimize_block(
     # along a near-cylinder) get steps as long as the strongly determined ones
     rms = g.square()
     lr = torch.full((P,), step, dtype=dtype, device=device)
+    done = torch.zeros(P, dtype=torch.bool, device=device)
     for _ in range(iterations):
         scaled = g_cur / (rms.sqrt() + 1e-12 * rms.sqrt().amax(1, keepdim=True) + 1e-30)
         direction = scaled / scaled.norm(dim=1, keepdim=True).clamp(min=1e-30)
@@ -267,13 +268,16 @@ def _optimize_block(
             e, low = energy(c)
             (g,) = torch.autograd.grad(e.sum(), c)
         e = e.detach()
-        accept = (low > det_min) & (e < e_cur)
+        accept = (low > det_min) & (e < e_cur) & ~done
         gain = torch.where(accept, (e_cur - e) / e0.clamp(min=1e-30), torch.zeros_like(e))
         coef = torch.where(accept[:, None], trial, coef)
         e_cur = torch.where(accept, e, e_cur)
         g_cur = torch.where(accept[:, None], g, g_cur)
         rms = torch.where(accept[:, None], 0.9 * rms + 0.1 * g.square(), rms)
         lr = torch.where(accept, lr * 1.3, lr * 0.5)
-        if not bool(((gain > tol) | (lr > step * 1e-2)).any()):
-            break  # no pair is still improving or still trying a sizeable step
+        # a pair that stopped improving and whose step has shrunk is frozen, so
+        # each pair's result does not depend on the others in the batch
+        done = done | ((gain <= tol) & (lr <= step * 1e-2))
+        if bool(done.all()):
+            break
     return coef, e_cur, e0
