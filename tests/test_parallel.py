@@ -1,0 +1,408 @@
+"""Backends, memory-mapped resumable distance matrices, lazy folders and checkpoints (treegen.parallel)."""
+
+from __future__ import annotations
+
+import functools
+import importlib.util
+import json
+import math
+import os
+import pickle
+import signal
+import subprocess
+import sys
+import textwrap
+import time
+import weakref
+
+import numpy as np
+import pytest
+import torch
+
+import treegen
+from treegen.data.species import generate_tree, generate_trees
+from treegen.datasets import TreeFolderDataset
+from treegen.io.trees import save
+from treegen.parallel import (
+    Checkpoint,
+    CheckpointError,
+    distance_matrix,
+    get_backend,
+    matrix_progress,
+    single_threaded,
+    using_backend,
+)
+from treegen.parallel import matrix as matrix_module
+from treegen.parallel.matrix import sidecar_path
+
+HAS_DASK = importlib.util.find_spec("dask") is not None and importlib.util.find_spec("distributed") is not None
+needs_dask = pytest.mark.skipif(not HAS_DASK, reason="dask/distributed not installed (pip install 'treegen[scale]')")
+
+
+def small_trees(n: int, seed: int = 0):
+    """``n`` herbs of at most 4 branches on an 8 x 8 grid (about 30 ms per registered pair)."""
+    return generate_trees("herb", n, seed, grid=(8, 8), max_branches=4)
+
+
+@pytest.fixture(scope="module")
+def folder(tmp_path_factory):
+    """Six one-tree files, and the items of their dataset as an in-memory list."""
+    path = tmp_path_factory.mktemp("trees")
+    for i in range(6):
+        save(path / f"tree_{i:02d}.npz", generate_tree("herb", 10 + i, grid=(8, 8), max_branches=3 + i % 2))
+    ds = TreeFolderDataset(path)
+    return path, [ds[i] for i in range(len(ds))]
+
+
+@pytest.fixture(scope="module")
+def reference(folder, tmp_path_factory):
+    """The in-process matrix of the folder's trees (block 2): what every backend must give."""
+    _, items = folder
+    return np.array(distance_matrix(items, tmp_path_factory.mktemp("ref") / "d.npy", block=2, progress=False))
+
+
+# ------------------------------------------------------------------ backends
+def test_matrix_equals_pair_loop(folder, tmp_path):
+    """One pair per registration batch: the matrix is the loop over pairs with ``treegen.distance``."""
+    _, items = folder
+    n = len(items)
+    loop = np.zeros((n, n))
+    with single_threaded():
+        for i in range(n):
+            for j in range(i + 1, n):
+                loop[i, j] = loop[j, i] = treegen.distance(items[i], items[j])
+    D = distance_matrix(items, tmp_path / "d.npy", block=4, pairs_per_batch=1, progress=False)
+    assert isinstance(D, np.memmap) and D.shape == (n, n) and D.dtype == np.float64
+    np.testing.assert_allclose(np.asarray(D), loop, rtol=0, atol=1e-12)
+    assert np.array_equal(D, D.T) and not np.diag(D).any()
+    # batches of pairs (register_pairs) agree with it to float32 rounding of the optimiser
+    batched = distance_matrix(items, tmp_path / "b.npy", block=4, progress=False)
+    np.testing.assert_allclose(np.asarray(batched), loop, rtol=1e-4, atol=1e-6)
+
+
+def test_processes_reads_folder_and_matches(folder, reference, tmp_path):
+    """Workers load their own trees from (file, index) references: the in-process matrix."""
+    path, _ = folder
+    with get_backend("processes", workers=2) as backend:
+        D = distance_matrix(TreeFolderDataset(path), tmp_path / "d.npy", block=2, backend=backend, progress=False)
+        # map: order kept, every task with one torch thread
+        assert backend.map(_threads_and_item, range(7), chunksize=3) == [(1, i) for i in range(7)]
+        # tensors come back by value: no file descriptor kept per received tensor
+        fds = len(os.listdir("/proc/self/fd")) if os.path.isdir("/proc/self/fd") else None
+        out = backend.map(_tensors, range(300), chunksize=10)
+        assert [float(t[0][0]) for t in out] == list(range(300))
+        if fds is not None:
+            assert len(os.listdir("/proc/self/fd")) - fds < 100
+    np.testing.assert_allclose(np.asarray(D), reference, rtol=0, atol=1e-9)
+
+
+@needs_dask
+def test_dask_local_cluster_matches(folder, reference, tmp_path):
+    path, items = folder
+    with get_backend({"name": "dask", "workers": 2}) as backend:
+        assert backend.name == "dask" and backend.workers == 2
+        D = distance_matrix(TreeFolderDataset(path), tmp_path / "d.npy", block=2, backend=backend, progress=False)
+        # a Karcher-style iteration: every tree registered onto one fixed tree
+        got = backend.map(functools.partial(treegen.distance, items[0]), items, progress="register")
+        assert backend.map(_threads_and_item, range(5), chunksize=2) == [(1, i) for i in range(5)]
+        with pytest.raises(ValueError, match="math domain error"):
+            backend.map(math.sqrt, [1.0, -1.0])
+    with get_backend("inprocess") as backend:
+        want = backend.map(functools.partial(treegen.distance, items[0]), items)
+    np.testing.assert_allclose(np.asarray(D), reference, rtol=0, atol=1e-9)
+    np.testing.assert_allclose(got, want, rtol=0, atol=1e-9)
+
+
+def _threads_and_item(item):
+    return torch.get_num_threads(), item
+
+
+def _tensors(item):
+    return [torch.full((4,), float(item)) for _ in range(10)]
+
+
+def test_inprocess_sets_one_thread_and_restores(folder):
+    _, items = folder
+    before = torch.get_num_threads()
+    torch.set_num_threads(2)
+    try:
+        with get_backend() as backend:
+            assert backend.map(_threads_and_item, "abc") == [(1, "a"), (1, "b"), (1, "c")]
+            got = backend.map(functools.partial(treegen.distance, items[0]), items[1:3])
+        assert torch.get_num_threads() == 2
+    finally:
+        torch.set_num_threads(before)
+    with single_threaded():
+        assert got == [treegen.distance(items[0], t) for t in items[1:3]]
+
+
+def test_map_errors_and_configs():
+    with get_backend({"name": "inprocess"}) as backend:
+        with pytest.raises(ValueError, match="math domain error"):
+            backend.map(math.sqrt, [4.0, -1.0])
+        with pytest.raises(ValueError, match="chunksize must be an integer >= 1, got 0"):
+            backend.map(math.sqrt, [1.0], chunksize=0)
+        with pytest.raises(TypeError, match="fn must be a callable"):
+            backend.map(3, [1.0])
+        assert get_backend(backend) is backend
+        with using_backend(backend) as same:  # a given backend is left open
+            assert same is backend
+        assert backend.map(math.sqrt, [9.0]) == [3.0]
+    with pytest.raises(RuntimeError, match="closed"):
+        backend.map(math.sqrt, [1.0])
+    with pytest.raises(ValueError, match=r"backend name must be one of .*'ray'"):
+        get_backend("ray")
+    with pytest.raises(ValueError, match="must have a 'name'"):
+        get_backend({"workers": 2})
+    with pytest.raises(ValueError, match="workers must be None or 1 for the inprocess backend, got 4"):
+        get_backend({"name": "inprocess", "workers": 4})
+    with pytest.raises(ValueError, match="workers must be an integer >= 1 or None, got 0"):
+        get_backend("processes", workers=0)
+    with pytest.raises(ValueError, match="context must be 'spawn' or 'forkserver'"):
+        get_backend("processes", workers=1, context="fork")
+    with pytest.raises(TypeError, match="unknown option for the processes backend"):
+        get_backend("processes", workers=1, colour="red")
+
+
+# ------------------------------------------------------- resumable matrices
+_KILLED_RUN = textwrap.dedent(
+    """
+    import sys, time
+    import treegen.parallel.matrix as M
+    from treegen.data.species import generate_trees
+
+    original = M.register_pairs
+
+    def slow(*args, **kwargs):  # leaves time to kill the run between blocks
+        out = original(*args, **kwargs)
+        time.sleep(0.25)
+        return out
+
+    M.register_pairs = slow
+    trees = generate_trees("herb", 8, 3, grid=(8, 8), max_branches=4)
+    M.distance_matrix(trees, sys.argv[1], block=2, progress=False)
+    """
+)
+
+
+def test_killed_run_resumes_to_the_uninterrupted_result(tmp_path):
+    out = tmp_path / "killed.npy"
+    proc = subprocess.Popen([sys.executable, "-c", _KILLED_RUN, str(out)])
+    try:
+        deadline = time.monotonic() + 120
+        state = None
+        while time.monotonic() < deadline and proc.poll() is None:
+            if sidecar_path(out).is_file():
+                state = matrix_progress(out)
+                if state["completed"] >= 1:
+                    break
+            time.sleep(0.01)
+        assert proc.poll() is None, "the run ended before it could be killed"
+        os.kill(proc.pid, signal.SIGKILL)
+    finally:
+        proc.wait()
+    # what the killed run left is valid: a .npy of the full shape and a readable sidecar
+    state = matrix_progress(out)
+    assert 1 <= state["completed"] < state["blocks"] == 10
+    left = np.lib.format.open_memmap(out, mode="r")
+    assert left.shape == (8, 8) and np.isnan(left).any()
+    del left
+
+    trees = small_trees(8, seed=3)
+    calls = []
+    original = matrix_module._block_task
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(matrix_module, "_block_task", lambda task: calls.append(1) or original(task))
+        resumed = np.array(distance_matrix(trees, out, block=2, progress=False))
+    assert len(calls) == state["blocks"] - state["completed"]  # only the missing blocks
+    fresh = np.array(distance_matrix(trees, tmp_path / "fresh.npy", block=2, progress=False))
+    np.testing.assert_allclose(resumed, fresh, rtol=0, atol=1e-9)
+    assert matrix_progress(out)["complete"]
+    assert not list(tmp_path.glob(".*.tmp"))  # what the kill left half-written was cleaned up
+
+
+def _blocks_of(n, block):
+    return matrix_module._blocks(n, block)
+
+
+def test_damaged_and_unrecorded_blocks_are_recomputed(tmp_path):
+    trees = small_trees(5, seed=1)
+    out = tmp_path / "d.npy"
+    full = np.array(distance_matrix(trees, out, block=2, progress=False))
+    blocks = _blocks_of(5, 2)
+    assert matrix_progress(out)["blocks"] == len(blocks) == 6
+
+    # (1) a block recorded as done whose values were lost (NaN in its mirror half)
+    mm = np.lib.format.open_memmap(out, mode="r+")
+    mm[2:4, 0:2] = np.nan  # mirror of block (0, 1)
+    # (2) a block written but not recorded, as when killed between flush and sidecar: stale values
+    mm[4:5, 2:4] = 123.0  # block (1, 2)
+    mm.flush()
+    del mm
+    record = matrix_module._read_sidecar(sidecar_path(out))
+    done = record.pop("done")
+    done[blocks.index((1, 2))] = False
+    matrix_module._write_sidecar(sidecar_path(out), {k: v for k, v in record.items() if k != "completed"}, done)
+
+    calls = []
+    original = matrix_module._block_task
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(matrix_module, "_block_task", lambda task: calls.append(1) or original(task))
+        again = np.array(distance_matrix(trees, out, block=2, progress=False))
+        assert len(calls) == 2
+        # a complete matrix is returned as it is
+        distance_matrix(trees, out, block=2, progress=False)
+        assert len(calls) == 2
+    np.testing.assert_allclose(again, full, rtol=0, atol=1e-12)
+
+
+def test_resume_refuses_another_computation_and_damaged_files(tmp_path):
+    trees = small_trees(3, seed=2)
+    out = tmp_path / "d.npy"
+    full = np.array(distance_matrix(trees, out, block=2, progress=False))
+    with pytest.raises(ValueError, match=r"records another computation \(options"):
+        distance_matrix(trees, out, block=2, progress=False, rotation="none")
+    with pytest.raises(ValueError, match=r"records another computation \(block"):
+        distance_matrix(trees, out, block=1, progress=False)
+    with pytest.raises(TypeError, match=r"unknown registration options \['lambda_q'\]"):
+        distance_matrix(trees, out, lambda_q=1.0)
+    with pytest.raises(ValueError, match="block must be an integer >= 1, got 0"):
+        distance_matrix(trees, out, block=0)
+    # a matrix file that is not an (n, n) float64 .npy any more: started again, with a warning
+    out.write_bytes(b"not a npy file")
+    with pytest.warns(UserWarning, match="starting the matrix again"):
+        again = np.array(distance_matrix(trees, out, block=2, progress=False))
+    np.testing.assert_allclose(again, full, rtol=0, atol=1e-12)
+    # a damaged sidecar is named with its line; resume=False starts again
+    text = sidecar_path(out).read_text()
+    sidecar_path(out).write_text(text[: len(text) // 2])
+    with pytest.raises(ValueError, match=r"d\.npy\.done\.json:\d+: .* not valid JSON"):
+        distance_matrix(trees, out, block=2, progress=False)
+    again = np.array(distance_matrix(trees, out, block=2, resume=False, progress=False, rotation="none"))
+    assert matrix_progress(out)["complete"] and again.shape == (3, 3)
+
+
+# -------------------------------------------------------------- lazy folders
+def _rss_bytes() -> int:
+    with open("/proc/self/statm") as f:
+        return int(f.read().split()[1]) * os.sysconf("SC_PAGE_SIZE")
+
+
+@pytest.mark.skipif(not os.path.exists("/proc/self/statm"), reason="needs /proc/self/statm (Linux) to read RSS")
+def test_folder_of_1000_trees_is_read_lazily_with_flat_memory(tmp_path):
+    shapes = [generate_tree("herb", k, grid=(4, 4), max_branches=2 + k % 2) for k in range(10)]
+    for i in range(1000):
+        t = shapes[i % 10]
+        save(tmp_path / f"t_{i:04d}.npz", t.with_points(t.points + 1e-3 * i))
+    loads = []
+    original = treegen.datasets.load
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(treegen.datasets, "load", lambda *a, **k: loads.append(1) or original(*a, **k))
+        ds = TreeFolderDataset(tmp_path)
+        assert len(ds) == 1000 and not loads  # construction reads headers only
+        alive = weakref.WeakSet()
+        areas = []
+        for i in range(100):  # warm up allocator and caches
+            areas.append(float(ds[i].srnf().square().sum()))
+        rss0 = _rss_bytes()
+        for i in range(100, 1000):
+            item = ds[i]
+            alive.add(item)
+            areas.append(float(item.srnf().square().sum()))
+            del item
+        growth = _rss_bytes() - rss0
+    assert len(loads) == 1000  # each file loaded once, when its item was asked for
+    assert len(alive) <= 2  # items are not kept by the dataset (at most its one-file cache)
+    assert growth < 50 * 2**20, f"RSS grew by {growth / 2**20:.1f} MiB while iterating"
+    assert all(np.isfinite(areas))
+
+
+# --------------------------------------------------------------- checkpoints
+def _state(k: int):
+    trees = small_trees(2, seed=k)
+    return {
+        "mean": trees,
+        "energies": torch.linspace(0, 1, 5, dtype=torch.float64) * k,
+        "grad": torch.arange(6, dtype=torch.bfloat16).reshape(2, 3),
+        "index": np.arange(4, dtype=np.int32) + k,
+        "iteration": k,
+        "step_size": 0.5 / (k + 1),
+        "converged": False,
+        "history": [1.0, 0.5, None],
+        "config": {"backend": {"name": "processes", "workers": 2}},
+        "scalar": np.float64(2.5),
+    }
+
+
+def _assert_state_equal(got, want):
+    assert set(got) == set(want)
+    for key, w in want.items():
+        g = got[key]
+        if isinstance(w, treegen.TreeBatch):
+            for a, b in zip((g.points, g.parent, g.s, g.mask), (w.points, w.parent, w.s, w.mask)):
+                assert torch.equal(a, b)
+        elif isinstance(w, torch.Tensor):
+            assert g.dtype == w.dtype and torch.equal(g, w)
+        elif isinstance(w, np.ndarray):
+            assert g.dtype == w.dtype and np.array_equal(g, w)
+        else:
+            assert g == w
+
+
+def test_checkpoint_round_trip_keeps_last_two(tmp_path):
+    ck = Checkpoint(tmp_path / "ck")
+    assert ck.load_latest() is None
+    for k in range(4):
+        ck.save(k, _state(k))
+    step, state = ck.load_latest()
+    assert step == 3 and ck.steps() == [2, 3]
+    _assert_state_equal(state, _state(3))
+    ck.save(3, _state(1))  # the same step saved again replaces it
+    step, state = ck.load_latest()
+    assert step == 3
+    _assert_state_equal(state, _state(1))
+    ck.clear()
+    assert ck.load_latest() is None and ck.steps() == []
+
+
+
+def test_checkpoint_failed_save_leaves_latest(tmp_path):
+    ck = Checkpoint(tmp_path / "ck")
+    ck.save(1, _state(1))
+    with pytest.raises(TypeError, match=r"state\['bad'\] must be a tensor, a numpy array, a TreeBatch"):
+        ck.save(2, {**_state(2), "bad": object()})
+    with pytest.raises(TypeError, match=r"state\['obj'\]: numpy arrays of dtype object"):
+        ck.save(2, {"obj": np.array([{}, 1], dtype=object)})
+
+    def broken(*args, **kwargs):  # fails half-way, after the arrays were written
+        raise OSError("disk full")
+
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(json, "dump", broken)
+        with pytest.raises(OSError, match="disk full"):
+            ck.save(2, _state(2))
+    step, state = ck.load_latest()
+    assert step == 1 and ck.steps() == [1]
+    _assert_state_equal(state, _state(1))
+    assert sorted(p.name for p in ck.folder.iterdir()) == ["latest", "step-000000000001"]
+    (ck.folder / "step-000000000001" / "state.json").write_text('{"format": ')
+    with pytest.raises(CheckpointError, match=r"state\.json:1: not valid JSON"):
+        ck.load_latest()
+
+
+def test_checkpoint_uses_no_pickle(tmp_path):
+    def refuse(*args, **kwargs):
+        raise AssertionError("pickle was used")
+
+    ck = Checkpoint(tmp_path / "ck")
+    with pytest.MonkeyPatch.context() as mp:
+        for name in ("dump", "dumps", "load", "loads"):
+            mp.setattr(pickle, name, refuse)
+        mp.setattr(pickle, "Pickler", refuse)
+        mp.setattr(pickle, "Unpickler", refuse)
+        ck.save(0, _state(0))
+        _assert_state_equal(ck.load_latest()[1], _state(0))
+    for npz in ck.folder.rglob("*.npz"):
+        with np.load(npz, allow_pickle=False) as archive:
+            for key in archive.files:
+                assert archive[key].dtype != object

@@ -1,0 +1,488 @@
+"""Backends that run one function over many items: in-process, local processes, Dask.
+
+A backend maps a picklable top-level function over picklable items and
+returns the results in item order::
+
+    from treegen.parallel import get_backend
+
+    with get_backend("processes", workers=4) as backend:
+        results = backend.map(fn, items, chunksize=4, progress="register")
+
+Every task runs with one torch thread (the worker processes are started
+that way and the in-process backend sets it around each call, restoring the
+caller's setting afterwards), so N workers use N cores, and floating-point
+reductions run in the same order whatever the backend: results are
+identical across backends, not merely close.
+
+Backends (:func:`get_backend`):
+
+* ``"inprocess"``: a plain loop in the calling process (no pickling).
+* ``"processes"``: :class:`concurrent.futures.ProcessPoolExecutor` with the
+  ``spawn`` (default) or ``forkserver`` start method: torch's thread pools
+  do not survive ``fork``.
+* ``"dask"``: :mod:`dask.distributed`; a ``LocalCluster`` of single-threaded
+  worker processes started here, or an existing scheduler
+  (``address="tcp://host:8786"``) for a real cluster. Tasks are retried
+  twice if a worker dies. Needs the ``scale`` extra (``dask``, ``distributed``),
+  imported only when this backend is made.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import itertools
+import logging
+import os
+import pickle
+from typing import Any, Callable, Iterable, Iterator
+
+import torch
+
+__all__ = [
+    "Backend",
+    "InProcessBackend",
+    "ProcessBackend",
+    "DaskBackend",
+    "BACKENDS",
+    "get_backend",
+    "using_backend",
+    "single_threaded",
+    "available_cpus",
+    "split_trees",
+]
+
+BACKENDS = ("inprocess", "processes", "dask")
+
+
+def available_cpus() -> int:
+    """Cores this process may run on (its CPU affinity where the OS reports it)."""
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except (AttributeError, OSError):
+        return max(1, os.cpu_count() or 1)
+
+
+@contextlib.contextmanager
+def single_threaded():
+    """Run the block with one torch intra-op thread, restoring the previous count afterwards.
+
+    The order of floating-point reductions in torch depends on the thread
+    count; every backend runs its tasks inside this, so their results agree
+    bit for bit.
+    """
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(before)
+
+
+def _init_worker() -> None:
+    """Initializer of every worker process: one torch thread; freed memory kept for reuse."""
+    torch.set_num_threads(1)
+    from ..runtime import tune_allocator
+
+    tune_allocator(256 << 20)  # per worker: N workers keep at most N x 256 MiB
+
+
+_WORKER_READY = False
+
+
+def _run_chunk_in_worker(fn: Callable, chunk: list) -> list:
+    """``_run_chunk`` in a worker that treegen did not start itself (dask): :func:`_init_worker` once first."""
+    global _WORKER_READY
+    if not _WORKER_READY:
+        _init_worker()
+        _WORKER_READY = True
+    return _run_chunk(fn, chunk)
+
+
+def _run_chunk(fn: Callable, chunk: list) -> list:
+    """Apply ``fn`` to each item of ``chunk`` with one torch thread (the task every backend runs)."""
+    with single_threaded():
+        return [fn(item) for item in chunk]
+
+
+def _run_pickled(payload: bytes) -> bytes:
+    """``_run_chunk`` on a plain-pickled ``(fn, chunk)``, its results plain-pickled back.
+
+    The process pool would otherwise send tensors through torch's
+    shared-memory reductions, which keep one open file descriptor per
+    received tensor: a few thousand results exhaust the usual limit of 1024.
+    """
+    fn, chunk = pickle.loads(payload)
+    return pickle.dumps(_run_chunk(fn, chunk), protocol=pickle.HIGHEST_PROTOCOL)
+
+
+def split_trees(trees) -> list:
+    """The trees of a ``TreeBatch`` (or a list of them) as ``B = 1`` batches that own their memory.
+
+    ``trees[i]`` is a view, and pickling a view sends the storage of the
+    whole batch: split a batch with this before handing its trees to
+    :meth:`Backend.map`, so each task carries one tree.
+
+    Returns:
+        list of ``TreeBatch`` with ``B = 1`` (``points (1, N, H, W, 3)``, the batch's slot count ``N``).
+    """
+    from ..structures import TreeBatch
+
+    batches = [trees] if isinstance(trees, TreeBatch) else list(trees)
+    out = []
+    for k, b in enumerate(batches):
+        if not isinstance(b, TreeBatch):
+            raise TypeError(f"trees[{k}] must be a TreeBatch, got {type(b).__name__}")
+        for i in range(b.batch_size):
+            out.append(TreeBatch(b.points[i : i + 1].clone(), b.parent[i : i + 1].clone(), b.s[i : i + 1].clone(),
+                                 b.mask[i : i + 1].clone(), validate=False))
+    return out
+
+
+def _check_fn(fn) -> None:
+    if not callable(fn):
+        raise TypeError(f"fn must be a callable (a picklable top-level function), got {type(fn).__name__}")
+
+
+def _check_positive(name: str, value, allow_none: bool = False) -> None:
+    if allow_none and value is None:
+        return
+    if not isinstance(value, int) or isinstance(value, bool) or value < 1:
+        raise ValueError(f"{name} must be an integer >= 1{' or None' if allow_none else ''}, got {value!r}")
+
+
+def _chunks(items: Iterable, chunksize: int) -> Iterator[tuple[int, list]]:
+    """``(index of the first item, list of up to chunksize items)``, lazily."""
+    it = iter(items)
+    start = 0
+    while True:
+        chunk = list(itertools.islice(it, chunksize))
+        if not chunk:
+            return
+        yield start, chunk
+        start += len(chunk)
+
+
+class Backend:
+    """Runs a function over items; subclasses implement :meth:`_submit_chunks`.
+
+    Attributes:
+        name: ``"inprocess"``, ``"processes"`` or ``"dask"``.
+        workers: number of tasks run at the same time.
+    """
+
+    name = "base"
+
+    def __init__(self, workers: int):
+        self.workers = int(workers)
+        self._closed = False
+
+    # -- the two entry points -------------------------------------------------
+    def map(self, fn: Callable[[Any], Any], items: Iterable, *, chunksize: int = 1, progress: str | bool | None = None) -> list:
+        """``[fn(item) for item in items]``, run on the backend's workers, in item order.
+
+        Args:
+            fn: a picklable top-level function (or a ``functools.partial`` of
+                one with picklable arguments) of one item.
+            items: picklable items (``TreeBatch`` holds plain tensors, so it is
+                one; split batches with :func:`split_trees`, a view of a batch
+                would carry the whole batch's memory).
+            chunksize: items sent to a worker per task (fewer, larger messages
+                for cheap items; the result does not depend on it).
+            progress: ``None``/``False`` for no bar; a string (the bar's label)
+                or ``True`` for a tqdm bar over items.
+
+        Returns:
+            list of the results, ``len(items)`` long, in the order of ``items``.
+
+        Raises:
+            the first exception raised by ``fn`` (remaining tasks are cancelled).
+        """
+        items = list(items)
+        out: list = [None] * len(items)
+        bar = _bar(progress, len(items), "item")
+        try:
+            for index, result in self.imap_unordered(fn, items, chunksize=chunksize):
+                out[index] = result
+                if bar is not None:
+                    bar.update(1)
+        finally:
+            if bar is not None:
+                bar.close()
+        return out
+
+    def imap_unordered(self, fn: Callable[[Any], Any], items: Iterable, *, chunksize: int = 1,
+                       window: int | None = None) -> Iterator[tuple[int, Any]]:
+        """Yield ``(index, fn(items[index]))`` as tasks complete, in completion order.
+
+        ``items`` is consumed lazily: at most ``window`` tasks (of ``chunksize``
+        items each; default ``2 * workers``) are submitted and not yet
+        yielded, so a generator of large items is never materialised.
+        """
+        _check_fn(fn)
+        _check_positive("chunksize", chunksize)
+        _check_positive("window", window, allow_none=True)
+        if self._closed:
+            raise RuntimeError(f"the {self.name} backend is closed; make a new one with get_backend({self.name!r})")
+        window = window or 2 * self.workers
+        for start, results in self._submit_chunks(fn, _chunks(items, chunksize), window):
+            for k, r in enumerate(results):
+                yield start + k, r
+
+    def _submit_chunks(self, fn, chunks: Iterator[tuple[int, list]], window: int) -> Iterator[tuple[int, list]]:
+        raise NotImplementedError
+
+    # -- life cycle -------------------------------------------------------------
+    def close(self) -> None:
+        """Stop the workers (idempotent)."""
+        self._closed = True
+
+    def __enter__(self) -> "Backend":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    def __repr__(self) -> str:
+        return f"{type(self).__name__}(workers={self.workers})"
+
+    def describe(self) -> dict:
+        """JSON-ready summary (name, workers)."""
+        return {"name": self.name, "workers": self.workers}
+
+
+def _bar(progress, total: int, unit: str):
+    if progress is None or progress is False:
+        return None
+    from tqdm.auto import tqdm
+
+    return tqdm(total=total, desc=progress if isinstance(progress, str) else "tasks", unit=unit)
+
+
+class InProcessBackend(Backend):
+    """Runs the tasks one after the other in the calling process (nothing is pickled)."""
+
+    name = "inprocess"
+
+    def __init__(self):
+        super().__init__(1)
+
+    def _submit_chunks(self, fn, chunks, window):
+        for start, chunk in chunks:
+            yield start, _run_chunk(fn, chunk)
+
+
+class ProcessBackend(Backend):
+    """A pool of ``workers`` local processes, each with one torch thread.
+
+    Args:
+        workers: number of processes (default: the cores available).
+        context: multiprocessing start method, ``"spawn"`` (default, every
+            platform) or ``"forkserver"`` (POSIX; faster to start workers).
+            ``fork`` is refused: a forked torch thread pool can deadlock.
+    """
+
+    name = "processes"
+
+    def __init__(self, workers: int | None = None, context: str = "spawn"):
+        import multiprocessing
+        from concurrent.futures import ProcessPoolExecutor
+
+        _check_positive("workers", workers, allow_none=True)
+        if context not in ("spawn", "forkserver"):
+            raise ValueError(f"context must be 'spawn' or 'forkserver' (torch and fork do not mix), got {context!r}")
+        super().__init__(workers or available_cpus())
+        self.context = context
+        self._pool = ProcessPoolExecutor(
+            max_workers=self.workers, mp_context=multiprocessing.get_context(context), initializer=_init_worker
+        )
+
+    def _submit_chunks(self, fn, chunks, window):
+        from concurrent.futures import FIRST_COMPLETED, wait
+
+        pending: dict = {}
+        try:
+            while True:
+                for start, chunk in itertools.islice(chunks, window - len(pending)):
+                    payload = pickle.dumps((fn, chunk), protocol=pickle.HIGHEST_PROTOCOL)
+                    pending[self._pool.submit(_run_pickled, payload)] = start
+                if not pending:
+                    return
+                done, _ = wait(pending, return_when=FIRST_COMPLETED)
+                for future in sorted(done, key=pending.get):
+                    start = pending.pop(future)
+                    yield start, pickle.loads(future.result())
+        finally:  # an error, or the consumer stopped early: drop what has not started
+            for future in pending:
+                future.cancel()
+
+    def close(self) -> None:
+        if not self._closed:
+            self._pool.shutdown(wait=True, cancel_futures=True)
+        super().close()
+
+    def describe(self) -> dict:
+        return {**super().describe(), "context": self.context}
+
+
+class DaskBackend(Backend):
+    """Tasks on a :mod:`dask.distributed` cluster.
+
+    Without ``address``, starts a ``LocalCluster`` of ``workers`` processes
+    with one thread each (closed by :meth:`close`); with ``address``
+    (``"tcp://host:8786"``), connects to that scheduler and leaves its
+    cluster running on close. Each task is retried ``retries`` times (a
+    worker that dies, or an exception in ``fn``), then its error is raised.
+
+    Args:
+        workers: processes of the local cluster (default: the cores
+            available); with ``address``, only sizes the submission window
+            (default: the cluster's worker threads).
+        address: scheduler address of an existing cluster.
+        retries: retries per task (default 2).
+        memory_limit: per-worker limit of the local cluster (dask's syntax,
+            e.g. ``"4GiB"``; default: dask's, the machine's memory / workers).
+        dashboard: serve dask's dashboard (``":8787"``) from the local
+            cluster; off by default (no port to collide with).
+    """
+
+    name = "dask"
+
+    def __init__(self, workers: int | None = None, address: str | None = None, retries: int = 2,
+                 memory_limit: str | int | None = None, dashboard: str | None = None):
+        try:
+            from dask.distributed import Client, LocalCluster
+        except ImportError as exc:
+            raise ImportError(
+                "the dask backend needs dask and distributed: pip install 'treegen[scale]'"
+            ) from exc
+        _check_positive("workers", workers, allow_none=True)
+        if not isinstance(retries, int) or isinstance(retries, bool) or retries < 0:
+            raise ValueError(f"retries must be an integer >= 0, got {retries!r}")
+        self.retries = retries
+        self.address = address
+        self._cluster = None
+        if address is None:
+            kw = {} if memory_limit is None else {"memory_limit": memory_limit}
+            self._cluster = LocalCluster(
+                n_workers=workers or available_cpus(),
+                threads_per_worker=1,
+                processes=True,
+                dashboard_address=dashboard,
+                silence_logs=logging.ERROR,
+                **kw,
+            )
+            self._client = Client(self._cluster)
+        else:
+            if not isinstance(address, str):
+                raise TypeError(f"address must be a scheduler address string like 'tcp://host:8786', got {address!r}")
+            self._client = Client(address)
+        if address is None:
+            size = len(self._cluster.workers)
+        else:  # the window of a remote cluster follows its size
+            size = workers or max(1, sum(w["nthreads"] for w in self._client.scheduler_info()["workers"].values()))
+        super().__init__(size)
+
+    @property
+    def client(self):
+        """The ``distributed.Client``."""
+        return self._client
+
+    def _submit_chunks(self, fn, chunks, window):
+        from dask.distributed import as_completed
+
+        submit = self._client.submit
+        pending: dict = {}  # key -> (future, index of its first item)
+        # fn (and what a partial binds, e.g. the current mean tree) goes to each worker once, not with every task
+        [fn_future] = self._client.scatter([fn], broadcast=True, hash=False)
+
+        def more(n):
+            for start, chunk in itertools.islice(chunks, n):
+                future = submit(_run_chunk_in_worker, fn_future, chunk, retries=self.retries, pure=False)
+                pending[future.key] = (future, start)
+                yield future
+
+        queue = as_completed(list(more(window)))
+        try:
+            for future in queue:
+                _, start = pending.pop(future.key)
+                result = future.result()  # raises the task's error after its retries
+                future.release()
+                for new in more(1):
+                    queue.add(new)
+                yield start, result
+        finally:  # an error, or the consumer stopped early
+            if pending:
+                self._client.cancel([f for f, _ in pending.values()])
+            fn_future.release()
+
+    def close(self) -> None:
+        if not self._closed:
+            self._client.close()
+            if self._cluster is not None:
+                self._cluster.close()
+        super().close()
+
+    def describe(self) -> dict:
+        return {**super().describe(), "address": self.address or self._client.scheduler.address}
+
+
+def get_backend(name: "str | dict | Backend | None" = "inprocess", workers: int | None = None, **kw) -> Backend:
+    """Make a backend from a name or from a config mapping.
+
+    Args:
+        name: ``"inprocess"``, ``"processes"`` or ``"dask"``; or a config dict
+            ``{"name": ..., "workers": ..., **options}`` (the ``backend:`` key
+            of a config file); or a :class:`Backend`, returned as it is; or
+            ``None`` (in-process).
+        workers: number of workers (``processes``/``dask``; default: the
+            cores available; ``inprocess`` accepts only ``None`` or 1).
+        **kw: options of the backend's class: ``context`` (processes);
+            ``address``, ``retries``, ``memory_limit``, ``dashboard`` (dask).
+
+    Returns:
+        a :class:`Backend`; close it (or use it as a context manager).
+    """
+    if isinstance(name, Backend):
+        if workers is not None or kw:
+            raise ValueError("workers and options cannot be given with a Backend instance; it is already configured")
+        return name
+    if name is None:
+        name = "inprocess"
+    if isinstance(name, dict):
+        config = dict(name)
+        if "name" not in config:
+            raise ValueError(f"a backend config must have a 'name' (one of {BACKENDS}), got keys {sorted(config)}")
+        name = config.pop("name")
+        if workers is None:
+            workers = config.pop("workers", None)
+        else:
+            config.pop("workers", None)
+        kw = {**config, **kw}
+    if name not in BACKENDS:
+        raise ValueError(f"backend name must be one of {BACKENDS}, got {name!r}")
+    if name == "inprocess":
+        if workers not in (None, 1):
+            raise ValueError(f"workers must be None or 1 for the inprocess backend, got {workers!r}")
+        if kw:
+            raise TypeError(f"the inprocess backend takes no options, got {sorted(kw)}")
+        return InProcessBackend()
+    cls = ProcessBackend if name == "processes" else DaskBackend
+    try:
+        return cls(workers=workers, **kw)
+    except TypeError as exc:
+        if "unexpected keyword" in str(exc):
+            raise TypeError(f"unknown option for the {name} backend: {exc}") from None
+        raise
+
+
+@contextlib.contextmanager
+def using_backend(backend: "str | dict | Backend | None" = None):
+    """A backend for the duration of the block: made (and closed) here from a name
+    or config, or a given :class:`Backend` used as is and left open for its owner."""
+    owned = not isinstance(backend, Backend)
+    b = get_backend(backend)
+    try:
+        yield b
+    finally:
+        if owned:
+            b.close()

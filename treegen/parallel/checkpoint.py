@@ -1,0 +1,291 @@
+"""Checkpoints of iterative computations (Karcher means, long fits): atomic, pickle-free, last two kept.
+
+Layout of a checkpoint folder::
+
+    latest                   {"step": 12, "folder": "step-000000000012", "previous": "step-000000000011"}
+    step-000000000011/       the step before (kept, in case the latest is damaged)
+    step-000000000012/
+        state.json           JSON values, and the kind of every key
+        arrays.npz           tensors and numpy arrays (np.savez, loaded with allow_pickle=False)
+        tree-0.npz ...       TreeBatch values (treegen.io.trees.save)
+
+:meth:`Checkpoint.save` writes all files of a step into a temporary folder,
+renames it into place (``os.replace``), then replaces the ``latest``
+pointer; the pointer is the commit, so a failure (an exception, a killed
+process) at any moment leaves the previous latest step loadable. One
+process writes to a folder at a time.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import os
+import re
+import shutil
+import tempfile
+import zipfile
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from .._atomic import atomic_write
+from ..structures import TreeBatch
+
+__all__ = ["Checkpoint", "CheckpointError"]
+
+FORMAT = "treegen-checkpoint"
+VERSION = 1
+_STEP = re.compile(r"^step-(\d{12})$")
+_KEEP = 2
+
+
+class CheckpointError(ValueError):
+    """A checkpoint file is missing or malformed (the message names it)."""
+
+
+def _is_json(value) -> bool:
+    if value is None or isinstance(value, (bool, int, str)):
+        return True
+    if isinstance(value, float):
+        return True  # NaN and infinities are written as JSON's NaN/Infinity extension, read back by json
+    if isinstance(value, (list, tuple)):
+        return all(_is_json(v) for v in value)
+    if isinstance(value, dict):
+        return all(isinstance(k, str) and _is_json(v) for k, v in value.items())
+    return False
+
+
+def _fsync_dir(path: Path) -> None:
+    with contextlib.suppress(OSError):  # not every platform can open a folder
+        fd = os.open(path, os.O_RDONLY)
+        try:
+            os.fsync(fd)
+        finally:
+            os.close(fd)
+
+
+class Checkpoint:
+    """Snapshots ``(step, state)`` in ``folder``.
+
+    ``state`` maps string keys to values of these kinds (top level):
+
+    * ``torch.Tensor`` (any device, loaded on the CPU; ``requires_grad`` is
+      not kept; ``bfloat16`` round-trips through float32),
+    * ``numpy.ndarray`` (numeric or bool; object arrays are refused),
+    * :class:`~treegen.TreeBatch` (saved as a tree file: float32 points),
+    * JSON values: ``None``, bool, int, float, str, and lists/dicts of them
+      (tuples come back as lists; numpy scalars come back as Python scalars).
+
+    Nothing is pickled: arrays go to ``.npz`` loaded with ``allow_pickle=False``,
+    the rest to JSON.
+
+    Args:
+        folder: the checkpoint folder (created on the first save).
+        keep: steps kept, the latest and the ones saved before it (default 2).
+    """
+
+    def __init__(self, folder, keep: int = _KEEP):
+        if not isinstance(keep, int) or isinstance(keep, bool) or keep < 1:
+            raise ValueError(f"keep must be an integer >= 1, got {keep!r}")
+        self.folder = Path(folder)
+        self.keep = keep
+
+    @property
+    def _pointer(self) -> Path:
+        return self.folder / "latest"
+
+    def __repr__(self) -> str:
+        return f"Checkpoint({str(self.folder)!r})"
+
+    # ---------------------------------------------------------------- writing
+    def save(self, step: int, state: dict) -> Path:
+        """Write ``state`` as step ``step`` and make it the latest; returns the step's folder.
+
+        Raises:
+            TypeError: a key is not a string, or a value is of a kind not listed above
+                (the message names the key); nothing is written then.
+            ValueError: ``step`` is not an integer ``>= 0``.
+        """
+        if not isinstance(step, (int, np.integer)) or isinstance(step, bool) or step < 0:
+            raise ValueError(f"step must be an integer >= 0, got {step!r}")
+        if not isinstance(state, dict):
+            raise TypeError(f"state must be a dict of str keys, got {type(state).__name__}")
+        step = int(step)
+        kinds, values, arrays, trees = {}, {}, {}, {}
+        for key, value in state.items():
+            if not isinstance(key, str):
+                raise TypeError(f"state keys must be strings, got {key!r} ({type(key).__name__})")
+            if isinstance(value, TreeBatch):
+                kinds[key] = {"kind": "trees", "file": f"tree-{len(trees)}.npz"}
+                trees[kinds[key]["file"]] = value
+            elif isinstance(value, torch.Tensor):
+                t = value.detach().cpu()
+                dtype = str(t.dtype).removeprefix("torch.")
+                if t.dtype == torch.bfloat16:  # numpy has no bfloat16; float32 holds it exactly
+                    t = t.to(torch.float32)
+                try:
+                    a = t.numpy()
+                except TypeError as exc:
+                    raise TypeError(f"state[{key!r}]: tensors of dtype {dtype} cannot be saved ({exc})") from None
+                kinds[key] = {"kind": "tensor", "array": f"a{len(arrays)}", "dtype": dtype}
+                arrays[kinds[key]["array"]] = a
+            elif isinstance(value, np.ndarray):
+                if value.dtype.hasobject or value.dtype.kind not in "biufcSU":
+                    raise TypeError(
+                        f"state[{key!r}]: numpy arrays of dtype {value.dtype} cannot be saved without pickle; "
+                        "use a numeric, bool or string array"
+                    )
+                kinds[key] = {"kind": "ndarray", "array": f"a{len(arrays)}"}
+                arrays[kinds[key]["array"]] = value
+            elif isinstance(value, np.generic) and not isinstance(value, np.object_):
+                kinds[key] = {"kind": "json"}
+                values[key] = value.item()
+            elif _is_json(value):
+                kinds[key] = {"kind": "json"}
+                values[key] = value
+            else:
+                raise TypeError(
+                    f"state[{key!r}] must be a tensor, a numpy array, a TreeBatch or a JSON value "
+                    f"(None, bool, int, float, str, lists and dicts of them), got {type(value).__name__}"
+                )
+        record = {"format": FORMAT, "version": VERSION, "step": step, "keys": kinds, "values": values}
+
+        self.folder.mkdir(parents=True, exist_ok=True)
+        self._remove_temporaries()
+        name = f"step-{step:012d}"
+        tmp = Path(tempfile.mkdtemp(prefix=f".tmp-{name}-", dir=self.folder))
+        final, old = self.folder / name, None
+        try:
+            with atomic_write(tmp / "arrays.npz") as f:
+                np.savez(f, allow_pickle=False, **arrays)
+            if trees:
+                from ..io.trees import save as save_trees
+
+                for file, value in trees.items():
+                    save_trees(tmp / file, value)
+            with atomic_write(tmp / "state.json", "w") as f:
+                json.dump(record, f, indent=1, sort_keys=True)
+            _fsync_dir(tmp)
+            if final.exists():  # the same step saved again: move the old copy aside first
+                old = Path(tempfile.mkdtemp(prefix=f".old-{name}-", dir=self.folder))
+                os.replace(final, old / name)
+            os.replace(tmp, final)
+            _fsync_dir(self.folder)
+        except BaseException:
+            shutil.rmtree(tmp, ignore_errors=True)
+            if old is not None and not final.exists():  # put the old copy back
+                os.replace(old / name, final)
+            raise
+        previous = self._read_pointer()
+        history = [name] + [h for h in (previous or {}).get("history", []) if h != name]
+        pointer = {"format": FORMAT, "step": step, "folder": name, "history": history[: self.keep]}
+        with atomic_write(self._pointer, "w") as f:
+            json.dump(pointer, f, indent=1, sort_keys=True)
+        if old is not None:
+            shutil.rmtree(old, ignore_errors=True)
+        self._prune(set(pointer["history"]))
+        return final
+
+    def _remove_temporaries(self) -> None:
+        """Drop what an interrupted save left (restoring a step it had moved aside)."""
+        for p in self.folder.glob(".tmp-step-*"):
+            shutil.rmtree(p, ignore_errors=True)
+        for p in self.folder.glob(".old-step-*"):
+            for inner in p.iterdir():
+                if _STEP.match(inner.name) and not (self.folder / inner.name).exists():
+                    os.replace(inner, self.folder / inner.name)
+            shutil.rmtree(p, ignore_errors=True)
+
+    def _prune(self, keep: set[str]) -> None:
+        for p in self.folder.iterdir():
+            if _STEP.match(p.name) and p.name not in keep and p.is_dir():
+                shutil.rmtree(p, ignore_errors=True)
+
+    # ---------------------------------------------------------------- reading
+    def _read_pointer(self) -> dict | None:
+        if not self._pointer.is_file():
+            return None
+        try:
+            with open(self._pointer, encoding="utf-8") as f:
+                pointer = json.load(f)
+        except json.JSONDecodeError as exc:
+            raise CheckpointError(f"{self._pointer}:{exc.lineno}: not valid JSON ({exc.msg})") from exc
+        if not isinstance(pointer, dict) or pointer.get("format") != FORMAT or not _STEP.match(str(pointer.get("folder"))):
+            raise CheckpointError(f"{self._pointer}:1: not a treegen checkpoint pointer")
+        pointer.setdefault("history", [pointer["folder"]])
+        return pointer
+
+    def steps(self) -> list[int]:
+        """Steps on disk, oldest first (the latest is :meth:`load_latest`'s)."""
+        if not self.folder.is_dir():
+            return []
+        return sorted(int(m.group(1)) for p in self.folder.iterdir() if (m := _STEP.match(p.name)))
+
+    def load_latest(self) -> tuple[int, dict] | None:
+        """``(step, state)`` of the latest completed save, or ``None`` when there is none.
+
+        Tensors come back on the CPU with their dtype; ``TreeBatch`` values as
+        loaded by :func:`treegen.io.trees.load` (float32).
+
+        Raises:
+            CheckpointError: a file of the latest step is missing or malformed (named).
+        """
+        pointer = self._read_pointer()
+        if pointer is None:
+            return None
+        return self._load(self.folder / pointer["folder"])
+
+    def _load(self, folder: Path) -> tuple[int, dict]:
+        path = folder / "state.json"
+        if not path.is_file():
+            raise CheckpointError(f"{path}: missing (the checkpoint's latest step is incomplete)")
+        try:
+            with open(path, encoding="utf-8") as f:
+                record = json.load(f)
+        except json.JSONDecodeError as exc:
+            raise CheckpointError(f"{path}:{exc.lineno}: not valid JSON ({exc.msg})") from exc
+        if not isinstance(record, dict) or record.get("format") != FORMAT:
+            raise CheckpointError(f"{path}:1: not a treegen checkpoint (format must be {FORMAT!r})")
+        if record.get("version") != VERSION:
+            raise CheckpointError(f"{path}:1: unknown version {record.get('version')!r} (this treegen reads {VERSION})")
+        apath = folder / "arrays.npz"
+        try:
+            archive = np.load(apath, allow_pickle=False)
+        except (OSError, ValueError, zipfile.BadZipFile) as exc:
+            raise CheckpointError(f"{apath}: not a readable .npz ({exc})") from exc
+        state = {}
+        with archive:
+            for key, info in record["keys"].items():
+                kind = info.get("kind")
+                if kind == "json":
+                    state[key] = record["values"][key]
+                elif kind in ("tensor", "ndarray"):
+                    try:
+                        a = archive[info["array"]]
+                    except (KeyError, ValueError) as exc:
+                        raise CheckpointError(f"{apath}: array of key {key!r} missing or unreadable ({exc})") from exc
+                    if kind == "ndarray":
+                        state[key] = a
+                    else:
+                        dtype = getattr(torch, info["dtype"], None)
+                        if not isinstance(dtype, torch.dtype):
+                            raise CheckpointError(f"{path}:1: unknown tensor dtype {info['dtype']!r} of key {key!r}")
+                        state[key] = torch.from_numpy(np.array(a)).to(dtype)
+                elif kind == "trees":
+                    from ..io.trees import load as load_trees
+
+                    state[key] = load_trees(folder / info["file"])
+                else:
+                    raise CheckpointError(f"{path}:1: unknown kind {kind!r} of key {key!r}")
+        return int(record["step"]), state
+
+    # --------------------------------------------------------------- clearing
+    def clear(self) -> None:
+        """Remove every step, temporary folder and the ``latest`` pointer (other files are left)."""
+        if not self.folder.is_dir():
+            return
+        self._pointer.unlink(missing_ok=True)
+        self._remove_temporaries()
+        self._prune(set())
