@@ -31,6 +31,7 @@ def test_fit_writes_a_run_and_sample_reads_it(tmp_path, capsys):
     for name in ("model.npz", "mean.npz", "registered.npz", "summary.json", "config.yaml"):
         assert (run / name).is_file(), name
     assert list((run / "tensorboard").iterdir())
+    assert list((run / "checkpoint").iterdir())  # the Karcher iterations, for a resumed fit
     e = summary["karcher_energies"]
     assert all(b <= a + 1e-9 for a, b in zip(e, e[1:]))
     registered = treegen.load(run / "registered.npz")

@@ -11,6 +11,7 @@ registered tangent fields and writes a run folder::
     RUN/summary.json      energies, explained variance, description length, timings
     RUN/previews/         mean.png, modes.png (three modes, -1.5..+1.5 sigma), samples.png
     RUN/tensorboard/      Karcher energy per iteration, explained variance, the previews
+    RUN/checkpoint/       the Karcher mean after each iteration: a killed fit resumes from it
 """
 
 from __future__ import annotations
@@ -161,8 +162,14 @@ def run_fit(cfg: dict, out: Path | None = None, progress: bool = True) -> dict:
         backend = get_backend(cfg["backend"])
     reg = dict(cfg["weights"], **cfg["registration"])
     try:
+        # a killed fit resumes from its last completed Karcher iteration; the
+        # folder is keyed by everything the mean depends on, so another config starts afresh
+        import hashlib
+
+        key = {k: cfg[k] for k in ("data", "grid", "weights", "registration", "karcher")}
+        digest = hashlib.sha256(json.dumps(key, sort_keys=True).encode()).hexdigest()[:16]
         km = karcher_mean(trees, iterations=cfg["karcher"]["iterations"], tol=cfg["karcher"]["tol"],
-                          backend=backend, progress=progress, **reg)
+                          backend=backend, progress=progress, checkpoint=out / "checkpoint" / digest, **reg)
     finally:
         if backend is not None:
             backend.close()
