@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import argparse
 import functools
+import hashlib
 import shutil
 import tempfile
 import time
@@ -38,6 +39,16 @@ from treegen.registration import register
 from treegen.runtime import tune_allocator
 
 MATRIX_OPTIONS = {"rotation": "none", "reparam": False}
+
+
+def source_digest() -> str:
+    """Digest of treegen's sources: workers started later import the files as they are then."""
+    import treegen
+
+    h = hashlib.sha256()
+    for path in sorted(Path(treegen.__file__).parent.rglob("*.py")):
+        h.update(path.read_bytes())
+    return h.hexdigest()
 
 
 def run(spec: dict, trees, items, block: int, folder: Path, reference):
@@ -80,6 +91,7 @@ def main():
           f"grid {args.grid[0]}x{args.grid[1]}; {available_cpus()} cores available")
     print(f"# matrix: {pairs} pairs, block {args.block}, options {MATRIX_OPTIONS}; "
           f"karcher iteration: {args.n} full registrations onto tree 0")
+    digest = source_digest()
     folder = Path(tempfile.mkdtemp(prefix="bench_scale_"))
     try:
         base, reference = run({"name": "inprocess"}, trees, items, args.block, folder, None)
@@ -102,6 +114,9 @@ def main():
                 row(name, w, r, one)
     finally:
         shutil.rmtree(folder, ignore_errors=True)
+    if source_digest() != digest:
+        print("# warning: treegen's sources changed during the run; workers started after the change ran the new "
+              "code, so differences in the last column may come from that")
     if max(args.workers) > available_cpus():
         print(f"# note: only {available_cpus()} cores here; rows with more workers than cores cannot be faster")
 

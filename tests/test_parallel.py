@@ -406,3 +406,13 @@ def test_checkpoint_uses_no_pickle(tmp_path):
         with np.load(npz, allow_pickle=False) as archive:
             for key in archive.files:
                 assert archive[key].dtype != object
+
+
+def test_pairwise_distances_on_a_backend_equal_the_serial_ones():
+    from treegen.data.species import generate_tree
+
+    trees = [generate_tree("herb", s, grid=(8, 8), max_branches=4) for s in range(4)]
+    serial = treegen.pairwise_distances(trees, progress=False, pairs_per_batch=3, rotation="none")
+    with get_backend("processes", workers=2) as backend:
+        spread = treegen.pairwise_distances(trees, progress=False, pairs_per_batch=3, rotation="none", backend=backend)
+    assert torch.allclose(spread, serial, rtol=1e-6, atol=1e-9)

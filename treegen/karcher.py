@@ -125,7 +125,11 @@ def _register_all(mean, items, backend, options):
 
     if backend is None:
         return register_pairs([mean] * len(items), items, **options)
-    return backend.map(_register_one, [(mean, t, options) for t in items])
+    from .parallel import split_trees
+
+    # own copies: a view of a batch would carry the whole batch to every worker
+    mean, = split_trees(mean)
+    return backend.map(_register_one, [(mean, t, options) for t in split_trees(items)])
 
 
 def _register_one(args):

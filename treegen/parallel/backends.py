@@ -38,6 +38,8 @@ from typing import Any, Callable, Iterable, Iterator
 
 import torch
 
+from ..runtime import torch_threads
+
 __all__ = [
     "Backend",
     "InProcessBackend",
@@ -62,7 +64,6 @@ def available_cpus() -> int:
         return max(1, os.cpu_count() or 1)
 
 
-@contextlib.contextmanager
 def single_threaded():
     """Run the block with one torch intra-op thread, restoring the previous count afterwards.
 
@@ -70,12 +71,7 @@ def single_threaded():
     count; every backend runs its tasks inside this, so their results agree
     bit for bit.
     """
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    try:
-        yield
-    finally:
-        torch.set_num_threads(before)
+    return torch_threads(1)
 
 
 def _init_worker() -> None:
@@ -371,7 +367,11 @@ class DaskBackend(Backend):
                 silence_logs=logging.ERROR,
                 **kw,
             )
-            self._client = Client(self._cluster)
+            try:
+                self._client = Client(self._cluster)
+            except BaseException:
+                self._cluster.close()
+                raise
         else:
             if not isinstance(address, str):
                 raise TypeError(f"address must be a scheduler address string like 'tcp://host:8786', got {address!r}")

@@ -27,18 +27,42 @@ def _as_list(trees) -> list[TreeBatch]:
     return out
 
 
-def pairwise_distances(trees, *, pairs_per_batch: int = 16, progress: bool = True, symmetric: bool = True, **options) -> torch.Tensor:
+def _pairs_task(task):
+    """Distances of one batch of pairs (module level, so worker processes can unpickle it)."""
+    targets, sources, options = task
+    return [r.distance for r in register_pairs(targets, sources, **options)]
+
+
+def pairwise_distances(trees, *, pairs_per_batch: int = 16, progress: bool = True, symmetric: bool = True,
+                       backend=None, **options) -> torch.Tensor:
     """Distance matrix ``(n, n)`` of a collection (a ``TreeBatch`` or a list of them).
 
     Pairs are registered ``pairs_per_batch`` at a time, their local
     reparameterisations optimised in one batched graph. With ``symmetric``
     only ``i < j`` is registered (``d(j, i)`` is taken as ``d(i, j)``);
-    otherwise every ordered pair is, the source onto the target.
+    otherwise every ordered pair is, the source onto the target. ``backend``
+    (a :mod:`treegen.parallel` backend or its name) spreads the batches over
+    workers; the batches are the same, so the result is too. For collections
+    that do not fit in memory, see :func:`treegen.parallel.distance_matrix`.
     """
     items = _as_list(trees)
     n = len(items)
     D = torch.zeros(n, n, dtype=torch.float64)
     todo = [(i, j) for i in range(n) for j in range(n) if (i < j if symmetric else i != j)]
+    if backend is not None:
+        from ..parallel import split_trees, using_backend
+
+        items = split_trees(items)
+        chunks = [todo[k : k + pairs_per_batch] for k in range(0, len(todo), pairs_per_batch)]
+        tasks = [([items[i] for i, _ in c], [items[j] for _, j in c], options) for c in chunks]
+        with using_backend(backend) as be:
+            results = be.map(_pairs_task, tasks, progress="distances" if progress else None)
+        for c, ds in zip(chunks, results):
+            for (i, j), d in zip(c, ds):
+                D[i, j] = d
+                if symmetric:
+                    D[j, i] = d
+        return D
     bar = None
     if progress:
         from tqdm.auto import tqdm
