@@ -66,13 +66,16 @@ def test_an_interrupted_mean_resumes_with_the_same_result(copies, tmp_path):
     assert torch.allclose(resumed.mean.points, full.mean.points, atol=1e-5)
 
 
-def test_a_process_backend_gives_the_same_mean(copies):
+@pytest.mark.parametrize("name", ["processes", "dask"])
+def test_every_backend_gives_the_same_mean(copies, name):
     from treegen.parallel import get_backend
 
+    if name == "dask":
+        pytest.importorskip("distributed", reason="the dask backend needs dask and distributed (the test extra)")
     _, items = copies
     items = items[:3]
     here = karcher_mean(items, iterations=2, progress=False)
-    with get_backend("processes", workers=2) as backend:
+    with get_backend(name, workers=2) as backend:
         there = karcher_mean(items, iterations=2, progress=False, backend=backend)
     assert there.energies == pytest.approx(here.energies, rel=1e-6)
     assert torch.allclose(there.mean.points, here.mean.points, atol=1e-8)
