@@ -18,7 +18,7 @@ import numpy as np
 import torch
 
 from .geometry import from_tangent, tangent_inner
-from .structures import TreeBatch
+from .structures import TreeBatch, tree_items
 
 __all__ = ["KarcherResult", "karcher_mean", "sequential_mean", "common_layout", "initial_mean"]
 
@@ -41,19 +41,6 @@ class KarcherResult:
     converged: bool
     seconds: float = 0.0
     history: list[dict] = field(default_factory=list)
-
-
-def _items(trees) -> list[TreeBatch]:
-    if isinstance(trees, TreeBatch):
-        return [trees[i] for i in range(trees.batch_size)]
-    out = []
-    for i, t in enumerate(trees):
-        if not isinstance(t, TreeBatch):
-            raise TypeError(f"trees[{i}] must be a TreeBatch, got {type(t).__name__}")
-        out.extend(t[j] for j in range(t.batch_size))
-    if not out:
-        raise ValueError("trees must hold at least one tree, got none")
-    return out
 
 
 def common_layout(mean: TreeBatch, results) -> TreeBatch:
@@ -169,7 +156,7 @@ def karcher_mean(
         a :class:`KarcherResult`. The result does not depend on the order of the trees.
     """
     t0 = time.perf_counter()
-    items = _items(trees)
+    items = tree_items(trees)
     if isinstance(checkpoint, (str, bytes)) or hasattr(checkpoint, "__fspath__"):
         from .parallel.checkpoint import Checkpoint
 
@@ -257,7 +244,7 @@ def sequential_mean(trees, **options) -> TreeBatch:
     """
     from .registration import register
 
-    items = _items(trees)
+    items = tree_items(trees)
     mean = items[0]
     for i, tree in enumerate(items[1:], start=2):
         r = register(mean, tree, **options)

@@ -20,7 +20,7 @@ from typing import Iterable, Sequence
 
 import torch
 
-__all__ = ["TreeBatch"]
+__all__ = ["TreeBatch", "tree_items", "branch_depth"]
 
 MIN_GRID = 3
 
@@ -362,6 +362,19 @@ class TreeBatch:
         lo = torch.where(m, self.points, big).flatten(1, 3).amin(1)
         hi = torch.where(m, self.points, -big).flatten(1, 3).amax(1)
         return lo, hi
+
+
+def tree_items(trees, name: str = "trees") -> list["TreeBatch"]:
+    """A ``TreeBatch`` or a sequence of them as a list of ``B = 1`` trees (views, no copies)."""
+    batches = [trees] if isinstance(trees, TreeBatch) else list(trees)
+    out = []
+    for i, t in enumerate(batches):
+        if not isinstance(t, TreeBatch):
+            raise TypeError(f"{name}[{i}] must be a TreeBatch, got {type(t).__name__}")
+        out.extend(t[j] for j in range(t.batch_size))
+    if not out:
+        raise ValueError(f"{name} must hold at least one tree, got none")
+    return out
 
 
 def branch_depth(parent: torch.Tensor) -> torch.Tensor:

@@ -233,8 +233,7 @@ def place_branches(
         ``(..., N, H, W, 3)`` placed surfaces (a new tensor).
     """
     shift = _placement_shift(medial_axis(local), parent, s, mask, origin)
-    placed = local + shift[..., None, None, :]
-    return placed if mask is None else placed * mask[..., None, None, None].to(placed.dtype)
+    return _apply_shift(local.clone(), shift, mask)
 
 
 def from_tangent(

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from ..structures import TreeBatch
+from ..structures import TreeBatch, tree_items
 from .register import register, register_pairs
 
 __all__ = ["distance", "pairwise_distances"]
@@ -14,17 +14,6 @@ __all__ = ["distance", "pairwise_distances"]
 def distance(t1: TreeBatch, t2: TreeBatch, **options) -> float:
     """Registered elastic distance between two trees (``B = 1`` each); options as :func:`~treegen.register`."""
     return register(t1, t2, **options).distance
-
-
-def _as_list(trees) -> list[TreeBatch]:
-    if isinstance(trees, TreeBatch):
-        return [trees[i] for i in range(trees.batch_size)]
-    out = []
-    for i, t in enumerate(trees):
-        if not isinstance(t, TreeBatch):
-            raise TypeError(f"trees[{i}] must be a TreeBatch, got {type(t).__name__}")
-        out.extend(t[j] for j in range(t.batch_size))
-    return out
 
 
 def _pairs_task(task):
@@ -45,7 +34,7 @@ def pairwise_distances(trees, *, pairs_per_batch: int = 16, progress: bool = Tru
     workers; the batches are the same, so the result is too. For collections
     that do not fit in memory, see :func:`treegen.parallel.distance_matrix`.
     """
-    items = _as_list(trees)
+    items = tree_items(trees)
     n = len(items)
     D = torch.zeros(n, n, dtype=torch.float64)
     todo = [(i, j) for i in range(n) for j in range(n) if (i < j if symmetric else i != j)]
