@@ -39,6 +39,7 @@ from ..geometry import place_branches, srnf
 from ..metrics.registration import layout_tangent_distance
 from ..runtime import torch_threads
 from ..structures import TreeBatch
+from .costs import srnf_sq_norms
 from .reparam import ReparamBasis, invert_gamma, mean_u_map, optimize_reparam, sample_surface, warp_srnf
 from .rotation import procrustes, start_rotations
 from .tree import Matching, Tree, Weights, match_exhaustive, match_in_order, match_pruned
@@ -247,7 +248,7 @@ def _prepare(target, source, w, rotation, strategy, scale, rotation_iterations, 
     t1, t2 = Tree(target, scale=scale), Tree(source, scale=scale)
     in_order = match_in_order(t1, t2)
     a, b = torch.as_tensor(in_order[:, 0]), torch.as_tensor(in_order[:, 1])
-    plain = (t1.q[a] - t2.q[b]).square().sum((1, 2, 3)) * (t1.sq[a] / t1.q[a].square().sum((1, 2, 3)).clamp(min=1e-300))
+    plain = srnf_sq_norms(t1.q[a] - t2.q[b])  # no rotation, no shift
     before = float(matching_energy(t1, t2, in_order, plain, w).clamp(min=0).sqrt())
     strategy = _resolve_strategy(t1, t2, strategy, max_exhaustive_pairs)
     O = torch.eye(3, dtype=t1.q.dtype, device=t1.q.device)
