@@ -90,7 +90,7 @@ def smooth_pair(depth: int = 3, children: int = 3, factor: int = 4, seed: int = 
     another copy (reparameterisation and permutation) of the same tree.
     """
     from treegen.geometry import place_branches
-    from treegen.registration.reparam import ReparamBasis, jacobian_det, sample_surface
+    from treegen.registration.reparam import ReparamBasis, jacobian_det
 
     fine = treegen.example_tree(depth=depth, children=children, grid=(32 * factor + 1, 32 * factor), seed=seed, dtype=torch.float64, ridges=ridges)
     coarse_pts = fine.points[:, :, ::factor, ::factor]

@@ -5,7 +5,6 @@ import trimesh
 from trimesh.triangles import closest_point
 
 import treegen
-from treegen import TreeBatch
 from treegen.io.mesh import tree_to_mesh
 from treegen.io.raycast import TriangleIndex, cast_rays, cast_rings
 from treegen.metrics import representation_error, surface_distance

@@ -6,8 +6,6 @@ Heavy or optional parts (rendering, mesh export) are imported lazily, so
 
 from __future__ import annotations
 
-import torch as _torch
-
 from . import geometry
 from .data import example_tree
 from .geometry import (

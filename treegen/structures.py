@@ -16,7 +16,7 @@ a real branch never hangs from a null one.
 
 from __future__ import annotations
 
-from typing import Iterable, Sequence
+from typing import Sequence
 
 import torch
 

@@ -66,7 +66,6 @@ def cmd_convert(args) -> int:
     if args.parts and representation == "skeleton":
         raise ValueError("--representation skeleton needs an SWC skeleton, not --parts")
 
-    caught: list[warnings.WarningMessage] = []
     report = None
     mesh = None if swc_input else src
     with warnings.catch_warnings(record=True) as caught:

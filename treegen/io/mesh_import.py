@@ -40,7 +40,6 @@ import torch
 from ..structures import TreeBatch
 from .raycast import TriangleIndex, cast_rays, cast_rings
 from .swc import (
-    BranchPaths,
     _as_tree,
     _check_grid,
     _smooth_fixed_ends,

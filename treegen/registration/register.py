@@ -275,7 +275,7 @@ def _finish(st: _Stage, coef: torch.Tensor, basis: ReparamBasis, w: Weights) -> 
     src_of_slot = np.full(N, -1, dtype=np.int64)
     src_of_slot[pairs[:, 0]] = pairs[:, 1]
     src_of_slot[n1 + np.arange(len(extra))] = extra
-    dev, dt = t1.q.device, t1.q.dtype
+    dev = t1.q.device
     H, W = t1.points.shape[1:3]
     # source geometry: rotated; matched branches shifted and reparameterised
     p2 = t2.points @ O.T
