@@ -13,6 +13,8 @@ import time
 
 import torch
 
+from treegen.runtime import add_allocator_option, apply_allocator_option
+
 from treegen.data.species import SPECIES, generate_tree, list_species
 
 
@@ -33,13 +35,9 @@ def main():
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--trees", type=int, default=30, help="trees per species (seeds 0 .. trees-1)")
     ap.add_argument("--target-species", default="shrub", help="species of about 100 branches for the target line")
-    ap.add_argument("--allocator", default="tuned", choices=["tuned", "default"],
-                    help="tuned: treegen.runtime.tune_allocator(), as the treegen CLI does")
+    add_allocator_option(ap)
     args = ap.parse_args()
-    if args.allocator == "tuned":
-        from treegen.runtime import tune_allocator
-
-        tune_allocator()
+    apply_allocator_option(args)
     torch.set_num_threads(args.threads)
     grid = tuple(args.grid)
     print(f"treegen procedural species, grid {grid[0]}x{grid[1]}, {args.threads} threads, float32, "

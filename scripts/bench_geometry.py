@@ -12,6 +12,8 @@ import time
 
 import torch
 
+from treegen.runtime import add_allocator_option, apply_allocator_option
+
 from treegen import geometry as G
 
 
@@ -38,13 +40,9 @@ def main():
     ap.add_argument("--repeats", type=int, default=7)
     ap.add_argument("--device", default="cpu")
     ap.add_argument("--dtype", default="float32", choices=["float32", "float64"])
-    ap.add_argument("--allocator", default="tuned", choices=["tuned", "default"],
-                    help="tuned: treegen.runtime.tune_allocator(), as the treegen CLI does")
+    add_allocator_option(ap)
     args = ap.parse_args()
-    if args.allocator == "tuned":
-        from treegen.runtime import tune_allocator
-
-        tune_allocator()
+    apply_allocator_option(args)
     torch.set_num_threads(args.threads)
     dtype = getattr(torch, args.dtype)
     H, W = args.grid

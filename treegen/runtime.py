@@ -15,7 +15,7 @@ import ctypes
 import ctypes.util
 import sys
 
-__all__ = ["tune_allocator", "torch_threads"]
+__all__ = ["tune_allocator", "torch_threads", "add_allocator_option", "apply_allocator_option"]
 
 _M_TRIM_THRESHOLD = -1
 _M_MMAP_THRESHOLD = -3
@@ -64,3 +64,14 @@ def torch_threads(n: int | None):
         yield
     finally:
         torch.set_num_threads(before)
+
+
+def add_allocator_option(parser) -> None:
+    """``--allocator tuned|default`` for benchmark scripts; see :func:`apply_allocator_option`."""
+    parser.add_argument("--allocator", default="tuned", choices=["tuned", "default"],
+                        help="tuned: treegen.runtime.tune_allocator(), as the treegen CLI does")
+
+
+def apply_allocator_option(args) -> None:
+    if args.allocator == "tuned":
+        tune_allocator()
