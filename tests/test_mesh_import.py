@@ -282,3 +282,25 @@ def test_cli_convert_round_trips_and_writes_nothing_on_failure(tmp_path, capsys)
     assert main(["convert", str(tmp_path / "none.swc"), "--out", str(bad)]) == 2
     assert "none.swc: no such input file" in capsys.readouterr().err
     assert not bad.exists() and not list(tmp_path.glob(".bad.npz.*"))
+
+
+def test_end_rings_pass_a_tilted_flat_cap():
+    """Flat end caps 3 degrees off the axis normal: the end rings keep the section, not a piece of the cap."""
+    H = W = 48
+    u = np.linspace(0.0, 1.0, H)
+    v = 2 * np.pi * np.arange(W) / W
+    axis = np.stack([np.zeros(H), np.zeros(H), 2 * u], 1)
+    surf = tube_surface(axis, 0.3 * (1 - 0.3 * u)[:, None] * (1 + 0.25 * np.cos(2 * v))[None])
+    for end in (0, -1):
+        surf[end, :, 2] += np.tan(np.radians(3.0)) * surf[end, :, 0]
+    truth = TreeBatch(torch.tensor(surf)[None, None], torch.tensor([[-1]]), torch.zeros(1, 1, dtype=torch.float64))
+    mesh = tree_to_mesh(truth)
+    tree, report = mesh_to_tree(mesh, tree_paths(truth), grid=(16, 16), smooth=0, dtype=torch.float64)
+    p = tree.points[0, 0].numpy()
+    for i in (0, -1):
+        r = np.hypot(p[i, :, 0], p[i, :, 1])
+        # the true section near the end: semi-axes 1.25 and 0.75 times the ring radius
+        r_end = 0.3 * (1.0 if i == 0 else 0.7)
+        assert r.min() > 0.95 * 0.75 * r_end and r.max() > 0.97 * 1.25 * r_end
+        assert abs(p[i, :, 2].mean() - (0.0 if i == 0 else 2.0)) < 0.05  # moved past the cap, not far
+    assert representation_error(mesh, tree, samples=5000)["max"] < 0.03

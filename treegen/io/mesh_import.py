@@ -8,6 +8,8 @@ leaves the surface (the convention of :func:`treegen.data.tubes.tube_surface`,
 so ``n = F_u x F_v`` points out). "Leaves" uses the face orientation: the
 first hit where the ray has left more surfaces than it entered, so walls of
 overlapping closed parts inside the object are passed (see :func:`_cast_grid`).
+End rings whose rays take a flat end cap (not exactly normal to the axis)
+move inwards past it and are cast again (see :func:`_clear_end_caps`).
 
 A hit is refused when:
 
@@ -270,9 +272,10 @@ def _cast_grid(index, axis, radius, owner, W, far, face_sign, progress=None, sam
     O, Tf, N1f, N2f = flat(origin), flat(T), flat(N1), flat(N2)
     status = np.ones((R * H, W), np.int8)  # missed unless a surface is found
     dist = np.zeros((R * H, W))
-    rings = np.arange(R * H)
-    for attempt in range(2):  # a second pass for recentred rings
-        hits = cast_rings(index, O[rings], Tf[rings], N1f[rings], N2f[rings], W, 2.0 * t_far[rings], progress=progress if attempt == 0 else None)
+    hit_face = np.full((R * H, W), -1, np.int64)
+
+    def cast(rings, bar=None):
+        hits = cast_rings(index, O[rings], Tf[rings], N1f[rings], N2f[rings], W, 2.0 * t_far[rings], progress=bar)
         ring, ray, tt, face, exiting = rings[hits.ring], hits.ray, hits.t, hits.face, hits.exiting
         if same_part is not None:
             keep = same_part[face] == ring // H
@@ -282,21 +285,58 @@ def _cast_grid(index, axis, radius, owner, W, far, face_sign, progress=None, sam
         own = owner(ring[sel] // H, ring[sel] % H, pts, face[sel])
         status[rings] = 1
         dist[rings] = 0.0
+        hit_face[rings] = -1
         dist[ring[sel], ray[sel]] = tt[sel]
+        hit_face[ring[sel], ray[sel]] = face[sel]
         status[ring[sel], ray[sel]] = np.where(~own, 2, np.where(tt[sel] <= t_far[ring[sel]], 0, 3))
-        if attempt == 1 or recenter is None:
-            break
+
+    cast(np.arange(R * H), progress)
+    if recenter is not None:
         outside = np.nonzero((status == 1).mean(1) > 0.5)[0]
-        if len(outside) == 0:
-            break
-        new_o, moved = recenter(O[outside], outside)
-        if not moved.any():
-            break
-        rings = outside[moved]
-        O[rings] = new_o[moved]
-        recentred[rings] = True
+        if len(outside):
+            new_o, moved = recenter(O[outside], outside)
+            if moved.any():
+                rings = outside[moved]
+                O[rings] = new_o[moved]
+                recentred[rings] = True
+                cast(rings)
+    _clear_end_caps(index, O, Tf, status, hit_face, cast, L, H)
     origin = O.reshape(R, H, 3)
     return dist.reshape(R, H, W), status.reshape(R, H, W), origin, (T, N1, N2), recentred.reshape(R, H)
+
+
+def _clear_end_caps(index, O, T, status, hit_face, cast, L, H, rounds: int = 3):
+    """Move end rings whose rays took an end cap inwards, past the cap, and cast them again (in place).
+
+    A flat cap that is not exactly normal to the axis crosses the end
+    ring's plane: rays on one side take a point of the cap, inside the rim,
+    and the ring comes out shrunk and off-centre. A ray meets a cap, not a
+    wall, when the face normal is within 60 degrees of the axis. The ring
+    moves by the height of those faces above its plane (a tilted cap is
+    cleared in one step, a rounded tip in a few), at most half a ring
+    spacing, so a tip keeps its length to within that.
+    """
+    R = len(L)
+    i = np.arange(R * H) % H
+    rings = np.nonzero((i == 0) | (i == H - 1))[0]
+    inward = np.where(i[rings] == 0, 1.0, -1.0)[:, None] * T[rings]  # (E, 3)
+    budget = 0.5 * L[rings // H] / (H - 1)
+    moved = np.zeros(len(rings))
+    for _ in range(rounds):  # a tilted flat cap needs one step, a dome a few
+        f = hit_face[rings]
+        ok = (status[rings] == 0) & (f >= 0)
+        cap = ok & (np.abs(np.einsum("ewc,ec->ew", index.normal[f.clip(0)], T[rings])) > 0.5)
+        todo = np.nonzero(cap.any(1) & (moved < budget))[0]
+        if len(todo) == 0:
+            break
+        # height of the cap faces' vertices above the ring plane, inwards
+        tri = index.triangles[f[todo].clip(0)]  # (n, W, 3, 3)
+        h = np.einsum("nwkc,nc->nwk", tri - O[rings[todo], None, None, :], inward[todo]).max(2)
+        h = np.where(cap[todo], h, 0.0).max(1)
+        step = np.minimum(np.maximum(1.05 * h, 1e-3 * budget[todo]), budget[todo] - moved[todo])
+        O[rings[todo]] += step[:, None] * inward[todo]
+        moved[todo] += step
+        cast(rings[todo])
 
 
 def _union_exit(ray_id: np.ndarray, sign: np.ndarray, exiting: np.ndarray) -> np.ndarray:
