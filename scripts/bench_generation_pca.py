@@ -3,11 +3,13 @@
 Fits a :class:`treegen.models.PCAGaussian` on perturbed copies of one
 ~100-branch tree (a "broadleaf" from ``treegen.data.species`` when that
 module is there, else ``treegen.example_tree``), then times ``sample(n)``
-end to end and split into its two parts: decoding (latent draw and the one
-matrix product to tangent fields, :meth:`PCAGaussian.decode_fields`) and
-inversion (batched least-squares inverse and placement,
-:meth:`TreeBatch.from_tangent`). Prints a table; the
-target is 1,000 trees/s for ``sample(1000)`` on 2 CPU cores.
+end to end (the fused decoder of :mod:`treegen.stats.decoding`: each slot
+decoded for a block of trees and inverted while in cache) and, for
+reference, the unfused path: all tangent fields first
+(:meth:`PCAGaussian.decode_fields`, one matrix product), then one batched
+inversion and placement (:meth:`TreeBatch.from_tangent`). Prints one table
+per number of components; the target is 1,000 trees/s for ``sample(1000)``
+on 2 CPU cores.
 """
 
 from __future__ import annotations
@@ -84,7 +86,10 @@ def main():
     ap.add_argument("--train", type=int, default=64, help="perturbed training copies")
     ap.add_argument("--branches", type=int, default=100, help="branches of the base tree (cap)")
     ap.add_argument("--grid", type=int, nargs=2, default=(32, 32), metavar=("H", "W"))
-    ap.add_argument("--n-components", type=float, default=0.95)
+    ap.add_argument(
+        "--n-components", type=float, nargs="+", default=[0.95],
+        help="components kept (an int, or a fraction of the variance); several give one table each",
+    )
     ap.add_argument("--truncation", type=float, default=None)
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--repeats", type=int, default=3)
@@ -99,67 +104,67 @@ def main():
     H, W = args.grid
     base, source = base_tree(args.branches, (H, W), dtype)
     train = perturbed_copies(base, args.train, seed=1).to(args.device)
+    for nc in args.n_components:
+        table(args, train, source, int(nc) if nc >= 1 else nc)
+
+
+def table(args, train: TreeBatch, source: str, nc) -> None:
+    H, W = train.grid_size
     t0 = time.perf_counter()
-    nc = int(args.n_components) if args.n_components >= 1 else args.n_components
     model = PCAGaussian(n_components=nc, truncation=args.truncation).fit(train)
     fit_s = time.perf_counter() - t0
     n = args.samples
     sync = torch.cuda.synchronize if args.device.startswith("cuda") else (lambda: None)
 
-    def timed_parts(seed):
-        """Decode and inversion times of one sample(n), with the blocks sample() uses."""
-        from treegen.models import pca_gaussian as pg
-
+    def timed(fn, seed):
         g = torch.Generator(device=args.device).manual_seed(seed)
+        z = model.sample_latent(n, g)
         sync()
         a = time.perf_counter()
-        z = model.sample_latent(n, g)
-        block = max(1, pg._DECODE_ELEMENTS // model.mean_.shape[0])
-        dec = inv = 0.0
+        fn(z)
         sync()
-        dec += time.perf_counter() - a
+        return time.perf_counter() - a
+
+    def unfused(z, invert=True):
+        from treegen.models import pca_gaussian as pg
+
+        block = max(1, pg._DECODE_ELEMENTS // model.mean_.shape[0])
         for start in range(0, n, block):
-            a = time.perf_counter()
             t_u, t_v, s, mask = model.decode_fields(z[start : start + block])
-            sync()
-            b = time.perf_counter()
-            TreeBatch.from_tangent(t_u, t_v, model.parent_.expand(*mask.shape).contiguous(), s, mask)
-            sync()
-            c = time.perf_counter()
-            dec, inv = dec + (b - a), inv + (c - b)
-        return dec, inv
+            if invert:
+                TreeBatch.from_tangent(t_u, t_v, model.parent_.expand(*mask.shape).contiguous(), s, mask)
 
     def timed_sample(seed):
         g = torch.Generator(device=args.device).manual_seed(seed)
         sync()
         a = time.perf_counter()
-        model.sample(n, g)
+        model.sample(n, g)  # latent draw + fused decode
         sync()
         return time.perf_counter() - a
 
+    def median(times):
+        return sorted(times)[len(times) // 2]
+
     with torch.no_grad():
         model.sample(min(n, 32), torch.Generator(device=args.device).manual_seed(0))  # warm-up
-        totals = sorted(timed_sample(r) for r in range(args.repeats))
-        parts = sorted((timed_parts(r) for r in range(args.repeats)), key=sum)
-    total = totals[len(totals) // 2]
-    dec, inv = parts[len(parts) // 2]
+        rows = [
+            (f"sample({n}) fused", median([timed_sample(r) for r in range(args.repeats)]), TARGET),
+            ("unfused: fields only", median([timed(lambda z: unfused(z, False), r) for r in range(args.repeats)]), None),
+            ("unfused: fields + inverse", median([timed(unfused, r) for r in range(args.repeats)]), None),
+        ]
     N = model.parent_.shape[0]
+    real = int(model.mask_.sum())
     print(
         f"device={args.device} threads={torch.get_num_threads()} dtype={args.dtype} base={source} "
-        f"slots={N} real={int(model.mask_.sum())} grid={H}x{W} train={args.train} k={model.n_components_} "
+        f"slots={N} real={real} grid={H}x{W} train={train.batch_size} k={model.n_components_} "
         f"D={model.mean_.shape[0]:,} fit={fit_s:.2f}s"
     )
-    print(f"{'part':<26}{'s/call':>9}{'trees/s':>11}{'branches/s':>13}{'target':>9}{'ok':>5}")
-    real = int(model.mask_.sum())
-    for name, t, target in (
-        ("decode (draw + matmul)", dec, None),
-        ("inversion + placement", inv, None),
-        (f"sample({n}) total", total, TARGET),
-    ):
+    print(f"{'path':<28}{'s/call':>9}{'trees/s':>11}{'branches/s':>13}{'target':>9}{'ok':>5}")
+    for name, t, target in rows:
         rate = n / t
         tgt = f"{target:,.0f}" if target else "-"
         ok = ("yes" if rate >= target else "NO") if target else "-"
-        print(f"{name:<26}{t:>9.3f}{rate:>11,.0f}{rate * real:>13,.0f}{tgt:>9}{ok:>5}")
+        print(f"{name:<28}{t:>9.3f}{rate:>11,.0f}{rate * real:>13,.0f}{tgt:>9}{ok:>5}")
 
 
 if __name__ == "__main__":

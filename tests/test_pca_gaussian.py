@@ -14,6 +14,7 @@ from test_pca import base_tree, perturbed_copies
 from treegen import TreeBatch
 from treegen.models import ModelFileError, NotFittedError, PCAGaussian, TreeGenerator, generator_class, truncated_normal
 from treegen.models import pca_gaussian as pg
+from treegen.stats import decoding
 from treegen.stats import TangentPCA
 
 N_SAMPLES = 4000
@@ -163,9 +164,15 @@ def test_samples_reproducible_and_batched_decode_equals_blocks(model, monkeypatc
     assert torch.equal(a.points, b.points)
     z = model.sample_latent(20, gen(8))
     whole = model.decode(z)
-    monkeypatch.setattr(pg, "_DECODE_ELEMENTS", model.mean_.shape[0] * 3)  # blocks of 3 trees
+    monkeypatch.setattr(decoding, "TREES_PER_BLOCK", 3)  # blocks of 3 trees
     blocks = model.decode(z)
     torch.testing.assert_close(blocks.points, whole.points, rtol=0, atol=1e-12)
+    monkeypatch.setattr(pg, "_DECODE_ELEMENTS", model.mean_.shape[0] * 3)  # the autograd path, in blocks
+    zg = z.clone().requires_grad_(True)
+    graph = model.decode(zg)
+    torch.testing.assert_close(graph.points, whole.points, rtol=0, atol=1e-10)
+    graph.points.square().sum().backward()
+    assert zg.grad is not None and bool(zg.grad.abs().sum() > 0)
     single = TreeBatch.cat([model.decode(z[i : i + 1]) for i in range(3)])
     torch.testing.assert_close(single.points, whole.points[:3], rtol=0, atol=1e-12)
 
@@ -373,3 +380,31 @@ def test_fast_decode_equals_the_feature_path(trees, fraction):
     assert torch.equal(fast.mask, slow.mask)
     torch.testing.assert_close(fast.points, slow.points, rtol=1e-10, atol=1e-12)
     torch.testing.assert_close(fast.s, slow.s, rtol=1e-12, atol=1e-14)
+
+
+def _depth_first(tree: TreeBatch) -> TreeBatch:
+    """The same tree with its slots in depth-first order (deep slots before shallow siblings)."""
+    parent = tree.parent[0].tolist()
+    kids = {k: [c for c in range(len(parent)) if parent[c] == k] for k in range(len(parent))}
+    order, stack = [], [0]
+    while stack:
+        k = stack.pop()
+        order.append(k)
+        stack.extend(reversed(kids[k]))
+    new = {old: i for i, old in enumerate(order)}
+    idx = torch.tensor(order)
+    par = torch.tensor([new[parent[o]] if parent[o] >= 0 else -1 for o in order])[None]
+    return TreeBatch(tree.points[:, idx], par, tree.s[:, idx], tree.mask[:, idx])
+
+
+def test_fused_decode_equals_the_feature_path_on_a_depth_first_layout():
+    base = _depth_first(base_tree(depth=4, children=2))
+    depth = treegen.structures.branch_depth(base.parent[0])
+    assert bool((depth[1:].diff() < 0).any())  # a deep slot before a shallower one
+    trees = perturbed_copies(base, 12, seed=2)
+    m = PCAGaussian(n_components=0.95, min_branch_fraction=0.9).fit(trees)
+    z = m.sample_latent(9, gen(1))
+    fast = m.decode(z)
+    slow = m.features_to_trees(m.decode_features(z))
+    assert torch.equal(fast.mask, slow.mask) and not bool(fast.mask.all())  # some slots pruned
+    torch.testing.assert_close(fast.points, slow.points, rtol=1e-10, atol=1e-12)

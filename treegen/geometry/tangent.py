@@ -264,3 +264,96 @@ def from_tangent(
         )
     local, axis = blockwise(lambda a, b: _surface_kernel(a, b, True), t_u, t_v)
     return _apply_shift(local, _placement_shift(axis, parent, s, mask, origin), mask)
+
+
+# ---------------------------------------------------------------- ring-major layout
+# The inverse once more, for callers that build the fields themselves (the
+# PCA sampler decodes straight into this layout): ring (or u-edge) index
+# outermost, then branches, then coordinates, then points around the ring.
+# Every grid operator is then one large matrix product on a contiguous
+# operand; one strided copy at the end restores ``(n, H, W, 3)``.
+
+
+@lru_cache(maxsize=32)
+def _ring_solver(H: int, W: int, dtype: torch.dtype, device: torch.device) -> dict[str, torch.Tensor]:
+    """Matrices of :func:`ring_spectrum` / :func:`spectrum_to_surface` (from :func:`_solver`)."""
+    m = _solver(H, W, torch.float64, torch.device("cpu"))
+    P, Ut = m["P"], m["Ut"]
+    mats = {
+        "Uu": m["Uu"],
+        "Uv": m["Uv"],
+        "Q": torch.cat([m["Qu"], m["Qv"]], 1),  # (H, 2H-1): rows of t_u, then of t_v
+        "inv": m["inv"][:, None, None, :],  # (H, 1, 1, W)
+        "P": P,
+        "Ut": Ut,
+        "base": (-P[0, 1:] / P[0, 0])[None],  # (1, H-1): mode (0, 0) that centres ring 0
+        "axis": P * Ut[0, 0],  # ring centroids from the constant mode around v
+        "shift": torch.tensor(1.0 / (P[0, 0] * Ut[0, 0]).item(), dtype=torch.float64),
+    }
+    return {k: v.to(dtype=dtype, device=device).contiguous() for k, v in mats.items()}
+
+
+def square_rows_(rows: torch.Tensor) -> torch.Tensor:
+    """Turn tangent fields ``(R, n, 3, W)`` into differences ``t |t|`` in place; returns ``|t| (R, n, W)``."""
+    x, y, z = rows.unbind(2)
+    norm = x * x
+    norm.addcmul_(y, y).addcmul_(z, z).sqrt_()
+    for coord in (x, y, z):  # faster than one broadcast over the coordinates
+        coord.mul_(norm)
+    return norm
+
+
+def ring_spectrum(rows: torch.Tensor, squared: bool = True) -> tuple[torch.Tensor, torch.Tensor]:
+    """Least-squares spectra of ``n`` branches from fields in the ring-major layout (no autograd).
+
+    Args:
+        rows: ``(2H-1, n, 3, W)`` contiguous: rows ``0 .. H-2`` hold ``t_u``
+            (u-edges), rows ``H-1 .. 2H-2`` hold ``t_v`` (rings).
+        squared: the rows are tangent fields (turned into differences
+            ``t |t|`` in place, see :func:`square_rows_`) rather than differences.
+
+    Returns:
+        ``(spectrum (H, n, 3, W), axis (H, n, 3))``: each branch's surface
+        with its base ring centred at the origin, as a spectrum (move it with
+        :func:`translate_spectrum`, make it with :func:`spectrum_to_surface`),
+        and the medial axes of those surfaces.
+    """
+    R, n, three, W = rows.shape
+    H = (R + 1) // 2
+    if three != 3 or R != 2 * H - 1 or H < 2 or not rows.is_contiguous():
+        raise ValueError(f"rows must be a contiguous (2H-1, n, 3, W) tensor with H >= 2, got {tuple(rows.shape)}")
+    m = _ring_solver(H, W, rows.dtype, rows.device)
+    if squared:
+        square_rows_(rows)
+    around = torch.empty_like(rows)  # around each ring first: t_u rows by U, t_v rows by D_v U
+    torch.mm(rows[: H - 1].view(-1, W), m["Uu"], out=around[: H - 1].view(-1, W))
+    torch.mm(rows[H - 1 :].view(-1, W), m["Uv"], out=around[H - 1 :].view(-1, W))
+    spec = (m["Q"] @ around.view(R, -1)).view(H, n, 3, W)
+    spec.mul_(m["inv"])
+    const = spec[..., 0].contiguous()  # (H, n, 3): the constant mode around v
+    const[0] = (m["base"] @ const[1:].view(H - 1, -1)).view(n, 3)
+    spec[0, :, :, 0] = const[0]
+    axis = (m["axis"] @ const.view(H, -1)).view(H, n, 3)
+    return spec, axis
+
+
+def translate_spectrum(spectrum: torch.Tensor, shift: torch.Tensor) -> None:
+    """Move the surfaces of spectra ``(H, n, 3, W)`` by ``shift (n, 3)``, in place."""
+    H, W = spectrum.shape[0], spectrum.shape[-1]
+    m = _ring_solver(H, W, spectrum.dtype, spectrum.device)
+    spectrum[0, :, :, 0].add_(shift * m["shift"])
+
+
+def spectrum_to_surface(spectrum: torch.Tensor, out: torch.Tensor | None = None) -> torch.Tensor:
+    """Surfaces ``(n, H, W, 3)`` of spectra ``(H, n, 3, W)``, written into ``out`` when given.
+
+    ``out`` may be any ``(n, H, W, 3)`` view (e.g. one slot of a batch of
+    trees): one strided copy reorders rings, points and coordinates.
+    """
+    H, n, _, W = spectrum.shape
+    m = _ring_solver(H, W, spectrum.dtype, spectrum.device)
+    x = m["P"] @ spectrum.reshape(H, -1)
+    f = (x.view(-1, W) @ m["Ut"]).view(H, n, 3, W).permute(1, 0, 3, 2)
+    if out is None:
+        return f.contiguous()
+    return out.copy_(f)

@@ -35,6 +35,7 @@ from ..stats.features import (
     tree_features,
     _check_lambda_p,
 )
+from ..stats.decoding import decode_trees
 from ..stats.pca import TangentPCA, _check_n_components, _features_to_trees
 from ..structures import TreeBatch
 from .base import TreeGenerator
@@ -358,32 +359,30 @@ class PCAGaussian(TreeGenerator):
         return TreeBatch.from_tangent(t_u, t_v, parent, s, mask)
 
     def decode(self, z: torch.Tensor) -> TreeBatch:
-        """Trees of PCA coordinates ``z (B, k)``: one matrix product to fields, one batched inversion.
+        """Trees of PCA coordinates ``z (B, k)``: decoded, inverted and placed.
 
-        The same as ``features_to_trees(decode_features(z))`` (to rounding),
-        with the weights folded into the product; large batches run in
-        blocks of trees (same result) so the fields stay small in memory.
+        The same as ``features_to_trees(decode_features(z))`` (to rounding).
+        Without autograd it runs :func:`treegen.stats.decoding.decode_trees`,
+        which decodes each slot for a block of trees and inverts it while it
+        is in cache; with autograd (``z`` or the model requiring gradients) it
+        decodes all fields and inverts them in blocks of trees.
         """
         self._check_fitted()
         z = torch.as_tensor(z).to(self.mean_)
         k = self.n_components_
         if z.dim() != 2 or z.shape[1] != k:
             raise ValueError(f"z must have shape (B, k) with k = n_components_ = {k}, got {tuple(z.shape)}")
+        needs_grad = torch.is_grad_enabled() and (z.requires_grad or self.components_.requires_grad)
+        if not needs_grad:
+            prune = self._prune if float(self.min_branch_fraction) > 0 else None
+            with torch.no_grad():
+                return decode_trees(z, self.mean_, self.components_, self.layout_, self.lambda_p, prune)
         B = z.shape[0]
         D = self.mean_.shape[0]
         block = max(1, _DECODE_ELEMENTS // D)
         if B <= block:
             return self._decode_block(z)
-        N = self.parent_.shape[0]
-        H, W = self.layout_.grid
-        points = z.new_empty((B, N, H, W, 3))
-        s = z.new_empty((B, N))
-        mask = torch.empty((B, N), dtype=torch.bool, device=z.device)
-        for start in range(0, B, block):
-            part = self._decode_block(z[start : start + block])
-            rows = slice(start, start + part.batch_size)
-            points[rows], s[rows], mask[rows] = part.points, part.s, part.mask
-        return TreeBatch(points, self.parent_.expand(B, N).contiguous(), s, mask, validate=False)
+        return TreeBatch.cat([self._decode_block(z[start : start + block]) for start in range(0, B, block)])
 
     def mean_tree(self) -> TreeBatch:
         """The mean tree (``z = 0``): a ``TreeBatch`` of one tree."""
