@@ -115,7 +115,8 @@ def test_y_mesh_refuses_the_other_branches_at_the_junction():
             tree, report = mesh_to_tree(mesh, skel, grid=(24, 24), smooth=0, dtype=torch.float64)
         assert tree.parent[0].tolist() == [-1, 0, 0]
         assert report.foreign[0] > 0 and report.filled_ring[0] > 0  # the trunk's rings where the children leave
-        assert report.filled_u[1:].min() > 0  # the children's bases inside the trunk
+        if mesh is not None and len(mesh.faces) < len(tree_to_mesh(truth).faces):  # welded: the bases inside are filled
+            assert report.filled_u[1:].min() > 0
         assert attached_exactly(tree) < 1e-12
         assert outward(tree) > 0.95  # a few cells fold where a child leaves the trunk's wall
         ours = representation_error(mesh, tree, samples=5000)
@@ -304,3 +305,18 @@ def test_end_rings_pass_a_tilted_flat_cap():
         assert r.min() > 0.95 * 0.75 * r_end and r.max() > 0.97 * 1.25 * r_end
         assert abs(p[i, :, 2].mean() - (0.0 if i == 0 else 2.0)) < 0.05  # moved past the cap, not far
     assert representation_error(mesh, tree, samples=5000)["max"] < 0.03
+
+
+def test_overlapping_parts_keep_the_childrens_own_walls_inside_the_parent():
+    """Closed tubes that overlap (as exported by most tree modellers): a child's base inside its parent is its own wall."""
+    truth = y_tree()
+    mesh = tree_to_mesh(truth)
+    tree, report = mesh_to_tree(mesh, tree_paths(truth), grid=(24, 24), smooth=0, dtype=torch.float64)
+    assert report.filled_u.sum() == 0
+    branch = mesh.face_attributes["branch"]
+    for b in (1, 2):  # every ring of the elliptic child, inside the trunk or not, on the child's own tube
+        own = TriangleIndex(mesh.vertices, mesh.faces[branch == b])
+        d = own.closest(tree.points[0, b].reshape(-1, 3).numpy())[0]
+        assert d.max() < 1e-4  # (the base moves by a hair to sit exactly on the trunk's axis)
+    assert attached_exactly(tree) < 1e-12
+    assert representation_error(mesh, tree, samples=5000)["max"] < 4e-3

@@ -227,7 +227,7 @@ def _face_sign(mesh) -> float:
     return 1.0 if vol > 0 else -1.0
 
 
-def _cast_grid(index, axis, radius, owner, W, far, face_sign, progress=None, same_part=None, recenter=None):
+def _cast_grid(index, axis, radius, owner, W, far, face_sign, progress=None, same_part=None, recenter=None, own_part=None):
     """Ray-cast ring grids around axes.
 
     Along each ray, hits count +1 where the ray leaves a surface and -1
@@ -238,6 +238,9 @@ def _cast_grid(index, axis, radius, owner, W, far, face_sign, progress=None, sam
     meshes of :func:`treegen.io.mesh.tree_to_mesh`) the walls inside other
     branches are passed; a ray that only enters (the axis point is outside)
     has none. Where the orientation says nothing, the first hit is taken.
+    Hits closer to the axis point than 1% of the expected radius are
+    ignored: the axis point lies on them (the base caps of children meet
+    there), so which side it is on says nothing.
 
     Args:
         index: :class:`TriangleIndex` of the mesh.
@@ -252,6 +255,13 @@ def _cast_grid(index, axis, radius, owner, W, far, face_sign, progress=None, sam
             ring indices) -> (new points (Q, 3), moved (Q,) bool)``: rings where most rays
             missed are moved by it (in their own plane's normal direction
             too) and cast again, with the same frames.
+        own_part: ``None``, or ``(face_part (F,) int64, branch_part (R,) int64)``:
+            the connected part of each face and the part each branch lies
+            in (-1: unknown). When the union exit lies on another part
+            than the branch's, the ray takes the union exit of its
+            hits on its own part alone: the wall of a branch inside its
+            parent or its child, on meshes of overlapping closed parts (a
+            welded mesh has no such wall, and is left as it was).
 
     Returns:
         ``(r (R, H, W) distances, status (R, H, W) int8, origin (R, H, 3),
@@ -268,7 +278,8 @@ def _cast_grid(index, axis, radius, owner, W, far, face_sign, progress=None, sam
     origin[:, -1] -= nudge * T[:, -1]
     recentred = np.zeros(R * H, bool)
     flat = lambda a: a.reshape(R * H, 3)  # noqa: E731
-    t_far = far * radius.reshape(-1)
+    r_flat = radius.reshape(-1)
+    t_far = far * r_flat
     O, Tf, N1f, N2f = flat(origin), flat(T), flat(N1), flat(N2)
     status = np.ones((R * H, W), np.int8)  # missed unless a surface is found
     dist = np.zeros((R * H, W))
@@ -280,9 +291,13 @@ def _cast_grid(index, axis, radius, owner, W, far, face_sign, progress=None, sam
         if same_part is not None:
             keep = same_part[face] == ring // H
             ring, ray, tt, face, exiting = ring[keep], ray[keep], tt[keep], face[keep], exiting[keep]
+        keep = tt >= 1e-2 * r_flat[ring]  # the axis point lies on these (children's base caps)
+        ring, ray, tt, face, exiting = ring[keep], ray[keep], tt[keep], face[keep], exiting[keep]
         sel = _union_exit(ring * W + ray, face_sign[face], exiting)
         pts = O[ring[sel]] + tt[sel, None] * _dirs(N1, N2, ring[sel], ray[sel], W, H)
         own = owner(ring[sel] // H, ring[sel] % H, pts, face[sel])
+        if own_part is not None:
+            sel, own = _own_part_exit(ring * W + ray, sel, own, face_sign[face], exiting, own_part[0][face], own_part[1][ring // H])
         status[rings] = 1
         dist[rings] = 0.0
         hit_face[rings] = -1
@@ -311,10 +326,11 @@ def _clear_end_caps(index, O, T, status, hit_face, cast, L, H, rounds: int = 3):
     A flat cap that is not exactly normal to the axis crosses the end
     ring's plane: rays on one side take a point of the cap, inside the rim,
     and the ring comes out shrunk and off-centre. A ray meets a cap, not a
-    wall, when the face normal is within 60 degrees of the axis. The ring
-    moves by the height of those faces above its plane (a tilted cap is
-    cleared in one step, a rounded tip in a few), at most half a ring
-    spacing, so a tip keeps its length to within that.
+    wall, when the face normal is within 60 degrees of the axis; a ring
+    moves when some rays meet a cap and at least a quarter meet the wall
+    (a rounded tip, where all meet the cap, is its true section). It moves
+    by the height of the cap faces above its plane (a tilted flat cap is
+    cleared in one step), at most half a ring spacing in all.
     """
     R = len(L)
     i = np.arange(R * H) % H
@@ -325,8 +341,11 @@ def _clear_end_caps(index, O, T, status, hit_face, cast, L, H, rounds: int = 3):
     for _ in range(rounds):  # a tilted flat cap needs one step, a dome a few
         f = hit_face[rings]
         ok = (status[rings] == 0) & (f >= 0)
-        cap = ok & (np.abs(np.einsum("ewc,ec->ew", index.normal[f.clip(0)], T[rings])) > 0.5)
-        todo = np.nonzero(cap.any(1) & (moved < budget))[0]
+        tilt = np.abs(np.einsum("ewc,ec->ew", index.normal[f.clip(0)], T[rings]))
+        cap = ok & (tilt > 0.9)
+        # a flat cap across the plane leaves the other rays on the wall; a rounded tip bends gradually
+        mixed = cap.any(1) & ((ok & (tilt < 0.5)).sum(1) >= 0.25 * status.shape[1])
+        todo = np.nonzero(mixed & (moved < budget))[0]
         if len(todo) == 0:
             break
         # height of the cap faces' vertices above the ring plane, inwards
@@ -362,6 +381,41 @@ def _union_exit(ray_id: np.ndarray, sign: np.ndarray, exiting: np.ndarray) -> np
     run = np.cumsum(pick)
     before = (run - pick)[heads][seg]  # picks before this ray's first hit
     return np.nonzero(pick & (run - before == 1))[0]
+
+
+def _own_part_exit(ray_id, sel, own, sign, exiting, hit_part, branch_part):
+    """Replace picks on another part than the branch's own by the ray's exit from its own part.
+
+    That exit is the union exit (:func:`_union_exit`) of the ray's hits on
+    its own part alone: on a closed part the axis point is inside once.
+
+    Args:
+        ray_id, sign, exiting: per hit, as for :func:`_union_exit`; ``sel`` the picked hit of
+            each ray (sorted), ``own`` its owner test.
+        hit_part: ``(P,)`` part of each hit's face; branch_part: ``(P,)`` part of the casting branch (-1 unknown).
+
+    Returns:
+        ``(sel, own)`` with the replaced picks marked own.
+    """
+    if len(sel) == 0:
+        return sel, own
+    start = np.ones(len(ray_id), bool)
+    start[1:] = ray_id[1:] != ray_id[:-1]
+    seg = np.cumsum(start) - 1
+    redo = np.zeros(seg[-1] + 1, bool)
+    redo[seg[sel]] = (branch_part[sel] >= 0) & (hit_part[sel] != branch_part[sel])
+    idx = np.nonzero(redo[seg] & (hit_part == branch_part))[0]
+    if len(idx) == 0:
+        return sel, own
+    new = idx[_union_exit(ray_id[idx], sign[idx], exiting[idx])]
+    ray_sel = np.full(seg[-1] + 1, -1, np.int64)
+    ray_sel[seg[sel]] = np.arange(len(sel))
+    pos = ray_sel[seg[new]]
+    ok = pos >= 0
+    sel, own = sel.copy(), own.copy()
+    sel[pos[ok]] = new[ok]
+    own[pos[ok]] = True
+    return sel, own
 
 
 def _dirs(N1, N2, ring, ray, W, H):
@@ -547,7 +601,8 @@ def mesh_to_tree(
     index = TriangleIndex(mesh.vertices, mesh.faces)
     sign = _face_sign(mesh)
     # expected radius: the skeleton's, but never below the typical distance to the surface
-    d_near = index.closest(axis.reshape(-1, 3))[0].reshape(R, H)
+    d_near, _, f_near = index.closest(axis.reshape(-1, 3))
+    d_near = d_near.reshape(R, H)
     # (the distance may raise it at most to 3 skeleton radii: a skeleton far from its mesh stays far)
     typical = np.median(r_skel, axis=1, keepdims=True)
     near = np.median(d_near, axis=1, keepdims=True)
@@ -559,12 +614,41 @@ def mesh_to_tree(
     bar, cb = _progress_bar(R * H, progress, "casting rays")
     try:
         move = (lambda p, rings: _recenter(index, p, r_ref.reshape(-1)[rings], sign)) if recenter else None
-        r, status, origin, frames, moved = _cast_grid(index, axis, r_search, owner, W, far, face_sign, cb, recenter=move)
+        parts = _face_parts(mesh)
+        own_part = (parts, _branch_parts(parts[f_near].reshape(R, H)))
+        r, status, origin, frames, moved = _cast_grid(index, axis, r_search, owner, W, far, face_sign, cb, recenter=move, own_part=own_part)
     finally:
         if bar is not None:
             bar.close()
     extra = {"recentered_rings": int(moved.sum())}
     return _finish(r, status, origin, frames, r_skel, paths.parent, s, (H, W), dtype, t0, paths.dropped, "mesh+skeleton", attach=attach, extra=extra)
+
+
+def _face_parts(mesh) -> np.ndarray:
+    """Connected part of each face (faces sharing a vertex index): ``(F,) int64``."""
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+
+    F = len(mesh.faces)
+    V = len(mesh.vertices)
+    # faces and vertices as one bipartite graph: parts are its components
+    rows = np.repeat(np.arange(F), 3)
+    cols = F + np.asarray(mesh.faces, np.int64).ravel()
+    graph = coo_matrix((np.ones(3 * F, np.int8), (rows, cols)), shape=(F + V, F + V))
+    _, label = connected_components(graph, directed=False)
+    return label[:F].astype(np.int64)
+
+
+def _branch_parts(ring_parts: np.ndarray) -> np.ndarray:
+    """The part most rings of each branch are closest to: ``(R, H)`` -> ``(R,)``."""
+    R, H = ring_parts.shape
+    keys, counts = np.unique(np.stack([np.repeat(np.arange(R), H), ring_parts.ravel()]), axis=1, return_counts=True)
+    order = np.lexsort((-counts, keys[0]))  # per branch, most counted first
+    first = np.ones(len(order), bool)
+    first[1:] = keys[0, order[1:]] != keys[0, order[:-1]]
+    out = np.full(R, -1, np.int64)
+    out[keys[0, order[first]]] = keys[1, order[first]]
+    return out
 
 
 def _recenter(index, points: np.ndarray, radius: np.ndarray, sign: float, reach: float = 2.0):
