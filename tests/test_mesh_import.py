@@ -320,3 +320,24 @@ def test_overlapping_parts_keep_the_childrens_own_walls_inside_the_parent():
         assert d.max() < 1e-4  # (the base moves by a hair to sit exactly on the trunk's axis)
     assert attached_exactly(tree) < 1e-12
     assert representation_error(mesh, tree, samples=5000)["max"] < 4e-3
+
+
+def test_flat_section_edges_are_not_cut_off():
+    """A leaf-like blade (15:1 section) whose edges fall between the 16 rays: the rays turn onto the edges."""
+    H, W = 48, 192
+    u = np.linspace(0.0, 1.0, H)
+    v = 2 * np.pi * np.arange(W) / W
+    axis = np.stack([np.zeros(H), 0.2 * u, 2 * u], 1)
+    a, b, th = 0.3, 0.02, 0.2  # semi-axes, and the major axis 0.2 rad off ray 0 (ray spacing 0.39 rad)
+    r = a * b / np.sqrt((b * np.cos(v - th)) ** 2 + (a * np.sin(v - th)) ** 2)
+    truth = TreeBatch(torch.tensor(tube_surface(axis, r[None].repeat(H, 0)))[None, None], torch.tensor([[-1]]), torch.zeros(1, 1, dtype=torch.float64))
+    mesh = tree_to_mesh(truth)
+    # far: the skeleton's radius (the mean of the polar radii) is a sixth of the half-width
+    tree, report = mesh_to_tree(mesh, tree_paths(truth), grid=(16, 16), smooth=0, far=8.0, dtype=torch.float64)
+    assert report.refused == 0
+    d = TriangleIndex(mesh.vertices, mesh.faces).closest(tree.points[0, 0].reshape(-1, 3).numpy())[0]
+    assert d.max() < 1e-9  # still points of the mesh
+    p = tree.points[0, 0].numpy()
+    width = np.linalg.norm(p - p.mean(1, keepdims=True), axis=2).max(1)
+    assert width[1:-1].min() > 0.95 * a  # the edges are kept (fixed rays reach about a third of it)
+    assert representation_error(mesh, tree, samples=5000)["max"] < 0.02

@@ -10,6 +10,8 @@ first hit where the ray has left more surfaces than it entered, so walls of
 overlapping closed parts inside the object are passed (see :func:`_cast_grid`).
 End rings whose rays take a flat end cap (not exactly normal to the axis)
 move inwards past it and are cast again (see :func:`_clear_end_caps`).
+Rings of a flat section (a leaf blade) turn their rays by less than half a
+ray spacing so one meets the blade's edge (see :func:`_align_flat_rings`).
 
 A hit is refused when:
 
@@ -285,25 +287,31 @@ def _cast_grid(index, axis, radius, owner, W, far, face_sign, progress=None, sam
     dist = np.zeros((R * H, W))
     hit_face = np.full((R * H, W), -1, np.int64)
 
-    def cast(rings, bar=None):
-        hits = cast_rings(index, O[rings], Tf[rings], N1f[rings], N2f[rings], W, 2.0 * t_far[rings], progress=bar)
-        ring, ray, tt, face, exiting = rings[hits.ring], hits.ray, hits.t, hits.face, hits.exiting
+    def cast(rings, bar=None, K=1):
+        """Cast ``rings``: into ``dist``/``status``/``hit_face``, or (``K`` > 1) return ``K W`` rays each."""
+        Wc = K * W
+        hits = cast_rings(index, O[rings], Tf[rings], N1f[rings], N2f[rings], Wc, 2.0 * t_far[rings], progress=bar)
+        ring, ray, tt, face, exiting = hits.ring, hits.ray, hits.t, hits.face, hits.exiting
         if same_part is not None:
-            keep = same_part[face] == ring // H
+            keep = same_part[face] == rings[ring] // H
             ring, ray, tt, face, exiting = ring[keep], ray[keep], tt[keep], face[keep], exiting[keep]
-        keep = tt >= 1e-2 * r_flat[ring]  # the axis point lies on these (children's base caps)
+        keep = tt >= 1e-2 * r_flat[rings[ring]]  # the axis point lies on these (children's base caps)
         ring, ray, tt, face, exiting = ring[keep], ray[keep], tt[keep], face[keep], exiting[keep]
-        sel = _union_exit(ring * W + ray, face_sign[face], exiting)
-        pts = O[ring[sel]] + tt[sel, None] * _dirs(N1, N2, ring[sel], ray[sel], W, H)
-        own = owner(ring[sel] // H, ring[sel] % H, pts, face[sel])
+        g = rings[ring]  # flat ring index
+        sel = _union_exit(ring * Wc + ray, face_sign[face], exiting)
+        pts = O[g[sel]] + tt[sel, None] * _dirs(N1, N2, g[sel], ray[sel], Wc, H)
+        own = owner(g[sel] // H, g[sel] % H, pts, face[sel])
         if own_part is not None:
-            sel, own = _own_part_exit(ring * W + ray, sel, own, face_sign[face], exiting, own_part[0][face], own_part[1][ring // H])
-        status[rings] = 1
-        dist[rings] = 0.0
-        hit_face[rings] = -1
-        dist[ring[sel], ray[sel]] = tt[sel]
-        hit_face[ring[sel], ray[sel]] = face[sel]
-        status[ring[sel], ray[sel]] = np.where(~own, 2, np.where(tt[sel] <= t_far[ring[sel]], 0, 3))
+            sel, own = _own_part_exit(ring * Wc + ray, sel, own, face_sign[face], exiting, own_part[0][face], own_part[1][g // H])
+        d_out = np.zeros((len(rings), Wc))
+        s_out = np.ones((len(rings), Wc), np.int8)
+        f_out = np.full((len(rings), Wc), -1, np.int64)
+        d_out[ring[sel], ray[sel]] = tt[sel]
+        f_out[ring[sel], ray[sel]] = face[sel]
+        s_out[ring[sel], ray[sel]] = np.where(~own, 2, np.where(tt[sel] <= t_far[g[sel]], 0, 3))
+        if K > 1:
+            return d_out, s_out
+        dist[rings], status[rings], hit_face[rings] = d_out, s_out, f_out
 
     cast(np.arange(R * H), progress)
     if recenter is not None:
@@ -316,8 +324,49 @@ def _cast_grid(index, axis, radius, owner, W, far, face_sign, progress=None, sam
                 recentred[rings] = True
                 cast(rings)
     _clear_end_caps(index, O, Tf, status, hit_face, cast, L, H)
+    N1, N2 = _align_flat_rings(dist, status, N1, N2, cast)
     origin = O.reshape(R, H, 3)
     return dist.reshape(R, H, W), status.reshape(R, H, W), origin, (T, N1, N2), recentred.reshape(R, H)
+
+
+def _align_flat_rings(dist, status, N1, N2, cast, ratio: float = 3.0, K: int = 8):
+    """Turn the rays of flat rings (a leaf blade) by less than half their spacing so that one meets the widest point.
+
+    With ``W`` rays at fixed angles, the two thin edges of a flat section
+    fall between rays and are cut off (a ray a few degrees off the edge
+    leaves through the face of the blade). Rings whose valid rays all
+    found their surface and whose largest ray is more than ``ratio``
+    times the smallest are cast again with ``K W`` rays; the ring takes
+    every ``K``-th of them, starting next to the longest one. The turn
+    fades in as the finer rays' ratio goes from ``ratio`` to twice it, so
+    neighbouring rings stay in step. Points stay on the mesh; ``dist``/``status`` are updated in place.
+
+    Returns:
+        ``(N1, N2)`` with the turned frames (``cos v N1 - sin v N2`` is ray ``v``'s direction).
+    """
+    R, H, _ = N1.shape
+    W = dist.shape[1]
+    full = (status == 0).all(1)
+    flatness = dist.max(1) / np.maximum(dist.min(1), 1e-300)
+    rings = np.nonzero(full & (flatness > ratio))[0]
+    if len(rings) == 0:
+        return N1, N2
+    d, st = cast(rings, K=K)
+    longest = np.where(st == 0, d, -np.inf).argmax(1)
+    fine = d.max(1) / np.maximum(np.where(st == 0, d, np.inf).min(1), 1e-300)  # the fixed rays underrate it
+    fade = np.clip(fine / ratio - 1.0, 0.0, 1.0)
+    shift = np.round(fade * (((longest + K // 2) % K) - K // 2)).astype(np.int64)  # in fine rays, |shift| <= K/2
+    k = (np.arange(W)[None] * K + shift[:, None]) % (K * W)
+    rows = np.arange(len(rings))[:, None]
+    ok = (st[rows, k] == 0).all(1)
+    rings, shift, k = rings[ok], shift[ok], k[ok]
+    dist[rings] = d[ok][np.arange(len(rings))[:, None], k]
+    phi = 2.0 * np.pi * shift / (K * W)
+    n1, n2 = N1.reshape(R * H, 3).copy(), N2.reshape(R * H, 3).copy()
+    c, s_ = np.cos(phi)[:, None], np.sin(phi)[:, None]
+    a, b = n1[rings], n2[rings]
+    n1[rings], n2[rings] = c * a - s_ * b, s_ * a + c * b  # cos v N1' - sin v N2' = direction of v + phi
+    return n1.reshape(R, H, 3), n2.reshape(R, H, 3)
 
 
 def _clear_end_caps(index, O, T, status, hit_face, cast, L, H, rounds: int = 3):
