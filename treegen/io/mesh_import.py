@@ -257,9 +257,9 @@ def _cast_grid(index, axis, radius, owner, W, far, face_sign, progress=None, sam
             ring indices) -> (new points (Q, 3), moved (Q,) bool)``: rings where most rays
             missed are moved by it (in their own plane's normal direction
             too) and cast again, with the same frames.
-        own_part: ``None``, or ``(face_part (F,) int64, branch_part (R,) int64)``:
-            the connected part of each face and the part each branch lies
-            in (-1: unknown). When the union exit lies on another part
+        own_part: ``None``, or ``(F,) int64`` the connected part of each
+            face; a branch's part is the one most of its valid hits of the
+            first cast lie on. When the union exit lies on another part
             than the branch's, the ray takes the union exit of its
             hits on its own part alone: the wall of a branch inside its
             parent or its child, on meshes of overlapping closed parts (a
@@ -267,7 +267,7 @@ def _cast_grid(index, axis, radius, owner, W, far, face_sign, progress=None, sam
 
     Returns:
         ``(r (R, H, W) distances, status (R, H, W) int8, origin (R, H, 3),
-        frames, recentred (R, H) bool)`` with status 0 valid, 1 missed,
+        frames (T, N1, N2; N1, N2 turned on flat rings), recentred (R, H) bool)`` with status 0 valid, 1 missed,
         2 foreign, 3 far.
     """
     R, H, _ = axis.shape
@@ -286,6 +286,7 @@ def _cast_grid(index, axis, radius, owner, W, far, face_sign, progress=None, sam
     status = np.ones((R * H, W), np.int8)  # missed unless a surface is found
     dist = np.zeros((R * H, W))
     hit_face = np.full((R * H, W), -1, np.int64)
+    branch_part = [None]
 
     def cast(rings, bar=None, K=1):
         """Cast ``rings``: into ``dist``/``status``/``hit_face``, or (``K`` > 1) return ``K W`` rays each."""
@@ -302,7 +303,10 @@ def _cast_grid(index, axis, radius, owner, W, far, face_sign, progress=None, sam
         pts = O[g[sel]] + tt[sel, None] * _dirs(N1, N2, g[sel], ray[sel], Wc, H)
         own = owner(g[sel] // H, g[sel] % H, pts, face[sel])
         if own_part is not None:
-            sel, own = _own_part_exit(ring * Wc + ray, sel, own, face_sign[face], exiting, own_part[0][face], own_part[1][g // H])
+            if branch_part[0] is None:  # from the first (full) cast: the part of each branch's own valid hits
+                mine = own & (tt[sel] <= t_far[g[sel]])
+                branch_part[0] = _branch_parts(g[sel][mine] // H, own_part[face[sel][mine]], R)
+            sel, own = _own_part_exit(ring * Wc + ray, sel, own, face_sign[face], exiting, own_part[face], branch_part[0][g // H])
         d_out = np.zeros((len(rings), Wc))
         s_out = np.ones((len(rings), Wc), np.int8)
         f_out = np.full((len(rings), Wc), -1, np.int64)
@@ -334,9 +338,10 @@ def _align_flat_rings(dist, status, N1, N2, cast, ratio: float = 3.0, K: int = 8
 
     With ``W`` rays at fixed angles, the two thin edges of a flat section
     fall between rays and are cut off (a ray a few degrees off the edge
-    leaves through the face of the blade). Rings whose valid rays all
-    found their surface and whose largest ray is more than ``ratio``
-    times the smallest are cast again with ``K W`` rays; the ring takes
+    leaves through the face of the blade). Rings whose rays all found
+    their surface, whose largest ray is more than ``ratio`` times the
+    smallest and whose opposite ray is at least half the largest (a blade
+    reaches out on both sides) are cast again with ``K W`` rays; the ring takes
     every ``K``-th of them, starting next to the longest one. The turn
     fades in as the finer rays' ratio goes from ``ratio`` to twice it, so
     neighbouring rings stay in step. Points stay on the mesh; ``dist``/``status`` are updated in place.
@@ -348,7 +353,10 @@ def _align_flat_rings(dist, status, N1, N2, cast, ratio: float = 3.0, K: int = 8
     W = dist.shape[1]
     full = (status == 0).all(1)
     flatness = dist.max(1) / np.maximum(dist.min(1), 1e-300)
-    rings = np.nonzero(full & (flatness > ratio))[0]
+    # a blade reaches out on both sides; one long ray alone is a child leaving (a junction), not a blade
+    j = dist.argmax(1)
+    both = dist[np.arange(len(dist)), (j + W // 2) % W] > 0.5 * dist.max(1)
+    rings = np.nonzero(full & both & (flatness > ratio))[0]
     if len(rings) == 0:
         return N1, N2
     d, st = cast(rings, K=K)
@@ -650,8 +658,7 @@ def mesh_to_tree(
     index = TriangleIndex(mesh.vertices, mesh.faces)
     sign = _face_sign(mesh)
     # expected radius: the skeleton's, but never below the typical distance to the surface
-    d_near, _, f_near = index.closest(axis.reshape(-1, 3))
-    d_near = d_near.reshape(R, H)
+    d_near = index.closest(axis.reshape(-1, 3))[0].reshape(R, H)
     # (the distance may raise it at most to 3 skeleton radii: a skeleton far from its mesh stays far)
     typical = np.median(r_skel, axis=1, keepdims=True)
     near = np.median(d_near, axis=1, keepdims=True)
@@ -663,9 +670,7 @@ def mesh_to_tree(
     bar, cb = _progress_bar(R * H, progress, "casting rays")
     try:
         move = (lambda p, rings: _recenter(index, p, r_ref.reshape(-1)[rings], sign)) if recenter else None
-        parts = _face_parts(mesh)
-        own_part = (parts, _branch_parts(parts[f_near].reshape(R, H)))
-        r, status, origin, frames, moved = _cast_grid(index, axis, r_search, owner, W, far, face_sign, cb, recenter=move, own_part=own_part)
+        r, status, origin, frames, moved = _cast_grid(index, axis, r_search, owner, W, far, face_sign, cb, recenter=move, own_part=_face_parts(mesh))
     finally:
         if bar is not None:
             bar.close()
@@ -688,10 +693,11 @@ def _face_parts(mesh) -> np.ndarray:
     return label[:F].astype(np.int64)
 
 
-def _branch_parts(ring_parts: np.ndarray) -> np.ndarray:
-    """The part most rings of each branch are closest to: ``(R, H)`` -> ``(R,)``."""
-    R, H = ring_parts.shape
-    keys, counts = np.unique(np.stack([np.repeat(np.arange(R), H), ring_parts.ravel()]), axis=1, return_counts=True)
+def _branch_parts(branch: np.ndarray, part: np.ndarray, R: int) -> np.ndarray:
+    """The part most of each branch's own hits lie on: ``(R,)`` (-1 where it has none)."""
+    if len(branch) == 0:
+        return np.full(R, -1, np.int64)
+    keys, counts = np.unique(np.stack([branch, part]), axis=1, return_counts=True)
     order = np.lexsort((-counts, keys[0]))  # per branch, most counted first
     first = np.ones(len(order), bool)
     first[1:] = keys[0, order[1:]] != keys[0, order[:-1]]
