@@ -347,8 +347,9 @@ def translate_spectrum(spectrum: torch.Tensor, shift: torch.Tensor) -> None:
 def spectrum_to_surface(spectrum: torch.Tensor, out: torch.Tensor | None = None) -> torch.Tensor:
     """Surfaces ``(n, H, W, 3)`` of spectra ``(H, n, 3, W)``, written into ``out`` when given.
 
-    ``out`` may be any ``(n, H, W, 3)`` view (e.g. one slot of a batch of
-    trees): one strided copy reorders rings, points and coordinates.
+    ``out`` may be any view of shape ``(n, H, W, 3)`` or ``(..., H, W, 3)``
+    with ``n`` grids in all (e.g. some slots of a block of trees): one
+    strided copy reorders rings, points and coordinates.
     """
     H, n, _, W = spectrum.shape
     m = _ring_solver(H, W, spectrum.dtype, spectrum.device)
@@ -356,4 +357,4 @@ def spectrum_to_surface(spectrum: torch.Tensor, out: torch.Tensor | None = None)
     f = (x.view(-1, W) @ m["Ut"]).view(H, n, 3, W).permute(1, 0, 3, 2)
     if out is None:
         return f.contiguous()
-    return out.copy_(f)
+    return out.copy_(f.reshape(out.shape))

@@ -3,11 +3,12 @@
 ``x = mean + z @ components`` followed by the least-squares inverse of the
 tangent fields and the placement of every branch. Decoding all of ``x``
 first and inverting it afterwards moves every feature through main memory
-several times; here each slot's columns of ``components`` are decoded
-straight into the ring-major layout of
-:func:`treegen.geometry.tangent.ring_spectrum` for a block of trees, while
-they are in cache, inverted, placed on their parents (placed already: parents come first)
-and written once into the output.
+several times; here the columns of ``components`` of a few slots of one
+depth are decoded for a block of trees straight into the ring-major layout
+of :func:`treegen.geometry.tangent.ring_spectrum`, inverted while they are
+in cache, placed on their parents (placed already: shallower slots come
+first) and written once into the output. The loops run over these chunks
+of slots and blocks of trees; each step is batched over both.
 """
 
 from __future__ import annotations
@@ -20,13 +21,15 @@ import torch
 
 from ..geometry import grid_steps, interpolate_axis
 from ..geometry.tangent import ring_spectrum, spectrum_to_surface, square_rows_, translate_spectrum
-from ..structures import TreeBatch
+from ..structures import TreeBatch, branch_depth
 from .features import Layout
 
 __all__ = ["decode_trees"]
 
-# trees per block: enough rows to keep each slot's columns of `components` in use
+# Trees per block: enough rows to reuse each chunk's columns of `components`;
+# slots per chunk: a few, so one block of one chunk stays near the caches.
 TREES_PER_BLOCK = 128
+SLOTS_PER_CHUNK = 2
 
 
 @lru_cache(maxsize=8)
@@ -47,6 +50,21 @@ def _ring_columns(H: int, W: int) -> tuple[torch.Tensor, torch.Tensor, torch.Ten
     ring[0] = ring[-1] = 0.5
     weight = torch.cat([torch.full((H - 1,), du * dv, dtype=torch.float64), du * dv * ring])
     return cols[: H - 1].contiguous(), cols, weight
+
+
+def _slot_chunks(layout: Layout, size: int) -> list[torch.Tensor]:
+    """Real slots in chunks of at most ``size`` slots of one depth, shallow chunks first.
+
+    A chunk never holds a parent and its child, and every parent is in an
+    earlier chunk, so each chunk is placed on parents placed already.
+    """
+    depth = branch_depth(layout.parent.cpu())
+    real = layout.mask.cpu()
+    chunks = []
+    for d in range(int(depth[real].max()) + 1):
+        level = torch.nonzero(real & (depth == d)).flatten()
+        chunks.extend(level.split(size))
+    return chunks
 
 
 def decode_trees(
@@ -92,26 +110,37 @@ def decode_trees(
     bt = min(B, TREES_PER_BLOCK)
     # the mean as a last component with coordinate 1: one product, no broadcast copy of the mean
     z1 = torch.cat([z, z.new_ones(B, 1)], 1)
-    comp = z.new_empty((R, k + 1, 3 * W))
-    for n in torch.nonzero(layout.mask).flatten().tolist():  # parents before children
-        cols = torch.cat([(cols_u + n * (H - 1) * W * 3).flatten(), (cols_v + nu + n * H * W * 3).flatten()])
-        torch.mul(components[:, cols].view(k, R, 3 * W).transpose(0, 1), scale, out=comp[:, :k])
-        torch.mul(mean[cols].view(R, 3 * W), scale[:, 0], out=comp[:, k])
-        p = int(parent[n])
+    for chunk in _slot_chunks(layout, SLOTS_PER_CHUNK):
+        c = chunk.shape[0]
+        slots = chunk.to(dev)[None, :, None, None]
+        cols = torch.cat([cols_u[:, None] + slots * ((H - 1) * W * 3), cols_v[:, None] + nu + slots * (H * W * 3)])
+        cols = cols.flatten()  # (R, c, 3, W): ring-major, then slot, coordinate, point
+        comp = z.new_empty((R, k + 1, c * 3 * W))
+        torch.mul(components[:, cols].view(k, R, -1).transpose(0, 1), scale, out=comp[:, :k])
+        torch.mul(mean[cols].view(R, -1), scale[:, 0], out=comp[:, k])
+        first, last = int(chunk[0]), int(chunk[-1])
+        run = slice(first, last + 1) if last - first + 1 == c else chunk.to(dev)  # a view when contiguous
+        par = parent[run]
+        placed = par >= 0
         for b0 in range(0, B, bt):
             b1 = min(B, b0 + bt)
-            rows = torch.matmul(z1[b0:b1], comp).view(R, b1 - b0, 3, W)
+            n = (b1 - b0) * c  # branches: trees outer, slots inner
+            rows = torch.matmul(z1[b0:b1], comp).view(R, n, 3, W)
             norm = square_rows_(rows)
             if energy is not None:
-                energy[b0:b1, n] = (norm.square().sum(-1) * weight).sum(0)
+                energy[b0:b1, run] = (norm.square().sum(-1) * weight).sum(0).view(b1 - b0, c)
             spec, axis = ring_spectrum(rows, squared=False)
-            axis = axis.transpose(0, 1)  # (bt, H, 3)
-            if p >= 0:
-                shift = interpolate_axis(axes[b0:b1, p], s[b0:b1, n])
-                translate_spectrum(spec, shift)
-                axis = axis + shift[:, None]
-            axes[b0:b1, n] = axis
-            spectrum_to_surface(spec, out=points[b0:b1, n])
+            axis = axis.transpose(0, 1).reshape(b1 - b0, c, H, 3)
+            if bool(placed.any()):
+                shift = interpolate_axis(axes[b0:b1, par.clamp(min=0)], s[b0:b1, run])
+                shift = shift * placed[:, None].to(dt)  # roots stay at the origin
+                translate_spectrum(spec, shift.view(n, 3))
+                axis = axis + shift[:, :, None]
+            axes[b0:b1, run] = axis
+            if isinstance(run, slice):
+                spectrum_to_surface(spec, out=points[b0:b1, run])
+            else:
+                points[b0:b1, run] = spectrum_to_surface(spec).view(b1 - b0, c, H, W, 3)
     mask = layout.mask.to(dev).expand(B, N) if prune is None else prune(energy)
     null = ~layout.mask.to(dev)
     if bool(null.any()):
