@@ -173,6 +173,7 @@ def test_samples_reproducible_and_batched_decode_equals_blocks(model, monkeypatc
     torch.testing.assert_close(graph.points, whole.points, rtol=0, atol=1e-10)
     graph.points.square().sum().backward()
     assert zg.grad is not None and bool(zg.grad.abs().sum() > 0)
+    assert model.sample(0, gen(7)).points.shape == (0, *whole.points.shape[1:])
     single = TreeBatch.cat([model.decode(z[i : i + 1]) for i in range(3)])
     torch.testing.assert_close(single.points, whole.points[:3], rtol=0, atol=1e-12)
 

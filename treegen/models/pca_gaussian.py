@@ -363,8 +363,8 @@ class PCAGaussian(TreeGenerator):
 
         The same as ``features_to_trees(decode_features(z))`` (to rounding).
         Without autograd it runs :func:`treegen.stats.decoding.decode_trees`,
-        which decodes each slot for a block of trees and inverts it while it
-        is in cache; with autograd (``z`` or the model requiring gradients) it
+        which decodes a few slots for a block of trees at a time and inverts
+        them while they are in cache; with autograd (``z`` or the model requiring gradients) it
         decodes all fields and inverts them in blocks of trees.
         """
         self._check_fitted()

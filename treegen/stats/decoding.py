@@ -107,7 +107,7 @@ def decode_trees(
     points = torch.empty((B, N, H, W, 3), dtype=dt, device=dev)
     axes = torch.zeros((B, N, H, 3), dtype=dt, device=dev)  # placed medial axes
     energy = torch.zeros((B, N), dtype=dt, device=dev) if prune is not None else None
-    bt = min(B, TREES_PER_BLOCK)
+    bt = max(1, min(B, TREES_PER_BLOCK))
     # the mean as a last component with coordinate 1: one product, no broadcast copy of the mean
     z1 = torch.cat([z, z.new_ones(B, 1)], 1)
     for chunk in _slot_chunks(layout, SLOTS_PER_CHUNK):
