@@ -697,12 +697,14 @@ def _branch_parts(branch: np.ndarray, part: np.ndarray, R: int) -> np.ndarray:
     """The part most of each branch's own hits lie on: ``(R,)`` (-1 where it has none)."""
     if len(branch) == 0:
         return np.full(R, -1, np.int64)
-    keys, counts = np.unique(np.stack([branch, part]), axis=1, return_counts=True)
-    order = np.lexsort((-counts, keys[0]))  # per branch, most counted first
+    P = int(part.max()) + 1
+    pairs, counts = np.unique(branch.astype(np.int64) * P + part, return_counts=True)  # 1-D keys sort fast
+    b, p = pairs // P, pairs % P
+    order = np.lexsort((-counts, b))  # per branch, most counted first
     first = np.ones(len(order), bool)
-    first[1:] = keys[0, order[1:]] != keys[0, order[:-1]]
+    first[1:] = b[order[1:]] != b[order[:-1]]
     out = np.full(R, -1, np.int64)
-    out[keys[0, order[first]]] = keys[1, order[first]]
+    out[b[order[first]]] = p[order[first]]
     return out
 
 
