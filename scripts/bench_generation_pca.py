@@ -3,8 +3,8 @@
 Fits a :class:`treegen.models.PCAGaussian` on perturbed copies of one
 ~100-branch tree (a "broadleaf" from ``treegen.data.species`` when that
 module is there, else ``treegen.example_tree``), then times ``sample(n)``
-end to end (the fused decoder of :mod:`treegen.stats.decoding`: each slot
-decoded for a block of trees and inverted while in cache) and, for
+end to end (the fused decoder of :mod:`treegen.stats.decoding`: a few slots
+at a time decoded for a block of trees and inverted while in cache) and, for
 reference, the unfused path: all tangent fields first
 (:meth:`PCAGaussian.decode_fields`, one matrix product), then one batched
 inversion and placement (:meth:`TreeBatch.from_tangent`). Prints one table
