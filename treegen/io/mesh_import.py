@@ -32,8 +32,10 @@ the parent's medial axis at ``s``.
 
 from __future__ import annotations
 
+import os
 import time
 import warnings
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import NamedTuple
@@ -328,7 +330,7 @@ def _cast_grid(index, axis, radius, owner, W, far, face_sign, progress=None, sam
                 recentred[rings] = True
                 cast(rings)
     _clear_end_caps(index, O, Tf, status, hit_face, cast, L, H)
-    N1, N2 = _align_flat_rings(dist, status, N1, N2, cast)
+    N1, N2 = _align_flat_rings(dist, status, N1, N2, cast, K=max(2, -(-256 // W)))  # 256 fine rays a turn
     origin = O.reshape(R, H, 3)
     return dist.reshape(R, H, W), status.reshape(R, H, W), origin, (T, N1, N2), recentred.reshape(R, H)
 
@@ -753,7 +755,9 @@ class _AxisOwner:
     def __init__(self, axis: np.ndarray, radius: np.ndarray, ratio: float = 0.9, k: int = 16) -> None:
         R, H, _ = axis.shape
         self.axis, self.radius, self.ratio = axis, radius, ratio
-        f = np.linspace(0.0, 1.0, 3)[:-1]
+        # two samples per segment of a 32-ring axis: the same spacing (and reach of the k nearest) at any H
+        per = max(1, round(62 / max(H - 1, 1)))
+        f = np.arange(per) / per
         a0, a1 = axis[:, :-1], axis[:, 1:]
         dense = (a0[:, :, None] * (1 - f)[:, None] + a1[:, :, None] * f[:, None]).reshape(R, -1, 3)
         dense = np.concatenate([dense, axis[:, -1:]], 1)
@@ -761,6 +765,12 @@ class _AxisOwner:
         rr = np.concatenate([rr, radius[:, -1:]], 1)
         self.samples = dense.reshape(-1, 3)
         self.sample_r = rr.reshape(-1)
+        # the segments of every branch, flat (R (H-1)), for the own distance
+        self.seg_start = a0.reshape(-1, 3)
+        self.seg_dir = (a1 - a0).reshape(-1, 3)
+        self.seg_inv_len2 = 1.0 / np.einsum("sc,sc->s", self.seg_dir, self.seg_dir).clip(1e-300)
+        self.seg_r0 = radius[:, :-1].reshape(-1)
+        self.seg_dr = (radius[:, 1:] - radius[:, :-1]).reshape(-1)
         # a branch ends in flat caps: past its end planes it claims nothing
         t0 = axis[:, 0] - axis[:, 1]
         t1 = axis[:, -1] - axis[:, -2]
@@ -774,26 +784,36 @@ class _AxisOwner:
         H = self.axis.shape[1]
         best = np.full(len(pts), np.inf)
         for off in range(-3, 3):  # segments around the casting ring
-            i0 = (ring + off).clip(0, H - 2)
-            a = self.axis[branch, i0]
-            b = self.axis[branch, i0 + 1]
-            ab = b - a
-            w = (((pts - a) * ab).sum(1) / (ab * ab).sum(1).clip(1e-300)).clip(0, 1)
-            d = np.linalg.norm(pts - (a + w[:, None] * ab), axis=1)
-            rad = self.radius[branch, i0] * (1 - w) + self.radius[branch, i0 + 1] * w
-            best = np.minimum(best, d / rad)
+            seg = branch * (H - 1) + (ring + off).clip(0, H - 2)
+            rel = pts - self.seg_start[seg]
+            ab = self.seg_dir[seg]
+            w = (np.einsum("pc,pc->p", rel, ab) * self.seg_inv_len2[seg]).clip(0, 1)
+            rel -= w[:, None] * ab
+            rho = np.sqrt(np.einsum("pc,pc->p", rel, rel)) / (self.seg_r0[seg] + w * self.seg_dr[seg])
+            np.minimum(best, rho, out=best)
         return best
 
     def __call__(self, branch, ring, pts, face):
         if self.tree is None:
             return np.ones(len(pts), bool)
+        workers = min(8, len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1)
+        if workers == 1 or len(pts) < 100_000:
+            return self._owned(branch, ring, pts, 1)
+        # NumPy and the KD-tree release the GIL: halves of the hits on threads of their own
+        parts = np.array_split(np.arange(len(pts)), workers)
+        with ThreadPoolExecutor(workers) as pool:
+            done = pool.map(lambda p: self._owned(branch[p], ring[p], pts[p], 1), parts)
+            return np.concatenate(list(done))
+
+    def _owned(self, branch, ring, pts, workers):
         rho_own = self.own_rho(branch, ring, pts)
-        d, nb = self.tree.query(pts, self.k, workers=-1)
-        rho = d / self.sample_r[nb]
-        lab = self.label[nb]
-        # only the samples that would claim the hit: check they are not past their branch's end caps
-        i, j = np.nonzero((lab != branch[:, None]) & (rho < self.ratio * rho_own[:, None]))
-        e = lab[i, j]
+        d, nb = self.tree.query(pts, self.k, workers=workers)
+        # samples of other branches first (the few), then those that would claim the hit
+        i, j = np.nonzero(self.label[nb] != branch[:, None])
+        s_ij = nb[i, j]
+        near = d[i, j] < self.ratio * rho_own[i] * self.sample_r[s_ij]
+        i, e = i[near], self.label[s_ij[near]]
+        # ... and are not past their branch's end caps
         past = (((pts[i, None, :] - self.ends[e]) * self.end_dir[e]).sum(-1) > 0).any(-1)
         claim = np.zeros(len(pts), bool)
         claim[i[~past]] = True
