@@ -798,16 +798,16 @@ class _AxisOwner:
             return np.ones(len(pts), bool)
         workers = min(8, len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1)
         if workers == 1 or len(pts) < 100_000:
-            return self._owned(branch, ring, pts, 1)
+            return self._owned(branch, ring, pts)
         # NumPy and the KD-tree release the GIL: halves of the hits on threads of their own
         parts = np.array_split(np.arange(len(pts)), workers)
         with ThreadPoolExecutor(workers) as pool:
-            done = pool.map(lambda p: self._owned(branch[p], ring[p], pts[p], 1), parts)
+            done = pool.map(lambda p: self._owned(branch[p], ring[p], pts[p]), parts)
             return np.concatenate(list(done))
 
-    def _owned(self, branch, ring, pts, workers):
+    def _owned(self, branch, ring, pts):
         rho_own = self.own_rho(branch, ring, pts)
-        d, nb = self.tree.query(pts, self.k, workers=workers)
+        d, nb = self.tree.query(pts, self.k)  # one thread: the caller splits large batches
         # samples of other branches first (the few), then those that would claim the hit
         i, j = np.nonzero(self.label[nb] != branch[:, None])
         s_ij = nb[i, j]

@@ -19,7 +19,7 @@ from typing import Callable
 
 import torch
 
-from ..geometry import grid_steps, interpolate_axis
+from ..geometry import interpolate_axis, u_edge_weights, v_edge_weights
 from ..geometry.tangent import ring_spectrum, spectrum_to_surface, square_rows_, translate_spectrum
 from ..structures import TreeBatch, branch_depth
 from .features import Layout
@@ -39,16 +39,15 @@ def _ring_columns(H: int, W: int) -> tuple[torch.Tensor, torch.Tensor, torch.Ten
     Returns ``(cols_u (H-1, 3, W), cols_v (H, 3, W), weight (2H-1,))``: the
     offsets of ``t_u[i, j, c]`` within the slot's ``t_u`` block and of
     ``t_v[i, j, c]`` within its ``t_v`` block, arranged ``(row, c, j)``; and
-    the quadrature weight of each row (features are ``sqrt(weight) * t``).
+    the quadrature weight of each row, constant around a ring (features are
+    ``sqrt(weight) * t``).
     """
     i = torch.arange(H)[:, None, None]
     c = torch.arange(3)[None, :, None]
     j = torch.arange(W)[None, None, :]
     cols = (i * W + j) * 3 + c  # (H, 3, W)
-    du, dv = grid_steps(H, W)
-    ring = torch.ones(H, dtype=torch.float64)
-    ring[0] = ring[-1] = 0.5
-    weight = torch.cat([torch.full((H - 1,), du * dv, dtype=torch.float64), du * dv * ring])
+    f64 = torch.float64
+    weight = torch.cat([u_edge_weights(H, W, f64)[:, 0], v_edge_weights(H, W, f64)[:, 0]])
     return cols[: H - 1].contiguous(), cols, weight
 
 
