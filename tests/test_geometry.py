@@ -134,26 +134,34 @@ def test_least_squares_inverse_matches_a_direct_solve():
     assert F.grad.abs().max() < 1e-9
 
 
-def _ring_major(f_u, f_v):
-    """``(n, H-1, W, 3)``, ``(n, H, W, 3)`` -> the ``(2H-1, n, 3, W)`` rows of ``ring_spectrum``."""
-    return torch.cat([f_u.permute(1, 0, 3, 2), f_v.permute(1, 0, 3, 2)], 0).contiguous()
+def _ring_major(f_u, f_v, power):
+    """``(n, H-1, W, 3)``, ``(n, H, W, 3)`` -> the ``(2H-1, n, 3, W+1)`` rows of ``ring_spectrum``, scaled by ``ring_row_scale ** power``."""
+    from treegen.geometry.tangent import ring_row_scale
+
+    H, W = f_v.shape[-3], f_v.shape[-2]
+    rows = torch.cat([f_u.permute(1, 0, 3, 2), f_v.permute(1, 0, 3, 2)], 0)
+    rows = torch.cat([rows[..., -1:], rows], -1)  # the last point repeated in front
+    return (rows * ring_row_scale(H, W)[:, None, None, None] ** power).contiguous()
 
 
 @pytest.mark.parametrize("grid", [(5, 6), (9, 8), (12, 7)])
 def test_ring_major_inverse_equals_the_least_squares_inverse(grid):
-    from treegen.geometry.tangent import ring_spectrum, spectrum_to_surface, translate_spectrum
+    from treegen.geometry.tangent import ring_spectrum, spectrum_to_surface, square_rows_, translate_spectrum
 
     H, W = grid
     g = torch.Generator().manual_seed(3)
     f_u = torch.randn(4, H - 1, W, 3, generator=g, dtype=torch.float64)
     f_v = torch.randn(4, H, W, 3, generator=g, dtype=torch.float64)
     # non-integrable differences: the least-squares surface, base ring centred
-    spec, axis = ring_spectrum(_ring_major(f_u, f_v), squared=False)
+    spec, axis = ring_spectrum(_ring_major(f_u, f_v, 2))
     want = G.surface_from_derivatives(f_u, f_v)
     torch.testing.assert_close(spectrum_to_surface(spec), want, rtol=0, atol=1e-12)
-    torch.testing.assert_close(axis.transpose(0, 1), G.medial_axis(want), rtol=0, atol=1e-12)
+    torch.testing.assert_close(axis.transpose(1, 2), G.medial_axis(want), rtol=0, atol=1e-12)
     # tangent fields are squared back first; a translation moves every point
-    spec, _ = ring_spectrum(_ring_major(f_u, f_v), squared=True)
+    rows = _ring_major(f_u, f_v, 1)
+    norm = square_rows_(rows)
+    torch.testing.assert_close(norm[H - 1 :, :, 1:], f_v.norm(dim=-1).transpose(0, 1) * _scale(H, W)[H - 1 :])
+    spec, _ = ring_spectrum(rows)
     shift = torch.randn(4, 3, generator=g, dtype=torch.float64)
     translate_spectrum(spec, shift)
     out = torch.zeros(2, 4, H, W, 3, dtype=torch.float64)
@@ -163,10 +171,16 @@ def test_ring_major_inverse_equals_the_least_squares_inverse(grid):
     assert not bool(out[0].any())
 
 
+def _scale(H, W):
+    from treegen.geometry.tangent import ring_row_scale
+
+    return ring_row_scale(H, W)[:, None, None]
+
+
 def test_ring_major_inverse_rejects_a_bad_layout():
     from treegen.geometry.tangent import ring_spectrum
 
-    with pytest.raises(ValueError, match=r"rows must be a contiguous \(2H-1, n, 3, W\) tensor.*got \(8, 2, 3, 5\)"):
+    with pytest.raises(ValueError, match=r"rows must be a contiguous \(2H-1, n, 3, W\+1\) tensor.*got \(8, 2, 3, 5\)"):
         ring_spectrum(torch.zeros(8, 2, 3, 5))
 
 

@@ -69,14 +69,12 @@ def _solver(H: int, W: int, dtype: torch.dtype, device: torch.device) -> dict[st
     Du = torch.zeros(H - 1, H, dtype=f64)
     idx = torch.arange(H - 1)
     Du[idx, idx], Du[idx, idx + 1] = -1.0 / du, 1.0 / du
-    Dv = torch.zeros(W, W, dtype=f64)  # (D_v b)_j = (b_{j+1} - b_j) / dv, periodic
-    jdx = torch.arange(W)
-    Dv[jdx, jdx], Dv[jdx, (jdx + 1) % W] = -1.0 / dv, 1.0 / dv
+    Dv = _periodic_difference(W, dv)
     c = torch.ones(H, dtype=f64)
     c[0] = c[-1] = 0.5
     c_isqrt = c.rsqrt()
     mu, V = torch.linalg.eigh(c_isqrt[:, None] * (Du.T @ Du) * c_isqrt[None, :])
-    lam, U = torch.linalg.eigh(Dv.T @ Dv)
+    lam, U = _fourier_modes(W, dv)
     inv = 1.0 / (mu[:, None] + lam[None, :])
     inv[0, 0] = 0.0  # translations: set by the caller
     Q = V.T * c_isqrt[None, :]  # V^T C^(-1/2)
@@ -268,33 +266,82 @@ def from_tangent(
 
 # ---------------------------------------------------------------- ring-major layout
 # The inverse once more, for callers that build the fields themselves (the
-# PCA sampler decodes straight into this layout): ring (or u-edge) index
-# outermost, then branches, then coordinates, then points around the ring.
-# Every grid operator is then one large matrix product on a contiguous
-# operand; one strided copy at the end restores ``(n, H, W, 3)``.
+# PCA sampler decodes straight into this layout) and need no autograd: ring
+# (or u-edge) index outermost, then branches, then coordinates, then the
+# points around the ring with the last one repeated in front. There the
+# right-hand side of the normal equations is two shifted differences, and
+# the solve is three matrix products on contiguous operands: the real
+# Fourier transform around the rings, one H x H inverse per frequency, and
+# the transform back.
 
 
 @lru_cache(maxsize=32)
 def _ring_solver(H: int, W: int, dtype: torch.dtype, device: torch.device) -> dict[str, torch.Tensor]:
-    """Matrices of :func:`ring_spectrum` / :func:`spectrum_to_surface` (from :func:`_solver`)."""
-    m = _solver(H, W, torch.float64, torch.device("cpu"))
-    P, Ut = m["P"], m["Ut"]
+    """Matrices of :func:`ring_spectrum` / :func:`spectrum_to_surface`.
+
+    With rows scaled to ``a = F_u / du`` and ``b = c_i F_v / dv``, the normal
+    equations of :func:`_solver` read ``L_u F + C F L_v = r`` with
+    ``r_i = a_(i-1) - a_i + b_i(j-1) - b_i(j)``; around the rings ``L_v`` is
+    diagonal (eigenvectors ``U``, values ``lam``), leaving ``(L_u + lam_j C)``
+    per frequency. The constant mode (``lam = 0``) is solved with ring 0
+    pinned, which centres it.
+    """
+    du, dv = grid_steps(H, W)
+    f64 = torch.float64
+    Du = torch.zeros(H - 1, H, dtype=f64)
+    idx = torch.arange(H - 1)
+    Du[idx, idx], Du[idx, idx + 1] = -1.0 / du, 1.0 / du
+    lam, U = _fourier_modes(W, dv)
+    c = torch.ones(H, dtype=f64)
+    c[0] = c[-1] = 0.5
+    Lu = Du.T @ Du
+    inv = torch.zeros(W, H, H, dtype=f64)
+    inv[1:] = torch.linalg.inv(Lu[None] + lam[1:, None, None] * torch.diag(c))
+    inv[0, 1:, 1:] = torch.linalg.inv(Lu[1:, 1:])
+    u00 = U[0, 0]  # the constant mode's value at every point
     mats = {
-        "Uu": m["Uu"],
-        "Uv": m["Uv"],
-        "Q": torch.cat([m["Qu"], m["Qv"]], 1),  # (H, 2H-1): rows of t_u, then of t_v
-        "inv": m["inv"][:, None, None, :],  # (H, 1, 1, W)
-        "P": P,
-        "Ut": Ut,
-        "base": (-P[0, 1:] / P[0, 0])[None],  # (1, H-1): mode (0, 0) that centres ring 0
-        "axis": P * Ut[0, 0],  # ring centroids from the constant mode around v
-        "shift": torch.tensor(1.0 / (P[0, 0] * Ut[0, 0]).item(), dtype=torch.float64),
+        "Ut": U.T.contiguous(),  # (W, W): rows are the Fourier modes
+        "invT": inv.transpose(1, 2).contiguous(),  # (W, H, H)
+        "u00": u00,
+        "shift": 1.0 / u00,
     }
-    return {k: v.to(dtype=dtype, device=device).contiguous() for k, v in mats.items()}
+    return {k: v.to(dtype=dtype, device=device) for k, v in mats.items()}
+
+
+def _periodic_difference(W: int, dv: float) -> torch.Tensor:
+    """``(W, W)`` matrix of ``(D_v b)_j = (b_(j+1) - b_j) / dv``, periodic."""
+    Dv = torch.zeros(W, W, dtype=torch.float64)
+    jdx = torch.arange(W)
+    Dv[jdx, jdx], Dv[jdx, (jdx + 1) % W] = -1.0 / dv, 1.0 / dv
+    return Dv
+
+
+def _fourier_modes(W: int, dv: float) -> tuple[torch.Tensor, torch.Tensor]:
+    """Eigenvalues and orthonormal eigenvectors of the periodic ``D_v^T D_v``, the constant mode first and positive."""
+    Dv = _periodic_difference(W, dv)
+    lam, U = torch.linalg.eigh(Dv.T @ Dv)
+    U[:, 0] = U[:, 0].abs()
+    lam[0] = 0.0
+    return lam, U
+
+
+@lru_cache(maxsize=32)
+def ring_row_scale(H: int, W: int) -> torch.Tensor:
+    """``(2H-1,) float64``: the factor of each ring-major row of tangent fields.
+
+    Rows ``sqrt(alpha_i) t`` square (:func:`square_rows_`) to the scaled
+    differences ``alpha_i t |t|`` that :func:`ring_spectrum` takes:
+    ``alpha = 1 / du`` on u-edges and ``c_i / dv`` on rings (``c`` the
+    trapezoid weights in ``u``).
+    """
+    du, dv = grid_steps(H, W)
+    c = torch.ones(H, dtype=torch.float64)
+    c[0] = c[-1] = 0.5
+    return torch.cat([torch.full((H - 1,), 1.0 / du, dtype=torch.float64), c / dv]).sqrt()
 
 
 def square_rows_(rows: torch.Tensor) -> torch.Tensor:
-    """Turn tangent fields ``(R, n, 3, W)`` into differences ``t |t|`` in place; returns ``|t| (R, n, W)``."""
+    """Turn tangent fields ``(R, n, 3, W')`` into differences ``t |t|`` in place; returns ``|t| (R, n, W')``."""
     x, y, z = rows.unbind(2)
     norm = x * x
     norm.addcmul_(y, y).addcmul_(z, z).sqrt_()
@@ -303,58 +350,56 @@ def square_rows_(rows: torch.Tensor) -> torch.Tensor:
     return norm
 
 
-def ring_spectrum(rows: torch.Tensor, squared: bool = True) -> tuple[torch.Tensor, torch.Tensor]:
-    """Least-squares spectra of ``n`` branches from fields in the ring-major layout (no autograd).
+def ring_spectrum(rows: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Least-squares spectra of ``n`` branches from scaled differences in the ring-major layout (no autograd).
 
     Args:
-        rows: ``(2H-1, n, 3, W)`` contiguous: rows ``0 .. H-2`` hold ``t_u``
-            (u-edges), rows ``H-1 .. 2H-2`` hold ``t_v`` (rings).
-        squared: the rows are tangent fields (turned into differences
-            ``t |t|`` in place, see :func:`square_rows_`) rather than differences.
+        rows: ``(2H-1, n, 3, W+1)`` contiguous: rows ``0 .. H-2`` hold the
+            u-differences ``F_u``, rows ``H-1 .. 2H-2`` the v-differences
+            ``F_v``, each multiplied by ``ring_row_scale(H, W)[row] ** 2``;
+            points ``1 .. W`` are the ring's, point 0 repeats point ``W``.
+            :func:`square_rows_` makes them from tangent fields multiplied
+            by ``ring_row_scale``.
 
     Returns:
-        ``(spectrum (H, n, 3, W), axis (H, n, 3))``: each branch's surface
-        with its base ring centred at the origin, as a spectrum (move it with
+        ``(spectrum (W, n*3, H), axis (n, 3, H))``: each branch's surface
+        with its base ring centred at the origin (move it with
         :func:`translate_spectrum`, make it with :func:`spectrum_to_surface`),
-        and the medial axes of those surfaces.
+        and the ring centroids of those surfaces.
     """
-    R, n, three, W = rows.shape
-    H = (R + 1) // 2
-    if three != 3 or R != 2 * H - 1 or H < 2 or not rows.is_contiguous():
-        raise ValueError(f"rows must be a contiguous (2H-1, n, 3, W) tensor with H >= 2, got {tuple(rows.shape)}")
+    R, n, three, W1 = rows.shape
+    H, W = (R + 1) // 2, W1 - 1
+    if three != 3 or R != 2 * H - 1 or H < 2 or W < 1 or not rows.is_contiguous():
+        raise ValueError(
+            f"rows must be a contiguous (2H-1, n, 3, W+1) tensor with H >= 2, got {tuple(rows.shape)}"
+        )
     m = _ring_solver(H, W, rows.dtype, rows.device)
-    if squared:
-        square_rows_(rows)
-    around = torch.empty_like(rows)  # around each ring first: t_u rows by U, t_v rows by D_v U
-    torch.mm(rows[: H - 1].view(-1, W), m["Uu"], out=around[: H - 1].view(-1, W))
-    torch.mm(rows[H - 1 :].view(-1, W), m["Uv"], out=around[H - 1 :].view(-1, W))
-    spec = (m["Q"] @ around.view(R, -1)).view(H, n, 3, W)
-    spec.mul_(m["inv"])
-    const = spec[..., 0].contiguous()  # (H, n, 3): the constant mode around v
-    const[0] = (m["base"] @ const[1:].view(H - 1, -1)).view(n, 3)
-    spec[0, :, :, 0] = const[0]
-    axis = (m["axis"] @ const.view(H, -1)).view(H, n, 3)
-    return spec, axis
+    a, b = rows[: H - 1, ..., 1:], rows[H - 1 :]
+    rhs = torch.sub(b[..., :-1], b[..., 1:])  # b_(j-1) - b_j, (H, n, 3, W)
+    rhs[1:].add_(a)
+    rhs[:-1].sub_(a)
+    freq = torch.mm(m["Ut"], rhs.view(-1, W).t())  # (W, H*n*3): one ring transform per row
+    spec = torch.bmm(freq.view(W, H, n * 3).transpose(1, 2), m["invT"])  # (W, n*3, H)
+    return spec, spec[0].view(n, 3, H) * m["u00"]
 
 
 def translate_spectrum(spectrum: torch.Tensor, shift: torch.Tensor) -> None:
-    """Move the surfaces of spectra ``(H, n, 3, W)`` by ``shift (n, 3)``, in place."""
-    H, W = spectrum.shape[0], spectrum.shape[-1]
+    """Move the surfaces of spectra ``(W, n*3, H)`` by ``shift (n, 3)``, in place."""
+    W, H = spectrum.shape[0], spectrum.shape[-1]
     m = _ring_solver(H, W, spectrum.dtype, spectrum.device)
-    spectrum[0, :, :, 0].add_(shift * m["shift"])
+    spectrum[0].add_(shift.reshape(-1, 1), alpha=float(m["shift"]))
 
 
 def spectrum_to_surface(spectrum: torch.Tensor, out: torch.Tensor | None = None) -> torch.Tensor:
-    """Surfaces ``(n, H, W, 3)`` of spectra ``(H, n, 3, W)``, written into ``out`` when given.
+    """Surfaces ``(n, H, W, 3)`` of spectra ``(W, n*3, H)``, written into ``out`` when given.
 
     ``out`` may be any view of shape ``(n, H, W, 3)`` or ``(..., H, W, 3)``
     with ``n`` grids in all (e.g. some slots of a block of trees): one
-    strided copy reorders rings, points and coordinates.
+    strided copy moves the coordinates innermost.
     """
-    H, n, _, W = spectrum.shape
+    W, n3, H = spectrum.shape
     m = _ring_solver(H, W, spectrum.dtype, spectrum.device)
-    x = m["P"] @ spectrum.reshape(H, -1)
-    f = (x.view(-1, W) @ m["Ut"]).view(H, n, 3, W).permute(1, 0, 3, 2)
+    f = torch.mm(spectrum.view(W, -1).t(), m["Ut"]).view(n3 // 3, 3, H, W).permute(0, 2, 3, 1)
     if out is None:
         return f.contiguous()
     return out.copy_(f.reshape(out.shape))

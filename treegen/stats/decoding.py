@@ -20,7 +20,7 @@ from typing import Callable
 import torch
 
 from ..geometry import interpolate_axis, u_edge_weights, v_edge_weights
-from ..geometry.tangent import ring_spectrum, spectrum_to_surface, square_rows_, translate_spectrum
+from ..geometry.tangent import ring_row_scale, ring_spectrum, spectrum_to_surface, square_rows_, translate_spectrum
 from ..structures import TreeBatch, branch_depth
 from .features import Layout
 
@@ -33,22 +33,24 @@ SLOTS_PER_CHUNK = 2
 
 
 @lru_cache(maxsize=8)
-def _ring_columns(H: int, W: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """Feature columns of slot 0 in ring-major order, and the per-row weights.
+def _ring_columns(H: int, W: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Feature columns of slot 0 in ring-major order, the factor of each row, and the energy weights.
 
-    Returns ``(cols_u (H-1, 3, W), cols_v (H, 3, W), weight (2H-1,))``: the
-    offsets of ``t_u[i, j, c]`` within the slot's ``t_u`` block and of
-    ``t_v[i, j, c]`` within its ``t_v`` block, arranged ``(row, c, j)``; and
-    the quadrature weight of each row, constant around a ring (features are
-    ``sqrt(weight) * t``).
+    Returns ``(cols_u (H-1, 3, W+1), cols_v (H, 3, W+1), scale (2H-1,), energy (2H-1,))``:
+    the offsets of ``t_u[i, j, c]`` within the slot's ``t_u`` block and of
+    ``t_v[i, j, c]`` within its ``t_v`` block, arranged ``(row, c, point)``
+    with the last point repeated in front; the factor taking a feature row
+    (``sqrt(weight) * t``) to the rows of :func:`ring_spectrum`; and the
+    weight of ``|row|^2`` in the tangent energy.
     """
     i = torch.arange(H)[:, None, None]
     c = torch.arange(3)[None, :, None]
-    j = torch.arange(W)[None, None, :]
-    cols = (i * W + j) * 3 + c  # (H, 3, W)
+    j = torch.cat([torch.tensor([W - 1]), torch.arange(W)])[None, None, :]
+    cols = (i * W + j) * 3 + c  # (H, 3, W+1)
     f64 = torch.float64
     weight = torch.cat([u_edge_weights(H, W, f64)[:, 0], v_edge_weights(H, W, f64)[:, 0]])
-    return cols[: H - 1].contiguous(), cols, weight
+    alpha = ring_row_scale(H, W)
+    return cols[: H - 1].contiguous(), cols, alpha * weight.rsqrt(), weight / alpha.square()
 
 
 def _slot_chunks(layout: Layout, size: int) -> list[torch.Tensor]:
@@ -99,43 +101,43 @@ def decode_trees(
     parent = layout.parent.to(dev)
     s = torch.addmm(mean[nu + nv :][None], z, components[:, nu + nv :])
     s = s.mul_(1.0 / math.sqrt(float(lambda_p))).clamp_(0.0, 1.0)
-    cols_u, cols_v, weight = _ring_columns(H, W)
+    cols_u, cols_v, scale, energy_weight = _ring_columns(H, W)
     cols_u, cols_v = cols_u.to(dev), cols_v.to(dev)
-    scale = weight.rsqrt().to(dev, dt)[:, None, None]  # (R, 1, 1): features -> fields
-    weight = weight.to(dev, dt)[:, None]  # (R, 1)
+    scale = scale.to(dev, dt)[:, None, None]  # (R, 1, 1): features -> rows
+    energy_weight = energy_weight.to(dev, dt)[:, None]  # (R, 1)
     points = torch.empty((B, N, H, W, 3), dtype=dt, device=dev)
     axes = torch.zeros((B, N, H, 3), dtype=dt, device=dev)  # placed medial axes
     energy = torch.zeros((B, N), dtype=dt, device=dev) if prune is not None else None
-    bt = max(1, min(B, TREES_PER_BLOCK))
     # the mean as a last component with coordinate 1: one product, no broadcast copy of the mean
     z1 = torch.cat([z, z.new_ones(B, 1)], 1)
-    for chunk in _slot_chunks(layout, SLOTS_PER_CHUNK):
+    bt = max(1, min(B, TREES_PER_BLOCK))
+    for chunk in _slot_chunks(layout, SLOTS_PER_CHUNK) if B else []:
         c = chunk.shape[0]
         slots = chunk.to(dev)[None, :, None, None]
         cols = torch.cat([cols_u[:, None] + slots * ((H - 1) * W * 3), cols_v[:, None] + nu + slots * (H * W * 3)])
-        cols = cols.flatten()  # (R, c, 3, W): ring-major, then slot, coordinate, point
-        comp = z.new_empty((R, k + 1, c * 3 * W))
+        cols = cols.flatten()  # (R, c, 3, W+1): ring-major, then slot, coordinate, point
+        comp = z.new_empty((R, k + 1, c * 3 * (W + 1)))
         torch.mul(components[:, cols].view(k, R, -1).transpose(0, 1), scale, out=comp[:, :k])
         torch.mul(mean[cols].view(R, -1), scale[:, 0], out=comp[:, k])
         first, last = int(chunk[0]), int(chunk[-1])
         run = slice(first, last + 1) if last - first + 1 == c else chunk.to(dev)  # a view when contiguous
         par = parent[run]
         placed = par >= 0
+        any_placed = bool(placed.any())
         for b0 in range(0, B, bt):
             b1 = min(B, b0 + bt)
             n = (b1 - b0) * c  # branches: trees outer, slots inner
-            rows = torch.matmul(z1[b0:b1], comp).view(R, n, 3, W)
+            rows = torch.matmul(z1[b0:b1], comp).view(R, n, 3, W + 1)
             norm = square_rows_(rows)
             if energy is not None:
-                energy[b0:b1, run] = (norm.square().sum(-1) * weight).sum(0).view(b1 - b0, c)
-            spec, axis = ring_spectrum(rows, squared=False)
-            axis = axis.transpose(0, 1).reshape(b1 - b0, c, H, 3)
-            if bool(placed.any()):
+                energy[b0:b1, run] = (norm[..., 1:].square().sum(-1) * energy_weight).sum(0).view(b1 - b0, c)
+            spec, axis = ring_spectrum(rows)  # axis (n, 3, H)
+            if any_placed:
                 shift = interpolate_axis(axes[b0:b1, par.clamp(min=0)], s[b0:b1, run])
-                shift = shift * placed[:, None].to(dt)  # roots stay at the origin
-                translate_spectrum(spec, shift.view(n, 3))
+                shift = (shift * placed[:, None].to(dt)).view(n, 3)  # roots stay at the origin
+                translate_spectrum(spec, shift)
                 axis = axis + shift[:, :, None]
-            axes[b0:b1, run] = axis
+            axes[b0:b1, run] = axis.view(b1 - b0, c, 3, H).transpose(-1, -2)
             if isinstance(run, slice):
                 spectrum_to_surface(spec, out=points[b0:b1, run])
             else:
