@@ -135,11 +135,11 @@ def test_least_squares_inverse_matches_a_direct_solve():
 
 
 def _ring_major(f_u, f_v, power):
-    """``(n, H-1, W, 3)``, ``(n, H, W, 3)`` -> the ``(2H-1, n, 3, W+1)`` rows of ``ring_spectrum``, scaled by ``ring_row_scale ** power``."""
+    """``(n, H-1, W, 3)``, ``(n, H, W, 3)`` -> the ``(2H-1, 3, n, W+1)`` rows of ``ring_spectrum``, scaled by ``ring_row_scale ** power``."""
     from treegen.geometry.tangent import ring_row_scale
 
     H, W = f_v.shape[-3], f_v.shape[-2]
-    rows = torch.cat([f_u.permute(1, 0, 3, 2), f_v.permute(1, 0, 3, 2)], 0)
+    rows = torch.cat([f_u.permute(1, 3, 0, 2), f_v.permute(1, 3, 0, 2)], 0)
     rows = torch.cat([rows[..., -1:], rows], -1)  # the last point repeated in front
     return (rows * ring_row_scale(H, W)[:, None, None, None] ** power).contiguous()
 
@@ -156,7 +156,7 @@ def test_ring_major_inverse_equals_the_least_squares_inverse(grid):
     spec, axis = ring_spectrum(_ring_major(f_u, f_v, 2))
     want = G.surface_from_derivatives(f_u, f_v)
     torch.testing.assert_close(spectrum_to_surface(spec), want, rtol=0, atol=1e-12)
-    torch.testing.assert_close(axis.transpose(1, 2), G.medial_axis(want), rtol=0, atol=1e-12)
+    torch.testing.assert_close(axis.permute(1, 2, 0), G.medial_axis(want), rtol=0, atol=1e-12)
     # tangent fields are squared back first; a translation moves every point
     rows = _ring_major(f_u, f_v, 1)
     norm = square_rows_(rows)
@@ -180,7 +180,7 @@ def _scale(H, W):
 def test_ring_major_inverse_rejects_a_bad_layout():
     from treegen.geometry.tangent import ring_spectrum
 
-    with pytest.raises(ValueError, match=r"rows must be a contiguous \(2H-1, n, 3, W\+1\) tensor.*got \(8, 2, 3, 5\)"):
+    with pytest.raises(ValueError, match=r"rows must be a contiguous \(2H-1, 3, n, W\+1\) tensor.*got \(8, 2, 3, 5\)"):
         ring_spectrum(torch.zeros(8, 2, 3, 5))
 
 

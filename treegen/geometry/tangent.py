@@ -267,7 +267,7 @@ def from_tangent(
 # ---------------------------------------------------------------- ring-major layout
 # The inverse once more, for callers that build the fields themselves (the
 # PCA sampler decodes straight into this layout) and need no autograd: ring
-# (or u-edge) index outermost, then branches, then coordinates, then the
+# (or u-edge) index outermost, then coordinates, then branches, then the
 # points around the ring with the last one repeated in front. There the
 # right-hand side of the normal equations is two shifted differences, and
 # the solve is three matrix products on contiguous operands: the real
@@ -341,12 +341,11 @@ def ring_row_scale(H: int, W: int) -> torch.Tensor:
 
 
 def square_rows_(rows: torch.Tensor) -> torch.Tensor:
-    """Turn tangent fields ``(R, n, 3, W')`` into differences ``t |t|`` in place; returns ``|t| (R, n, W')``."""
-    x, y, z = rows.unbind(2)
+    """Turn tangent fields ``(R, 3, n, W')`` into differences ``t |t|`` in place; returns ``|t| (R, n, W')``."""
+    x, y, z = rows.unbind(1)
     norm = x * x
     norm.addcmul_(y, y).addcmul_(z, z).sqrt_()
-    for coord in (x, y, z):  # faster than one broadcast over the coordinates
-        coord.mul_(norm)
+    rows.mul_(norm[:, None])
     return norm
 
 
@@ -354,7 +353,7 @@ def ring_spectrum(rows: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """Least-squares spectra of ``n`` branches from scaled differences in the ring-major layout (no autograd).
 
     Args:
-        rows: ``(2H-1, n, 3, W+1)`` contiguous: rows ``0 .. H-2`` hold the
+        rows: ``(2H-1, 3, n, W+1)`` contiguous: rows ``0 .. H-2`` hold the
             u-differences ``F_u``, rows ``H-1 .. 2H-2`` the v-differences
             ``F_v``, each multiplied by ``ring_row_scale(H, W)[row] ** 2``;
             points ``1 .. W`` are the ring's, point 0 repeats point ``W``.
@@ -362,36 +361,36 @@ def ring_spectrum(rows: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
             by ``ring_row_scale``.
 
     Returns:
-        ``(spectrum (W, n*3, H), axis (n, 3, H))``: each branch's surface
+        ``(spectrum (W, 3*n, H), axis (3, n, H))``: each branch's surface
         with its base ring centred at the origin (move it with
         :func:`translate_spectrum`, make it with :func:`spectrum_to_surface`),
         and the ring centroids of those surfaces.
     """
-    R, n, three, W1 = rows.shape
+    R, three, n, W1 = rows.shape
     H, W = (R + 1) // 2, W1 - 1
     if three != 3 or R != 2 * H - 1 or H < 2 or W < 1 or not rows.is_contiguous():
         raise ValueError(
-            f"rows must be a contiguous (2H-1, n, 3, W+1) tensor with H >= 2, got {tuple(rows.shape)}"
+            f"rows must be a contiguous (2H-1, 3, n, W+1) tensor with H >= 2, got {tuple(rows.shape)}"
         )
     m = _ring_solver(H, W, rows.dtype, rows.device)
     a, b = rows[: H - 1, ..., 1:], rows[H - 1 :]
-    rhs = torch.sub(b[..., :-1], b[..., 1:])  # b_(j-1) - b_j, (H, n, 3, W)
+    rhs = torch.sub(b[..., :-1], b[..., 1:])  # b_(j-1) - b_j, (H, 3, n, W)
     rhs[1:].add_(a)
     rhs[:-1].sub_(a)
-    freq = torch.mm(m["Ut"], rhs.view(-1, W).t())  # (W, H*n*3): one ring transform per row
-    spec = torch.bmm(freq.view(W, H, n * 3).transpose(1, 2), m["invT"])  # (W, n*3, H)
-    return spec, spec[0].view(n, 3, H) * m["u00"]
+    freq = torch.mm(m["Ut"], rhs.view(-1, W).t())  # (W, H*3*n): one ring transform per row
+    spec = torch.bmm(freq.view(W, H, 3 * n).transpose(1, 2), m["invT"])  # (W, 3*n, H)
+    return spec, spec[0].view(3, n, H) * m["u00"]
 
 
 def translate_spectrum(spectrum: torch.Tensor, shift: torch.Tensor) -> None:
-    """Move the surfaces of spectra ``(W, n*3, H)`` by ``shift (n, 3)``, in place."""
+    """Move the surfaces of spectra ``(W, 3*n, H)`` by ``shift (n, 3)``, in place."""
     W, H = spectrum.shape[0], spectrum.shape[-1]
     m = _ring_solver(H, W, spectrum.dtype, spectrum.device)
-    spectrum[0].add_(shift.reshape(-1, 1), alpha=float(m["shift"]))
+    spectrum[0].addcmul_(shift.t().reshape(-1, 1), m["shift"])
 
 
 def spectrum_to_surface(spectrum: torch.Tensor, out: torch.Tensor | None = None) -> torch.Tensor:
-    """Surfaces ``(n, H, W, 3)`` of spectra ``(W, n*3, H)``, written into ``out`` when given.
+    """Surfaces ``(n, H, W, 3)`` of spectra ``(W, 3*n, H)``, written into ``out`` when given.
 
     ``out`` may be any view of shape ``(n, H, W, 3)`` or ``(..., H, W, 3)``
     with ``n`` grids in all (e.g. some slots of a block of trees): one
@@ -399,7 +398,7 @@ def spectrum_to_surface(spectrum: torch.Tensor, out: torch.Tensor | None = None)
     """
     W, n3, H = spectrum.shape
     m = _ring_solver(H, W, spectrum.dtype, spectrum.device)
-    f = torch.mm(spectrum.view(W, -1).t(), m["Ut"]).view(n3 // 3, 3, H, W).permute(0, 2, 3, 1)
+    f = torch.mm(spectrum.view(W, -1).t(), m["Ut"]).view(3, n3 // 3, H, W).permute(1, 2, 3, 0)
     if out is None:
         return f.contiguous()
     return out.copy_(f.reshape(out.shape))

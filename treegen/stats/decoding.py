@@ -36,9 +36,9 @@ SLOTS_PER_CHUNK = 2
 def _ring_columns(H: int, W: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
     """Feature columns of slot 0 in ring-major order, the factor of each row, and the energy weights.
 
-    Returns ``(cols_u (H-1, 3, W+1), cols_v (H, 3, W+1), scale (2H-1,), energy (2H-1,))``:
+    Returns ``(cols_u (H-1, 3, 1, W+1), cols_v (H, 3, 1, W+1), scale (2H-1,), energy (2H-1,))``:
     the offsets of ``t_u[i, j, c]`` within the slot's ``t_u`` block and of
-    ``t_v[i, j, c]`` within its ``t_v`` block, arranged ``(row, c, point)``
+    ``t_v[i, j, c]`` within its ``t_v`` block, arranged ``(row, c, slot, point)``
     with the last point repeated in front; the factor taking a feature row
     (``sqrt(weight) * t``) to the rows of :func:`ring_spectrum`; and the
     weight of ``|row|^2`` in the tangent energy.
@@ -46,7 +46,7 @@ def _ring_columns(H: int, W: int) -> tuple[torch.Tensor, torch.Tensor, torch.Ten
     i = torch.arange(H)[:, None, None]
     c = torch.arange(3)[None, :, None]
     j = torch.cat([torch.tensor([W - 1]), torch.arange(W)])[None, None, :]
-    cols = (i * W + j) * 3 + c  # (H, 3, W+1)
+    cols = ((i * W + j) * 3 + c)[:, :, None]  # (H, 3, 1, W+1)
     f64 = torch.float64
     weight = torch.cat([u_edge_weights(H, W, f64)[:, 0], v_edge_weights(H, W, f64)[:, 0]])
     alpha = ring_row_scale(H, W)
@@ -103,7 +103,7 @@ def decode_trees(
     s = s.mul_(1.0 / math.sqrt(float(lambda_p))).clamp_(0.0, 1.0)
     cols_u, cols_v, scale, energy_weight = _ring_columns(H, W)
     cols_u, cols_v = cols_u.to(dev), cols_v.to(dev)
-    scale = scale.to(dev, dt)[:, None, None]  # (R, 1, 1): features -> rows
+    scale = scale.to(dev, dt).repeat_interleave(3)[:, None, None]  # (R*3, 1, 1): features -> rows
     energy_weight = energy_weight.to(dev, dt)[:, None]  # (R, 1)
     points = torch.empty((B, N, H, W, 3), dtype=dt, device=dev)
     axes = torch.zeros((B, N, H, 3), dtype=dt, device=dev)  # placed medial axes
@@ -113,12 +113,12 @@ def decode_trees(
     bt = max(1, min(B, TREES_PER_BLOCK))
     for chunk in _slot_chunks(layout, SLOTS_PER_CHUNK) if B else []:
         c = chunk.shape[0]
-        slots = chunk.to(dev)[None, :, None, None]
-        cols = torch.cat([cols_u[:, None] + slots * ((H - 1) * W * 3), cols_v[:, None] + nu + slots * (H * W * 3)])
-        cols = cols.flatten()  # (R, c, 3, W+1): ring-major, then slot, coordinate, point
-        comp = z.new_empty((R, k + 1, c * 3 * (W + 1)))
-        torch.mul(components[:, cols].view(k, R, -1).transpose(0, 1), scale, out=comp[:, :k])
-        torch.mul(mean[cols].view(R, -1), scale[:, 0], out=comp[:, k])
+        slots = chunk.to(dev)[:, None]
+        cols = torch.cat([cols_u + slots * ((H - 1) * W * 3), cols_v + nu + slots * (H * W * 3)])
+        cols = cols.flatten()  # (R, 3, c, W+1): ring-major, then coordinate, slot, point
+        comp = z.new_empty((R * 3, k + 1, c * (W + 1)))
+        torch.mul(components[:, cols].view(k, R * 3, -1).transpose(0, 1), scale, out=comp[:, :k])
+        torch.mul(mean[cols].view(R * 3, -1), scale[:, 0], out=comp[:, k])
         first, last = int(chunk[0]), int(chunk[-1])
         run = slice(first, last + 1) if last - first + 1 == c else chunk.to(dev)  # a view when contiguous
         par = parent[run]
@@ -127,17 +127,17 @@ def decode_trees(
         for b0 in range(0, B, bt):
             b1 = min(B, b0 + bt)
             n = (b1 - b0) * c  # branches: trees outer, slots inner
-            rows = torch.matmul(z1[b0:b1], comp).view(R, n, 3, W + 1)
+            rows = torch.matmul(z1[b0:b1], comp).view(R, 3, n, W + 1)
             norm = square_rows_(rows)
             if energy is not None:
                 energy[b0:b1, run] = (norm[..., 1:].square().sum(-1) * energy_weight).sum(0).view(b1 - b0, c)
-            spec, axis = ring_spectrum(rows)  # axis (n, 3, H)
+            spec, axis = ring_spectrum(rows)  # axis (3, n, H)
             if any_placed:
                 shift = interpolate_axis(axes[b0:b1, par.clamp(min=0)], s[b0:b1, run])
                 shift = (shift * placed[:, None].to(dt)).view(n, 3)  # roots stay at the origin
                 translate_spectrum(spec, shift)
-                axis = axis + shift[:, :, None]
-            axes[b0:b1, run] = axis.view(b1 - b0, c, 3, H).transpose(-1, -2)
+                axis = axis + shift.t()[:, :, None]
+            axes[b0:b1, run] = axis.view(3, b1 - b0, c, H).permute(1, 2, 3, 0)
             if isinstance(run, slice):
                 spectrum_to_surface(spec, out=points[b0:b1, run])
             else:
