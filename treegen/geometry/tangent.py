@@ -70,8 +70,7 @@ def _solver(H: int, W: int, dtype: torch.dtype, device: torch.device) -> dict[st
     idx = torch.arange(H - 1)
     Du[idx, idx], Du[idx, idx + 1] = -1.0 / du, 1.0 / du
     Dv = _periodic_difference(W, dv)
-    c = torch.ones(H, dtype=f64)
-    c[0] = c[-1] = 0.5
+    c = _trapezoid(H)
     c_isqrt = c.rsqrt()
     mu, V = torch.linalg.eigh(c_isqrt[:, None] * (Du.T @ Du) * c_isqrt[None, :])
     lam, U = _fourier_modes(W, dv)
@@ -292,8 +291,7 @@ def _ring_solver(H: int, W: int, dtype: torch.dtype, device: torch.device) -> di
     idx = torch.arange(H - 1)
     Du[idx, idx], Du[idx, idx + 1] = -1.0 / du, 1.0 / du
     lam, U = _fourier_modes(W, dv)
-    c = torch.ones(H, dtype=f64)
-    c[0] = c[-1] = 0.5
+    c = _trapezoid(H)
     Lu = Du.T @ Du
     inv = torch.zeros(W, H, H, dtype=f64)
     inv[1:] = torch.linalg.inv(Lu[None] + lam[1:, None, None] * torch.diag(c))
@@ -306,6 +304,13 @@ def _ring_solver(H: int, W: int, dtype: torch.dtype, device: torch.device) -> di
         "shift": 1.0 / u00,
     }
     return {k: v.to(dtype=dtype, device=device) for k, v in mats.items()}
+
+
+def _trapezoid(H: int) -> torch.Tensor:
+    """``(H,) float64`` trapezoid weights in ``u`` (halved on the end rings), in units of ``du``."""
+    c = torch.ones(H, dtype=torch.float64)
+    c[0] = c[-1] = 0.5
+    return c
 
 
 def _periodic_difference(W: int, dv: float) -> torch.Tensor:
@@ -335,8 +340,7 @@ def ring_row_scale(H: int, W: int) -> torch.Tensor:
     trapezoid weights in ``u``).
     """
     du, dv = grid_steps(H, W)
-    c = torch.ones(H, dtype=torch.float64)
-    c[0] = c[-1] = 0.5
+    c = _trapezoid(H)
     return torch.cat([torch.full((H - 1,), 1.0 / du, dtype=torch.float64), c / dv]).sqrt()
 
 
