@@ -123,7 +123,9 @@ def decode_trees(
         run = slice(first, last + 1) if last - first + 1 == c else chunk.to(dev)  # a view when contiguous
         par = parent[run]
         placed = par >= 0
-        any_placed = bool(placed.any())
+        shifts = None  # where every tree's branches of this chunk go: (B, c, 3), parents are placed
+        if bool(placed.any()):
+            shifts = interpolate_axis(axes[:, par.clamp(min=0)], s[:, run]) * placed[:, None].to(dt)
         for b0 in range(0, B, bt):
             b1 = min(B, b0 + bt)
             n = (b1 - b0) * c  # branches: trees outer, slots inner
@@ -132,9 +134,8 @@ def decode_trees(
             if energy is not None:
                 energy[b0:b1, run] = (norm[..., 1:].square().sum(-1) * energy_weight).sum(0).view(b1 - b0, c)
             spec, axis = ring_spectrum(rows)  # axis (3, n, H)
-            if any_placed:
-                shift = interpolate_axis(axes[b0:b1, par.clamp(min=0)], s[b0:b1, run])
-                shift = (shift * placed[:, None].to(dt)).view(n, 3)  # roots stay at the origin
+            if shifts is not None:  # roots stay at the origin
+                shift = shifts[b0:b1].reshape(n, 3)
                 translate_spectrum(spec, shift)
                 axis = axis + shift.t()[:, :, None]
             axes[b0:b1, run] = axis.view(3, b1 - b0, c, H).permute(1, 2, 3, 0)
