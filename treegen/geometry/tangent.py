@@ -65,10 +65,7 @@ def _solver(H: int, W: int, dtype: torch.dtype, device: torch.device) -> dict[st
     translation mode ``mu = lam = 0`` is set so that ring 0 is centred.
     """
     du, dv = grid_steps(H, W)
-    f64 = torch.float64
-    Du = torch.zeros(H - 1, H, dtype=f64)
-    idx = torch.arange(H - 1)
-    Du[idx, idx], Du[idx, idx + 1] = -1.0 / du, 1.0 / du
+    Du = _forward_difference(H, du)
     Dv = _periodic_difference(W, dv)
     c = _trapezoid(H)
     c_isqrt = c.rsqrt()
@@ -287,9 +284,7 @@ def _ring_solver(H: int, W: int, dtype: torch.dtype, device: torch.device) -> di
     """
     du, dv = grid_steps(H, W)
     f64 = torch.float64
-    Du = torch.zeros(H - 1, H, dtype=f64)
-    idx = torch.arange(H - 1)
-    Du[idx, idx], Du[idx, idx + 1] = -1.0 / du, 1.0 / du
+    Du = _forward_difference(H, du)
     lam, U = _fourier_modes(W, dv)
     c = _trapezoid(H)
     Lu = Du.T @ Du
@@ -311,6 +306,14 @@ def _trapezoid(H: int) -> torch.Tensor:
     c = torch.ones(H, dtype=torch.float64)
     c[0] = c[-1] = 0.5
     return c
+
+
+def _forward_difference(H: int, du: float) -> torch.Tensor:
+    """``(H-1, H)`` matrix of ``(D_u f)_i = (f_(i+1) - f_i) / du``."""
+    Du = torch.zeros(H - 1, H, dtype=torch.float64)
+    idx = torch.arange(H - 1)
+    Du[idx, idx], Du[idx, idx + 1] = -1.0 / du, 1.0 / du
+    return Du
 
 
 def _periodic_difference(W: int, dv: float) -> torch.Tensor:
