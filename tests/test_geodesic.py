@@ -37,6 +37,15 @@ def test_length_equals_the_registered_distance(path):
     assert rel < 0.2
 
 
+def test_length_uses_the_registration_weights():
+    a = make_batch(1, seed=1, grid=(16, 16), nulls=False)
+    b = make_batch(1, seed=2, grid=(16, 16), nulls=False)
+    weights = {"lambda_m": 0.7, "lambda_p": 3.0, "lambda_s": 0.5}
+    g = geodesic(a, b, steps=4, **weights)
+    assert g.length == pytest.approx(g.registration.tangent_distance, rel=1e-9)
+    assert g.length == pytest.approx(layout_tangent_distance(g.registration.layout, **weights), rel=1e-9)
+
+
 def test_a_missing_branch_grows_from_its_bifurcation_point():
     tree = treegen.example_tree(depth=3, grid=(16, 16), dtype=torch.float64)
     leaf = int(torch.nonzero(tree.num_children()[0] == 0)[2])
@@ -58,7 +67,8 @@ def test_a_missing_branch_grows_from_its_bifurcation_point():
 def test_geodesic_of_a_layout_and_bad_steps(path):
     again = geodesic(path.registration.layout, steps=3)
     assert torch.allclose(again.trees.points[1], path.trees.points[3], atol=1e-10)
-    with pytest.raises(ValueError, match="steps must be at least 2"):
-        geodesic(path.registration.layout, steps=1)
+    for bad in (1, 2.5, "3"):
+        with pytest.raises(ValueError, match="steps must be an int of at least 2"):
+            geodesic(path.registration.layout, steps=bad)
     with pytest.raises(ValueError, match="TreeBatch of 2 trees in one common layout"):
         geodesic(path.trees[0])

@@ -33,15 +33,20 @@ class GeodesicPath:
     registration: object = None
     lambda_m: float = 1.0
     lambda_p: float = 1.0
+    lambda_s: float = 1.0
 
     def step_lengths(self) -> torch.Tensor:
-        """Tangent-space length of each step of the path: ``(steps - 1,)``."""
+        """Tangent-space length of each step of the path: ``(steps - 1,)``.
+
+        The metric of the registration: each slot weighted by ``lambda_s ** depth``.
+        """
         t_u, t_v = self.fields
         du, dv = t_u[1:] - t_u[:-1], t_v[1:] - t_v[:-1]
         nonroot = (self.trees.parent[0] >= 0).to(self.s.dtype)
         ds = (self.s[1:] - self.s[:-1]).square() * nonroot
-        e = self.lambda_m * tangent_inner((du, dv), (du, dv)).sum(-1) + self.lambda_p * ds.sum(-1)
-        return e.clamp(min=0).sqrt()
+        slot = self.lambda_m * tangent_inner((du, dv), (du, dv)) + self.lambda_p * ds  # (steps - 1, N)
+        depth_weight = float(self.lambda_s) ** self.trees[:1].depth()[0].to(self.s.dtype)
+        return (slot * depth_weight).sum(-1).clamp(min=0).sqrt()
 
     @property
     def length(self) -> float:
@@ -75,8 +80,8 @@ def geodesic(t1: TreeBatch, t2: TreeBatch | None = None, steps: int = 7, **optio
             trees already in a common layout (e.g. ``RegistrationResult.layout``).
         steps: number of trees along the path (at least 2).
     """
-    if steps < 2:
-        raise ValueError(f"steps must be at least 2 (both ends), got {steps}")
+    if isinstance(steps, bool) or not isinstance(steps, int) or steps < 2:
+        raise ValueError(f"steps must be an int of at least 2 (both ends), got {steps!r}")
     registration = None
     if t2 is None:
         if not isinstance(t1, TreeBatch) or t1.batch_size != 2 or not torch.equal(t1.parent[0], t1.parent[1]):
@@ -89,5 +94,5 @@ def geodesic(t1: TreeBatch, t2: TreeBatch | None = None, steps: int = 7, **optio
         layout = registration.layout
     tau = torch.linspace(0.0, 1.0, steps, dtype=layout.dtype, device=layout.device)
     trees, fields, s = interpolate_layout(layout, tau)
-    return GeodesicPath(trees, tau, fields, s, registration,
-                        options.get("lambda_m", 1.0), options.get("lambda_p", 1.0))
+    weights = (options.get(name, 1.0) for name in ("lambda_m", "lambda_p", "lambda_s"))
+    return GeodesicPath(trees, tau, fields, s, registration, *weights)
