@@ -102,6 +102,19 @@ def test_gradients_finite_and_a_descent_step_lowers_the_loss(pair):
     assert bool(torch.isfinite(g1).all()) and float(g1.abs().max()) > 0
 
 
+def test_gradients_after_a_first_call_in_inference_mode():
+    # constant tensors cached during the inference-mode call must serve autograd later
+    t1 = base_tree(grid=(6, 9), depth=2, children=2)
+    t2 = perturbed_copies(t1, 1, seed=4, null_prob=0.0)
+    with torch.inference_mode():
+        before = elastic_distance(t1, t2)
+    p = t2.points.clone().requires_grad_(True)
+    value = elastic_distance(t1, TreeBatch(p, t2.parent, t2.s, t2.mask, validate=False))
+    (grad,) = torch.autograd.grad(value.sum(), p)
+    assert torch.allclose(value.detach(), before)
+    assert bool(torch.isfinite(grad).all()) and float(grad.abs().max()) > 0
+
+
 def test_gradcheck_on_a_small_tree():
     t1 = base_tree(grid=(4, 5), depth=2, children=1)
     t2 = perturbed_copies(t1, 1, seed=9, null_prob=0.0)

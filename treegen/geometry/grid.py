@@ -17,9 +17,10 @@ where each field lives (midpoint in ``u`` on edges and cells, trapezoid in
 from __future__ import annotations
 
 import math
-from functools import lru_cache
 
 import torch
+
+from ._cache import tensor_cache
 
 __all__ = [
     "grid_steps",
@@ -50,7 +51,7 @@ def d_v(points: torch.Tensor) -> torch.Tensor:
     return (torch.roll(points, -1, dims=-2) - points) * (W / (2.0 * math.pi))
 
 
-@lru_cache(maxsize=64)
+@tensor_cache(64)
 def _weights(kind: str, H: int, W: int, dtype: torch.dtype, device: torch.device) -> torch.Tensor:
     du, dv = grid_steps(H, W)
     if kind in ("cell", "u_edge"):

@@ -19,10 +19,10 @@ product and one inverse FFT, for any number of branches.
 from __future__ import annotations
 
 import math
-from functools import lru_cache
 
 import torch
 
+from ._cache import tensor_cache
 from ._chunks import blockwise, planes
 from .grid import grid_steps, medial_axis
 from .srnf import _sqrt_scaled_planes
@@ -51,7 +51,7 @@ def _tangent(points: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     return t_u, t_v
 
 
-@lru_cache(maxsize=32)
+@tensor_cache(32)
 def _solver(H: int, W: int, dtype: torch.dtype, device: torch.device) -> dict[str, torch.Tensor]:
     """Matrices of the separable least-squares solve on an ``H x W`` grid.
 
@@ -271,7 +271,7 @@ def from_tangent(
 # the transform back.
 
 
-@lru_cache(maxsize=32)
+@tensor_cache(32)
 def _ring_solver(H: int, W: int, dtype: torch.dtype, device: torch.device) -> dict[str, torch.Tensor]:
     """Matrices of :func:`ring_spectrum` / :func:`spectrum_to_surface`.
 
@@ -333,7 +333,7 @@ def _fourier_modes(W: int, dv: float) -> tuple[torch.Tensor, torch.Tensor]:
     return lam, U
 
 
-@lru_cache(maxsize=32)
+@tensor_cache(32)
 def ring_row_scale(H: int, W: int) -> torch.Tensor:
     """``(2H-1,) float64``: the factor of each ring-major row of tangent fields.
 

@@ -8,10 +8,11 @@ with more than six children) go to ``scipy.optimize.linear_sum_assignment``.
 from __future__ import annotations
 
 import itertools
-from functools import lru_cache
 
 import numpy as np
 import torch
+
+from ..geometry._cache import tensor_cache
 
 __all__ = ["solve_assignments"]
 
@@ -19,7 +20,7 @@ BRUTE_FORCE_MAX = 6
 _MAX_ELEMENTS = 1 << 24
 
 
-@lru_cache(maxsize=None)
+@tensor_cache(None)
 def _permutations(k: int) -> torch.Tensor:
     return torch.tensor(list(itertools.permutations(range(k))), dtype=torch.int64)
 

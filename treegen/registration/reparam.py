@@ -19,10 +19,11 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from functools import lru_cache
 
 import torch
 import torch.nn.functional as F
+
+from ..geometry._cache import tensor_cache
 
 __all__ = ["ReparamBasis", "warp_srnf", "sample_surface", "optimize_reparam", "jacobian_det"]
 
@@ -69,7 +70,7 @@ def basis_at(basis: ReparamBasis, u: torch.Tensor, v: torch.Tensor) -> dict[str,
     }
 
 
-@lru_cache(maxsize=64)
+@tensor_cache(64)
 def _grid_tables(basis: ReparamBasis, kind: str, H: int, W: int, dtype: torch.dtype, device: torch.device):
     """``(u (P,), v (P,), tables)`` at the cells or nodes of an ``H x W`` grid; each table ``(C_part, P)``."""
     if kind == "cell":

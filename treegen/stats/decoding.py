@@ -14,12 +14,12 @@ of slots and blocks of trees; each step is batched over both.
 from __future__ import annotations
 
 import math
-from functools import lru_cache
 from typing import Callable
 
 import torch
 
 from ..geometry import interpolate_axis, u_edge_weights, v_edge_weights
+from ..geometry._cache import tensor_cache
 from ..geometry.tangent import ring_row_scale, ring_spectrum, spectrum_to_surface, square_rows_, translate_spectrum
 from ..structures import TreeBatch, branch_depth
 from .features import Layout
@@ -32,7 +32,7 @@ TREES_PER_BLOCK = 128
 SLOTS_PER_CHUNK = 2
 
 
-@lru_cache(maxsize=8)
+@tensor_cache(8)
 def _ring_columns(H: int, W: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
     """Feature columns of slot 0 in ring-major order, the factor of each row, and the energy weights.
 
