@@ -173,6 +173,10 @@ def test_samples_reproducible_and_batched_decode_equals_blocks(model, monkeypatc
     torch.testing.assert_close(graph.points, whole.points, rtol=0, atol=1e-10)
     graph.points.square().sum().backward()
     assert zg.grad is not None and bool(zg.grad.abs().sum() > 0)
+    trained = PCAGaussian(n_components=model.n_components_).fit(model.sample(2 * model.n_components_, gen(3)))
+    trained.mean_.requires_grad_(True)  # gradients with respect to the model's mean only
+    trained.decode(z[:2]).points.sum().backward()
+    assert trained.mean_.grad is not None and bool(trained.mean_.grad.abs().sum() > 0)
     assert model.sample(0, gen(7)).points.shape == (0, *whole.points.shape[1:])
     single = TreeBatch.cat([model.decode(z[i : i + 1]) for i in range(3)])
     torch.testing.assert_close(single.points, whole.points[:3], rtol=0, atol=1e-12)
@@ -262,6 +266,17 @@ def test_log_likelihood_highest_at_the_mean_and_decreasing_along_modes(model, tr
         for sign in (1.0, -1.0):
             ll_trees = model.log_likelihood(model.mode(i, sign * taus))
             assert bool((ll_trees[1:] < ll_trees[:-1]).all())
+
+
+def test_modes_are_mean_plus_tau_sqrt_eigenvalue_times_component(model):
+    torch.testing.assert_close(model.mode(1, [0.0]).points, model.mean_tree().points, rtol=0, atol=0)
+    taus = torch.tensor([-1.5, 0.5, 2.0], dtype=torch.float64)
+    for i in range(min(3, model.n_components_)):
+        z = torch.zeros(3, model.n_components_, dtype=torch.float64)
+        z[:, i] = taus * float(model.explained_variance_[i]) ** 0.5
+        torch.testing.assert_close(model.mode(i, taus).points, model.decode(z).points, rtol=0, atol=0)
+    with pytest.raises(ValueError, match="taus must be a sequence of numbers"):
+        model.mode(0, "abc")
 
 
 def test_encode_checks_the_layout(model, trees):

@@ -249,5 +249,5 @@ def sequential_mean(trees, **options) -> TreeBatch:
     for i, tree in enumerate(items[1:], start=2):
         r = register(mean, tree, **options)
         both = r.layout
-        mean = _compact(_mean_of(both, torch.tensor([1.0 - 1.0 / i, 1.0 / i], dtype=both.dtype)))
+        mean = _compact(_mean_of(both, torch.tensor([1.0 - 1.0 / i, 1.0 / i], dtype=both.dtype, device=both.device)))
     return mean

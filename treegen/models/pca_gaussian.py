@@ -372,7 +372,7 @@ class PCAGaussian(TreeGenerator):
         k = self.n_components_
         if z.dim() != 2 or z.shape[1] != k:
             raise ValueError(f"z must have shape (B, k) with k = n_components_ = {k}, got {tuple(z.shape)}")
-        needs_grad = torch.is_grad_enabled() and (z.requires_grad or self.components_.requires_grad)
+        needs_grad = torch.is_grad_enabled() and any(t.requires_grad for t in (z, self.mean_, self.components_))
         if not needs_grad:
             prune = self._prune if float(self.min_branch_fraction) > 0 else None
             with torch.no_grad():
@@ -395,7 +395,10 @@ class PCAGaussian(TreeGenerator):
         k = self.n_components_
         if isinstance(i, bool) or not isinstance(i, numbers.Integral) or not 0 <= int(i) < k:
             raise ValueError(f"i={i!r} must be a component index in [0, {k})")
-        taus = torch.as_tensor(taus).to(self.mean_).reshape(-1)
+        try:
+            taus = torch.as_tensor(taus, dtype=self.mean_.dtype).to(self.mean_.device).reshape(-1)
+        except (TypeError, ValueError, RuntimeError):
+            raise ValueError(f"taus must be a sequence of numbers (standard deviations), got {taus!r}") from None
         z = self.mean_.new_zeros(taus.shape[0], k)
         z[:, int(i)] = taus * self.explained_variance_[int(i)].sqrt()
         return self.decode(z)
