@@ -422,6 +422,13 @@ class PCAGaussian(TreeGenerator):
                 raise ValueError(f"{key} must have {ndims[key]} dimension(s), got shape {a.shape}")
             if kind == "f" and not np.isfinite(a).all():
                 raise ValueError(f"{key} has non-finite values")
+            if kind == "i" and a.dtype != np.int64:
+                raise ValueError(f"{key} must be int64, got {a.dtype}")
+        floats = {key: str(arrays[key].dtype) for key, kind in kinds.items() if kind == "f"}
+        if len(set(floats.values())) != 1 or arrays["mean_"].dtype not in (np.float32, np.float64):
+            raise ValueError(f"the float buffers must all be float32 or all float64, got {floats}")
+        if int(arrays["n_samples_"]) < 2:
+            raise ValueError(f"n_samples_ must be at least 2 (a fitted model), got {int(arrays['n_samples_'])}")
         if arrays["grid_"].shape != (2,) or (arrays["grid_"] < 3).any():
             raise ValueError(f"grid_ must be (H, W) with H, W >= 3, got {arrays['grid_'].tolist()}")
         H, W = (int(v) for v in arrays["grid_"])
@@ -440,8 +447,15 @@ class PCAGaussian(TreeGenerator):
                 )
         if k < 1:
             raise ValueError("components_ holds no components (k = 0)")
-        if not (arrays["explained_variance_"] > 0).all():
-            raise ValueError("explained_variance_ must be > 0")
+        variance, ratio = arrays["explained_variance_"], arrays["explained_variance_ratio_"]
+        if not (variance > 0).all() or (np.diff(variance) > 1e-6 * variance[0]).any():
+            raise ValueError(f"explained_variance_ must be > 0 and non-increasing, got {variance[:8].tolist()}...")
+        if (ratio < 0).any() or ratio.sum() > 1 + 1e-6:
+            raise ValueError(f"explained_variance_ratio_ must be >= 0 with a sum of at most 1, got sum {ratio.sum():.6g}")
+        comp = arrays["components_"].astype(np.float64)
+        gram_error = float(np.abs(comp @ comp.T - np.eye(k)).max())
+        if gram_error > 1e-3:
+            raise ValueError(f"components_ rows must be orthonormal, |C C^T - I| reaches {gram_error:.3g}")
         parent, mask = arrays["parent_"], arrays["mask_"]
         slot = np.arange(N)
         if ((parent < -1) | (parent >= slot)).any():
