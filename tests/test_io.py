@@ -65,10 +65,27 @@ def test_pickled_content_is_refused(tmp_path):
 def test_not_a_tree_file(tmp_path):
     path = tmp_path / "text.npz"
     path.write_text("hello")
-    with pytest.raises(TreeFileError, match=r"text\.npz: not a treegen \.npz tree file"):
+    with pytest.raises(TreeFileError, match=r"text\.npz: not a treegen \.npz tree file \(not a NumPy \.npz archive\)$"):
         treegen.load(path)
+    with open(tmp_path / "array.npz", "wb") as f:
+        np.save(f, np.zeros(3))
+    with pytest.raises(TreeFileError, match=r"array\.npz: not a treegen \.npz tree file \(a single \.npy array\)"):
+        treegen.load(tmp_path / "array.npz")
     with pytest.raises(FileNotFoundError, match="no such tree file"):
         treegen.load(tmp_path / "missing.npz")
+
+
+def test_files_get_the_mode_of_a_plain_open(tmp_path):
+    batch = make_batch(1, dtype=torch.float32)
+    old = os.umask(0o027)
+    try:
+        path = treegen.save(tmp_path / "new.npz", batch)
+        assert path.stat().st_mode & 0o777 == 0o640  # 0666 less the umask, not mkstemp's 0600
+        path.chmod(0o604)
+        treegen.save(path, batch)
+        assert path.stat().st_mode & 0o777 == 0o604  # a replaced file keeps its mode
+    finally:
+        os.umask(old)
 
 
 def test_a_failed_save_leaves_nothing_behind(tmp_path, monkeypatch):

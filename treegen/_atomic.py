@@ -10,6 +10,16 @@ from pathlib import Path
 __all__ = ["atomic_write"]
 
 
+def _new_file_mode(path: Path) -> int:
+    """The mode of the file being replaced, else ``0o666`` less the umask."""
+    try:
+        return path.stat().st_mode & 0o7777
+    except OSError:
+        umask = os.umask(0)
+        os.umask(umask)
+        return 0o666 & ~umask
+
+
 @contextlib.contextmanager
 def atomic_write(path, mode: str = "wb"):
     """Open a temporary file next to ``path``; on success rename it onto ``path``.
@@ -20,6 +30,7 @@ def atomic_write(path, mode: str = "wb"):
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
     try:
+        os.fchmod(fd, _new_file_mode(path))  # mkstemp makes 0600 files; give the mode a plain open would
         with os.fdopen(fd, mode) as f:
             yield f
             f.flush()

@@ -59,8 +59,11 @@ def load(path, device=None, dtype: torch.dtype = torch.float32) -> TreeBatch:
         raise FileNotFoundError(f"{path}: no such tree file")
     try:
         archive = np.load(path, allow_pickle=False)
-    except (zipfile.BadZipFile, OSError, ValueError) as exc:
-        raise TreeFileError(f"{path}: not a treegen .npz tree file ({exc})") from exc
+    except (zipfile.BadZipFile, OSError, ValueError, EOFError) as exc:
+        # numpy's own text for a non-archive suggests loading it with pickle: not ours to repeat
+        raise TreeFileError(f"{path}: not a treegen .npz tree file (not a NumPy .npz archive)") from exc
+    if not isinstance(archive, np.lib.npyio.NpzFile):
+        raise TreeFileError(f"{path}: not a treegen .npz tree file (a single .npy array)")
     with archive:
         keys = set(archive.files)
         for key in ("format", "version", *_KEYS):

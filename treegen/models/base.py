@@ -191,7 +191,7 @@ class TreeGenerator(torch.nn.Module):
         try:
             archive = np.load(path, allow_pickle=False)
         except (zipfile.BadZipFile, OSError, ValueError, EOFError) as exc:
-            raise ModelFileError(f"{path}: not a treegen .npz model file ({exc})") from exc
+            raise ModelFileError(f"{path}: not a treegen .npz model file (not a NumPy .npz archive)") from exc
         if not isinstance(archive, np.lib.npyio.NpzFile):
             raise ModelFileError(f"{path}: not a treegen .npz model file (a single .npy array)")
         data = {}
