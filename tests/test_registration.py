@@ -63,6 +63,21 @@ def test_mapped_points_land_on_their_true_counterparts(pair):
     assert float((got - true_pts).norm(dim=1).max()) < 0.01 * size
 
 
+def test_distance_does_not_depend_on_where_rings_start_or_on_translation():
+    a = treegen.example_tree(depth=3, children=3, grid=(16, 16), seed=4, dtype=torch.float64)
+    b = treegen.example_tree(depth=3, children=3, grid=(16, 16), seed=9, dtype=torch.float64)
+    ref = register(a, b)
+    g = torch.Generator().manual_seed(0)
+    start = torch.randint(0, 16, (b.num_slots,), generator=g)  # a new first point on every ring
+    cols = torch.remainder(torch.arange(16)[None, :] + start[:, None], 16)
+    rolled = torch.gather(b.points[0], 2, cols[:, None, :, None].expand(-1, 16, -1, 3))
+    moved = b.with_points(rolled[None] + torch.tensor([0.3, -1.2, 2.0], dtype=torch.float64))
+    r = register(a, moved)
+    assert r.distance == pytest.approx(ref.distance, rel=1e-9)
+    assert r.tangent_distance == pytest.approx(ref.tangent_distance, rel=1e-9)
+    assert sorted(map(tuple, r.pairs)) == sorted(map(tuple, ref.pairs))
+
+
 def test_distance_is_nearly_symmetric():
     a = make_batch(1, seed=11, grid=(16, 16), nulls=False)
     b_pts = a.points * torch.tensor([1.1, 0.95, 1.05], dtype=a.dtype) + 0.05 * torch.sin(3 * a.points)

@@ -164,18 +164,31 @@ def _sample(field: torch.Tensor, gu: torch.Tensor, gv: torch.Tensor, on_cells: b
     return out.permute(0, 2, 3, 1)
 
 
+def _roll(field: torch.Tensor, shift: torch.Tensor) -> torch.Tensor:
+    """``field (P, R, W, 3)`` with point ``j`` of pair ``p`` taken from point ``j + shift[p]`` (mod ``W``).
+
+    The integer shift is applied by index, not added to the sampling
+    coordinates: at ``gamma = id`` every sample then sits exactly on a grid
+    point whatever the shift, so the (one-sided) bilinear gradient there, and
+    with it the whole optimisation, does not depend on where a ring starts.
+    """
+    P, R, W, C = field.shape
+    cols = torch.remainder(torch.arange(W, device=field.device) + shift.to(field.device, torch.int64)[:, None], W)
+    return torch.gather(field, 2, cols[:, None, :, None].expand(P, R, W, C))
+
+
 def warp_srnf(q: torch.Tensor, coef: torch.Tensor, shift: torch.Tensor, basis: ReparamBasis) -> torch.Tensor:
     """``(q o gamma) * sqrt(det D gamma)`` on the cells: ``q (P, H-1, W, 3)`` -> ``(P, H-1, W, 3)``."""
     H, W = q.shape[1] + 1, q.shape[2]
-    gu, gv, det = gamma_at(coef, shift, basis, "cell", H, W)
-    return _sample(q, gu, gv, on_cells=True) * det.clamp(min=0).sqrt()[..., None]
+    gu, gv, det = gamma_at(coef, torch.zeros_like(shift), basis, "cell", H, W)
+    return _sample(_roll(q, shift), gu, gv, on_cells=True) * det.clamp(min=0).sqrt()[..., None]
 
 
 def sample_surface(points: torch.Tensor, coef: torch.Tensor, shift: torch.Tensor, basis: ReparamBasis) -> torch.Tensor:
     """Surfaces ``F o gamma`` on the nodes: ``points (P, H, W, 3)`` -> ``(P, H, W, 3)``."""
     H, W = points.shape[1], points.shape[2]
-    gu, gv, _ = gamma_at(coef, shift, basis, "node", H, W)
-    return _sample(points, gu, gv, on_cells=False)
+    gu, gv, _ = gamma_at(coef, torch.zeros_like(shift), basis, "node", H, W)
+    return _sample(_roll(points, shift), gu, gv, on_cells=False)
 
 
 def optimize_reparam(q_target: torch.Tensor, q_source: torch.Tensor, shift: torch.Tensor, basis: "ReparamBasis" = None,
@@ -236,13 +249,13 @@ def _optimize_block(
     if P == 0:
         empty = torch.zeros(0, dtype=dtype, device=device)
         return torch.zeros(0, basis.num_coefficients, dtype=dtype, device=device), empty, empty
-    qt, qs = q_target.detach(), q_source.detach()
-
+    qt, qs = q_target.detach(), _roll(q_source.detach(), shift)
+    no_shift = torch.zeros_like(shift)
     qt_eval = qt[:, ::stride, ::stride]
 
     def energy(c):
         """Energy ``(P,)`` (on every ``stride``-th cell) and the smallest ``det D gamma`` over all cells and nodes ``(P,)``."""
-        gu, gv, det = gamma_at(c, shift, basis, "cell", H, W)
+        gu, gv, det = gamma_at(c, no_shift, basis, "cell", H, W)
         low = torch.minimum(det.detach().flatten(1).amin(1), _node_det_min(c.detach(), basis, H, W))
         gu, gv, det = gu[:, ::stride, ::stride], gv[:, ::stride, ::stride], det[:, ::stride, ::stride]
         warped = _sample(qs, gu, gv, on_cells=True) * det.clamp(min=0).sqrt()[..., None]
