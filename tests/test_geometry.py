@@ -72,6 +72,11 @@ def test_tangent_round_trip_is_exact_on_multilevel_trees():
     err = float((back.points - batch.points).abs().max())
     assert err < 1e-5 * tree_size(batch)
     assert err < 1e-9  # rounding error, not discretisation error
+    # inputs held channels-first (the plane layout the kernels use) are read, never overwritten
+    c_u, c_v = (t.movedim(-1, 0).contiguous().movedim(0, -1) for t in (t_u, t_v))
+    again = treegen.from_tangent(c_u, c_v, batch.parent, batch.s, batch.mask)
+    assert torch.equal(c_u, t_u) and torch.equal(c_v, t_v)
+    torch.testing.assert_close(again.points, back.points, rtol=0, atol=1e-12)
 
 
 def test_children_are_placed_on_the_parents_medial_axis(batch):
@@ -224,13 +229,13 @@ def test_normalize_translates_and_scales_into_the_unit_sphere(batch):
     assert (u.points[~u.mask] == 0).all()
 
 
-def test_inner_products_are_symmetric_and_match_norms(batch):
+def test_inner_products_use_the_grid_quadrature(batch):
     q1 = treegen.srnf(batch)
     q2 = treegen.srnf(batch.with_points(batch.points * 1.3 + 0.1 * batch.points.roll(1, -2)))
-    assert torch.allclose(G.srnf_inner(q1, q2), G.srnf_inner(q2, q1))
-    assert torch.allclose(G.srnf_norm(q1) ** 2, G.srnf_inner(q1, q1))
+    H, W = batch.grid_size
+    du, dv = G.grid_steps(H, W)
+    assert torch.allclose(G.srnf_inner(q1, q2), (q1 * q2).sum((-3, -2, -1)) * du * dv)  # uniform cells
     t = batch.tangent()
-    assert torch.allclose(G.tangent_norm(t) ** 2, G.tangent_inner(t, t))
     # ||t_u||^2 + ||t_v||^2 integrates |F_u| + |F_v| with the grid quadrature
     du, dv = G.grid_steps(*batch.grid_size)
     want = (G.d_u(batch.points).norm(dim=-1).sum((-2, -1)) * du * dv

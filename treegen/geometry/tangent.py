@@ -102,9 +102,9 @@ def _surface_kernel(f_u: torch.Tensor, f_v: torch.Tensor, squared: bool) -> tupl
     a, b = planes(f_u), planes(f_v)  # (3, n, H-1, W), (3, n, H, W)
     # Without autograd, reuse buffers: fewer fresh allocations, less memory traffic.
     inplace = not (torch.is_grad_enabled() and (f_u.requires_grad or f_v.requires_grad))
-    if squared:
-        a = a.mul_(_norm(a)) if inplace else a * _norm(a)
-        b = b.mul_(_norm(b)) if inplace else b * _norm(b)
+    if squared:  # in place only on copies: planes() returns the caller's storage when it is channels-first
+        a = a.mul_(_norm(a)) if inplace and a.data_ptr() != f_u.data_ptr() else a * _norm(a)
+        b = b.mul_(_norm(b)) if inplace and b.data_ptr() != f_v.data_ptr() else b * _norm(b)
     z = torch.matmul(m["Qu"], a @ m["Uu"])
     zv = torch.matmul(m["Qv"], b @ m["Uv"])
     z = z.add_(zv).mul_(m["inv"]) if inplace else (z + zv) * m["inv"]
