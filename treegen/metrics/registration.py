@@ -82,8 +82,8 @@ def cycle_consistency(t1: TreeBatch, t2: TreeBatch, eps=EPSILONS, **options) -> 
     src = normalize(t2, scale=True)
     H, W = src.grid_size
     slots = torch.nonzero(src.mask[0]).flatten()
-    u = torch.arange(H, dtype=src.dtype) / (H - 1)
-    v = torch.arange(W, dtype=src.dtype) * (2 * math.pi / W)
+    u = torch.arange(H, dtype=src.dtype, device=src.device) / (H - 1)
+    v = torch.arange(W, dtype=src.dtype, device=src.device) * (2 * math.pi / W)
     uu, vv = (g.flatten() for g in torch.meshgrid(u, v, indexing="ij"))
     branch = slots.repeat_interleave(H * W)
     uu, vv = uu.repeat(len(slots)), vv.repeat(len(slots))

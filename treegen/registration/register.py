@@ -115,17 +115,24 @@ class RegistrationResult:
             the target slot and parameters facing each source point; where the
             source branch has no counterpart, ``target_branch`` is ``-1``.
         """
-        branch = torch.as_tensor(branch, dtype=torch.int64)
-        u = torch.as_tensor(u, dtype=self.coef.dtype)
-        v = torch.as_tensor(v, dtype=self.coef.dtype)
-        pair_of = torch.full((int(self.pairs[:, 1].max()) + 1 if len(self.pairs) else 1,), -1, dtype=torch.int64)
-        pair_of[torch.as_tensor(self.pairs[:, 1])] = torch.arange(len(self.pairs))
+        dev = self.coef.device
+        branch = torch.as_tensor(branch, dtype=torch.int64, device=dev)
+        u = torch.as_tensor(u, dtype=self.coef.dtype, device=dev)
+        v = torch.as_tensor(v, dtype=self.coef.dtype, device=dev)
+        if branch.dim() != 1 or u.shape != branch.shape or v.shape != branch.shape:
+            raise ValueError(
+                f"branch, u and v must be 1-D of one length M, got shapes "
+                f"{tuple(branch.shape)}, {tuple(u.shape)}, {tuple(v.shape)}"
+            )
+        pairs = torch.as_tensor(self.pairs, dtype=torch.int64, device=dev).reshape(-1, 2)
+        pair_of = torch.full((int(pairs[:, 1].max()) + 1 if len(pairs) else 1,), -1, dtype=torch.int64, device=dev)
+        pair_of[pairs[:, 1]] = torch.arange(len(pairs), device=dev)
         inside = (branch >= 0) & (branch < len(pair_of))
         p = torch.where(inside, pair_of[branch.clamp(0, len(pair_of) - 1)], -1)
         matched = p >= 0
         ps = p.clamp(min=0)
         uu, vv = invert_gamma(self.coef[ps], self.shift[ps], self.basis, self._grid[1], u, v)
-        target = torch.as_tensor(self.pairs[:, 0])[ps]
+        target = pairs[:, 0][ps]
         return (torch.where(matched, target, -1), torch.where(matched, uu, u), torch.where(matched, vv, v), matched)
 
     def to_dict(self) -> dict:
