@@ -46,6 +46,32 @@ def test_fit_writes_a_run_and_sample_reads_it(tmp_path, capsys):
     assert torch.equal(a.points, treegen.load(tmp_path / "t" / "samples.npz").points)
 
 
+def test_a_failed_refit_leaves_the_last_complete_run(tmp_path, monkeypatch):
+    from treegen.pipeline import run_fit
+
+    cfg = load_config(_tiny(tmp_path))
+    run = tmp_path / "run"
+    run_fit(cfg, progress=False)
+    before = {name: (run / name).read_bytes() for name in ("model.npz", "mean.npz", "config.yaml")}
+    other = dict(cfg, data=dict(cfg["data"], seed=4))
+
+    def broken(self, path):
+        raise RuntimeError("disk full")
+
+    with monkeypatch.context() as m:
+        m.setattr(PCAGaussian, "save", broken)
+        with pytest.raises(RuntimeError, match="disk full"):
+            run_fit(other, progress=False)
+    assert {name: (run / name).read_bytes() for name in before} == before  # nothing half replaced
+    assert not (run / "summary.json").exists()  # and no summary vouching for the folder
+    assert not [p for p in run.iterdir() if p.name.startswith(".")]  # no staging left
+    summary = run_fit(other, progress=False)
+    assert json.loads((run / "summary.json").read_text()) == json.loads(json.dumps(summary))
+    assert (run / "model.npz").read_bytes() != before["model.npz"]
+    assert load_config(run / "config.yaml")["data"]["seed"] == 4
+    assert not [p for p in run.iterdir() if p.name.startswith(".")]
+
+
 @pytest.mark.parametrize(
     "text, message",
     [
@@ -57,6 +83,12 @@ def test_fit_writes_a_run_and_sample_reads_it(tmp_path, capsys):
         ("karcher: {step: 1}\n", r"unknown key karcher.'step'"),
         ("data: [1, 2]\n", r"data must be a mapping"),
         ("grid: [32, 32\n", r"line \d+: not valid YAML"),
+        ("karcher: {tol: x}\n", r"karcher.tol must be a finite number >= 0, got 'x'"),
+        ("data: {max_branches: 0}\n", r"data.max_branches must be an integer >= 1 or null"),
+        ("weights: {lambda_m: .nan}\n", r"weights.lambda_m must be a finite number >= 0"),
+        ("model: {n_components: 0}\n", r"model.n_components=0 must be >= 1"),
+        ("model: {truncation: -1}\n", r"model.truncation must be"),
+        ("render: maybe\n", r"render must be true or false, got 'maybe'"),
     ],
 )
 def test_bad_configs_name_the_key(tmp_path, text, message):

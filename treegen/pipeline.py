@@ -12,12 +12,20 @@ registered tangent fields and writes a run folder::
     RUN/previews/         mean.png, modes.png (three modes, -1.5..+1.5 sigma), samples.png
     RUN/tensorboard/      Karcher energy per iteration, explained variance, the previews
     RUN/checkpoint/       the Karcher mean after each iteration: a killed fit resumes from it
+
+Everything but the checkpoints is written into a staging folder inside
+``RUN`` and moved into place at the end; ``summary.json`` goes last and is
+removed when a fit starts, so a folder with a summary always holds the files
+of one completed run, and a failed re-run leaves no mix of old and new.
 """
 
 from __future__ import annotations
 
 import copy
 import json
+import os
+import shutil
+import tempfile
 import time
 from pathlib import Path
 
@@ -77,9 +85,11 @@ def validate_config(cfg: dict, source: str = "config") -> dict:
     g = cfg["grid"]
     if not (isinstance(g, (list, tuple)) and len(g) == 2 and all(isinstance(x, int) and x >= 3 for x in g)):
         raise ValueError(f"{source}: grid must be [H, W] with integers >= 3, got {g!r}")
+    if data["max_branches"] is not None and (isinstance(data["max_branches"], bool) or not isinstance(data["max_branches"], int) or data["max_branches"] < 1):
+        raise ValueError(f"{source}: data.max_branches must be an integer >= 1 or null, got {data['max_branches']!r}")
     for key, value in cfg["weights"].items():
-        if not isinstance(value, (int, float)) or value < 0:
-            raise ValueError(f"{source}: weights.{key} must be a number >= 0, got {value!r}")
+        if isinstance(value, bool) or not isinstance(value, (int, float)) or not 0 <= value < float("inf"):
+            raise ValueError(f"{source}: weights.{key} must be a finite number >= 0, got {value!r}")
     reg = cfg["registration"]
     if reg["rotation"] not in ("so3", "upright", "none"):
         raise ValueError(f"{source}: registration.rotation must be 'so3', 'upright' or 'none', got {reg['rotation']!r}")
@@ -88,8 +98,21 @@ def validate_config(cfg: dict, source: str = "config") -> dict:
     k = cfg["karcher"]
     if not isinstance(k["iterations"], int) or k["iterations"] < 1:
         raise ValueError(f"{source}: karcher.iterations must be an integer >= 1, got {k['iterations']!r}")
-    if not isinstance(cfg["samples"], int) or cfg["samples"] < 0:
-        raise ValueError(f"{source}: samples must be an integer >= 0, got {cfg['samples']!r}")
+    tol = k["tol"]
+    if isinstance(tol, bool) or not isinstance(tol, (int, float)) or not 0 <= tol < float("inf"):
+        raise ValueError(f"{source}: karcher.tol must be a finite number >= 0, got {tol!r}")
+    from .models import PCAGaussian
+
+    try:  # the model's own checks, named by their key here
+        PCAGaussian(**cfg["model"])
+    except (TypeError, ValueError) as exc:
+        raise ValueError(f"{source}: model.{exc}") from None
+    for key in ("samples", "seed"):
+        if isinstance(cfg[key], bool) or not isinstance(cfg[key], int) or cfg[key] < 0:
+            raise ValueError(f"{source}: {key} must be an integer >= 0, got {cfg[key]!r}")
+    for key, value in (("registration.reparam", reg["reparam"]), ("render", cfg["render"])):
+        if not isinstance(value, bool):
+            raise ValueError(f"{source}: {key} must be true or false, got {value!r}")
     return cfg
 
 
@@ -143,14 +166,42 @@ def _render(trees, path, **kw):
 
 def run_fit(cfg: dict, out: Path | None = None, progress: bool = True) -> dict:
     """Fit a model as a validated config says; returns the summary written to ``summary.json``."""
+    cfg = validate_config(cfg)
+    out = Path(out if out is not None else cfg["output"])
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "summary.json").unlink(missing_ok=True)  # the mark of a completed run, until this one completes
+    if cfg["render"]:
+        from .render import check_renderer
+
+        check_renderer()  # before the fit, not after it
+    stage = Path(tempfile.mkdtemp(prefix=".fit-", dir=out))
+    try:
+        summary = _fit_into(cfg, out, stage, progress)
+        _publish(stage, out)
+    finally:
+        shutil.rmtree(stage, ignore_errors=True)
+    _write_json(out / "summary.json", summary)
+    return summary
+
+
+def _publish(stage: Path, out: Path) -> None:
+    """Move every file and folder of ``stage`` into ``out``, replacing what is there."""
+    for item in sorted(stage.iterdir()):
+        if item.name.startswith(".old-"):
+            continue
+        target = out / item.name
+        if target.is_dir() and not target.is_symlink():
+            target.rename(stage / f".old-{item.name}")  # removed with the stage
+        os.replace(item, target)
+
+
+def _fit_into(cfg: dict, out: Path, stage: Path, progress: bool) -> dict:
+    """The fit of :func:`run_fit`, its files written into ``stage`` (checkpoints into ``out``); returns the summary."""
     from torch.utils.tensorboard import SummaryWriter
 
     from .karcher import karcher_mean
     from .models import PCAGaussian
 
-    cfg = validate_config(cfg)
-    out = Path(out if out is not None else cfg["output"])
-    out.mkdir(parents=True, exist_ok=True)
     torch.manual_seed(cfg["seed"])
     t0 = time.perf_counter()
     trees = load_trees(cfg)
@@ -184,13 +235,13 @@ def run_fit(cfg: dict, out: Path | None = None, progress: bool = True) -> dict:
     t_fit = time.perf_counter() - t0 - t_data - t_mean
     from .io.trees import save
 
-    with atomic_write(out / "config.yaml", "w") as f:
+    with atomic_write(stage / "config.yaml", "w") as f:
         import yaml
 
         yaml.safe_dump(cfg, f, sort_keys=False)
-    model.save(out / "model.npz")
-    save(out / "mean.npz", km.mean)
-    save(out / "registered.npz", km.registered)
+    model.save(stage / "model.npz")
+    save(stage / "mean.npz", km.mean)
+    save(stage / "registered.npz", km.registered)
     ratio = model.explained_variance_ratio_.detach().cpu().numpy()
     summary = {
         "trees": int(trees.batch_size),
@@ -204,7 +255,7 @@ def run_fit(cfg: dict, out: Path | None = None, progress: bool = True) -> dict:
         "description_length": np.cumsum(ratio).tolist(),
         "seconds": {"data": t_data, "karcher_mean": t_mean, "pca": t_fit},
     }
-    writer = SummaryWriter(str(out / "tensorboard"))
+    writer = SummaryWriter(str(stage / "tensorboard"))
     try:
         for i, e in enumerate(km.energies):
             writer.add_scalar("karcher/energy", e, i)
@@ -213,7 +264,7 @@ def run_fit(cfg: dict, out: Path | None = None, progress: bool = True) -> dict:
             writer.add_scalar("pca/cumulative_energy", float(c), i + 1)
         if cfg["render"]:
             t_r = time.perf_counter()
-            previews = out / "previews"
+            previews = stage / "previews"
             g = torch.Generator().manual_seed(cfg["seed"])
             images = {"mean": _render(km.mean, previews / "mean.png", size=(480, 480))}
             k = min(3, model.n_components_)
@@ -228,7 +279,6 @@ def run_fit(cfg: dict, out: Path | None = None, progress: bool = True) -> dict:
     finally:
         writer.close()
     summary["seconds"]["total"] = time.perf_counter() - t0
-    _write_json(out / "summary.json", summary)
     return summary
 
 

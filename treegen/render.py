@@ -22,7 +22,7 @@ from ._atomic import atomic_write
 from .io.mesh import tree_to_mesh
 from .structures import TreeBatch
 
-__all__ = ["render_trees"]
+__all__ = ["check_renderer", "render_trees"]
 
 _HELP = (
     "offscreen rendering needs EGL with Mesa (e.g. Debian packages libegl1 and libgl1-mesa-dri) "
@@ -53,6 +53,15 @@ def _import_pyrender():
     except Exception as exc:  # ImportError, OSError, or PyOpenGL's errors for a missing platform
         raise _gl_error(exc) from exc
     return pyrender
+
+
+def check_renderer() -> None:
+    """Start and stop a tiny offscreen renderer: raises the error :func:`render_trees` would, before long work."""
+    pyrender = _import_pyrender()
+    try:
+        pyrender.OffscreenRenderer(viewport_width=8, viewport_height=8).delete()
+    except Exception as exc:  # EGL/OSMesa context creation
+        raise _gl_error(exc) from exc
 
 
 # ----------------------------------------------------------------- arguments
