@@ -30,12 +30,52 @@ def test_info_export_and_errors(tmp_path, capsys):
     assert (tmp_path / "t.ply").is_file()
     assert main(["export", str(path), "--out", str(tmp_path / "t.xyz")]) == 2
     assert "path must end in one of" in capsys.readouterr().err
-    with pytest.raises(SystemExit, match=r"--index must be in \[0, 1\] for a file of 2 trees, got 5"):
-        main(["export", str(path), "--out", str(tmp_path / "u.ply"), "--index", "5"])
+    assert main(["export", str(path), "--out", str(tmp_path / "u.ply"), "--index", "5"]) == 2
+    assert "treegen export: error: --index must be in [-2, 1] for a file of 2 trees, got 5" in capsys.readouterr().err
+    (tmp_path / "dir.obj").mkdir()
+    assert main(["export", str(path), "--out", str(tmp_path / "dir.obj")]) == 2  # an OSError: one line, no traceback
+    assert capsys.readouterr().err.startswith("treegen export: error:")
     (tmp_path / "bad.npz").write_text("nope")
     assert main(["info", str(tmp_path / "bad.npz")]) == 2
     assert "bad.npz: not a treegen .npz tree file" in capsys.readouterr().err
     assert not (tmp_path / "u.ply").exists()
+
+
+def test_register_and_geodesic_commands(tmp_path, capsys):
+    trees = treegen.TreeBatch.cat([treegen.example_tree(depth=2, children=2, grid=(8, 8), seed=i) for i in range(2)])
+    path = treegen.save(tmp_path / "t.npz", trees)
+    args = [str(path), str(path), "--source-index", "-1", "--rotation", "upright", "--json"]
+    assert main(["register", *args, "--out", str(tmp_path / "aligned.npz")]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert 0 <= out["distance"] <= out["distance_before"]
+    assert treegen.load(tmp_path / "aligned.npz").batch_size == 2
+    assert main(["geodesic", str(path), str(path), "--b-index", "1", "--steps", "3", "--rotation", "upright",
+                 "--out", str(tmp_path / "geo"), "--no-render", "--json"]) == 0
+    geo = json.loads(capsys.readouterr().out)
+    assert geo["length"] == pytest.approx(geo["tangent_distance"], rel=1e-6)
+    assert treegen.load(tmp_path / "geo" / "geodesic.npz").batch_size == 3
+
+
+@pytest.mark.parametrize(
+    "argv, message",
+    [
+        (["register", "A", "B", "--lambda-m", "-1"], "argument --lambda-m: expected a finite number >= 0, got '-1'"),
+        (["register", "A", "B", "--lambda-p", "nan"], "argument --lambda-p: expected a finite number >= 0, got 'nan'"),
+        (["register", "A", "B", "--out", "x.txt"], "argument --out: expected a tree file name ending in .npz, got 'x.txt'"),
+        (["convert", "A.swc", "--out", "x.npz", "--smooth", "-1"], "argument --smooth: expected a finite number >= 0"),
+    ],
+)
+def test_bad_flags_are_refused_by_name(argv, message, capsys):
+    with pytest.raises(SystemExit):
+        main(argv)
+    assert message in capsys.readouterr().err
+
+
+def test_geodesic_checks_the_preview_size_before_the_work(tmp_path, capsys):
+    path = treegen.save(tmp_path / "t.npz", treegen.example_tree(depth=2, grid=(8, 8)))
+    assert main(["geodesic", str(path), str(path), "--out", str(tmp_path / "geo"), "--size", "0", "10"]) == 2
+    assert "size must be (width, height)" in capsys.readouterr().err
+    assert not (tmp_path / "geo").exists()
 
 
 def test_module_entry_point_prints_help():

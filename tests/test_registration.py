@@ -167,3 +167,8 @@ def test_bad_input_is_rejected():
         register(tree, tree, rotation="z")
     with pytest.raises(TypeError, match="target must be a TreeBatch"):
         register(tree.points, tree)
+    with pytest.raises(ValueError, match=r"must share a dtype and device, got torch.float64 on cpu and torch.float32"):
+        register(tree.to(dtype=torch.float64), tree)
+    for name, value in (("lambda_m", -1.0), ("lambda_p", float("nan")), ("lambda_s", "1")):
+        with pytest.raises(ValueError, match=rf"{name} must be a finite number >= 0, got {value!r}"):
+            register(tree, tree, **{name: value})

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import sys
 import time
 from pathlib import Path
@@ -31,9 +32,28 @@ def _load(path):
 
 
 def _tree_index(trees, index: int, arg: str = "--index") -> int:
+    """``index`` into a file of trees (negative counts from the end), or a ValueError naming ``arg``."""
     if not -len(trees) <= index < len(trees):
-        raise SystemExit(f"{arg} must be in [0, {len(trees) - 1}] for a file of {len(trees)} trees, got {index}")
+        raise ValueError(f"{arg} must be in [-{len(trees)}, {len(trees) - 1}] for a file of {len(trees)} trees, got {index}")
     return index % len(trees)
+
+
+def nonnegative(text: str) -> float:
+    """argparse type of weights and scales: a finite number >= 0."""
+    try:
+        value = float(text)
+    except ValueError:
+        value = math.nan
+    if not 0 <= value < math.inf:
+        raise argparse.ArgumentTypeError(f"expected a finite number >= 0, got {text!r}")
+    return value
+
+
+def npz_path(text: str) -> Path:
+    """argparse type of a tree file to write: a path ending in .npz."""
+    if not text.endswith(".npz"):
+        raise argparse.ArgumentTypeError(f"expected a tree file name ending in .npz, got {text!r}")
+    return Path(text)
 
 
 def cmd_info(args) -> int:
@@ -181,9 +201,12 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
         return args.func(args)
-    except (ValueError, FileNotFoundError, RuntimeError) as exc:
+    except (ValueError, OSError, RuntimeError) as exc:
         print(f"treegen {args.command}: error: {exc}", file=sys.stderr)
         return 2
+    except KeyboardInterrupt:
+        print(f"treegen {args.command}: interrupted (files are written atomically: none is half-written)", file=sys.stderr)
+        return 130
 
 
 if __name__ == "__main__":

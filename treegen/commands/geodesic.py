@@ -9,17 +9,20 @@ from pathlib import Path
 def cmd_geodesic(args) -> int:
     import torch
 
-    from ..cli import emit
+    from ..cli import _tree_index, emit
     from ..geodesic import geodesic
     from ..io.trees import load, save
 
+    if not args.no_render:  # before the work, not after it
+        from ..render import _check_size, check_renderer
+
+        _check_size(tuple(args.size))
+        check_renderer()
     dtype = torch.float64 if args.float64 else torch.float32
     a, b = load(args.a, dtype=dtype), load(args.b, dtype=dtype)
-    for name, t, index in (("A", a, args.a_index), ("B", b, args.b_index)):
-        if not 0 <= index < len(t):
-            raise SystemExit(f"--{name.lower()}-index must be in [0, {len(t) - 1}] for {name} with {len(t)} trees, got {index}")
+    a, b = a[_tree_index(a, args.a_index, "--a-index")], b[_tree_index(b, args.b_index, "--b-index")]
     t0 = time.perf_counter()
-    path = geodesic(a[args.a_index], b[args.b_index], steps=args.steps, rotation=args.rotation,
+    path = geodesic(a, b, steps=args.steps, rotation=args.rotation,
                     lambda_m=args.lambda_m, lambda_p=args.lambda_p, lambda_s=args.lambda_s)
     seconds = time.perf_counter() - t0
     out = Path(args.out)
@@ -50,6 +53,8 @@ def cmd_geodesic(args) -> int:
 
 
 def add_commands(sub) -> None:
+    from ..cli import nonnegative
+
     p = sub.add_parser("geodesic", help="trees along the geodesic from A to B, and a preview strip")
     p.add_argument("a", type=Path, help="tree file of the start")
     p.add_argument("b", type=Path, help="tree file of the end")
@@ -58,9 +63,9 @@ def add_commands(sub) -> None:
     p.add_argument("--a-index", type=int, default=0)
     p.add_argument("--b-index", type=int, default=0)
     p.add_argument("--rotation", choices=["so3", "upright", "none"], default="so3")
-    p.add_argument("--lambda-m", type=float, default=1.0)
-    p.add_argument("--lambda-p", type=float, default=1.0)
-    p.add_argument("--lambda-s", type=float, default=1.0)
+    p.add_argument("--lambda-m", type=nonnegative, default=1.0)
+    p.add_argument("--lambda-p", type=nonnegative, default=1.0)
+    p.add_argument("--lambda-s", type=nonnegative, default=1.0)
     p.add_argument("--size", type=int, nargs=2, default=(240, 320), metavar=("WIDTH", "HEIGHT"), help="tile size")
     p.add_argument("--no-render", action="store_true")
     p.add_argument("--float64", action="store_true")

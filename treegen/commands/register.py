@@ -5,19 +5,14 @@ from __future__ import annotations
 from pathlib import Path
 
 
-def _one(trees, index: int, arg: str):
-    if not -len(trees) <= index < len(trees):
-        raise SystemExit(f"{arg} must be in [0, {len(trees) - 1}] for a file of {len(trees)} trees, got {index}")
-    return trees[index]
-
-
 def cmd_register(args) -> int:
-    from ..cli import emit
+    from ..cli import _tree_index, emit
     from ..io.trees import load, save
     from ..registration import register
 
-    target = _one(load(args.target, dtype=_dtype(args)), args.target_index, "--target-index")
-    source = _one(load(args.source, dtype=_dtype(args)), args.source_index, "--source-index")
+    targets, sources = load(args.target, dtype=_dtype(args)), load(args.source, dtype=_dtype(args))
+    target = targets[_tree_index(targets, args.target_index, "--target-index")]
+    source = sources[_tree_index(sources, args.source_index, "--source-index")]
     result = register(
         target, source,
         lambda_m=args.lambda_m, lambda_p=args.lambda_p, lambda_s=args.lambda_s,
@@ -46,15 +41,17 @@ def _dtype(args):
 
 
 def add_commands(sub) -> None:
+    from ..cli import npz_path, nonnegative
+
     p = sub.add_parser("register", help="register SOURCE onto TARGET: distance, rotation, matching, aligned trees")
     p.add_argument("target", type=Path, help="tree file of the target")
     p.add_argument("source", type=Path, help="tree file of the source")
-    p.add_argument("--out", type=Path, default=None, help="write both trees in their common layout here (.npz)")
+    p.add_argument("--out", type=npz_path, default=None, help="write both trees in their common layout here (.npz)")
     p.add_argument("--target-index", type=int, default=0)
     p.add_argument("--source-index", type=int, default=0)
-    p.add_argument("--lambda-m", type=float, default=1.0, help="weight of the branch shape term")
-    p.add_argument("--lambda-p", type=float, default=1.0, help="weight of the bifurcation term")
-    p.add_argument("--lambda-s", type=float, default=1.0, help="weight of the subtree term")
+    p.add_argument("--lambda-m", type=nonnegative, default=1.0, help="weight of the branch shape term")
+    p.add_argument("--lambda-p", type=nonnegative, default=1.0, help="weight of the bifurcation term")
+    p.add_argument("--lambda-s", type=nonnegative, default=1.0, help="weight of the subtree term")
     p.add_argument("--rotation", choices=["so3", "upright", "none"], default="so3")
     p.add_argument("--strategy", choices=["auto", "exhaustive", "pruned"], default="auto")
     p.add_argument("--no-reparam", action="store_true", help="shifts only, no local reparameterisation")

@@ -250,6 +250,11 @@ def _prepare(target, source, w, rotation, strategy, scale, rotation_iterations, 
     _check_pair_input(source, "source")
     if target.grid_size != source.grid_size:
         raise ValueError(f"target and source must share a grid (H, W), got {target.grid_size} and {source.grid_size}")
+    if (target.dtype, target.device) != (source.dtype, source.device):
+        raise ValueError(
+            f"target and source must share a dtype and device, got {target.dtype} on {target.device} "
+            f"and {source.dtype} on {source.device} (convert one with .to(...))"
+        )
     if rotation not in ROTATIONS:
         raise ValueError(f"rotation must be one of {ROTATIONS}, got {rotation!r}")
     t1, t2 = Tree(target, scale=scale), Tree(source, scale=scale)

@@ -16,6 +16,9 @@ recursive over any depth and batched level by level:
 
 from __future__ import annotations
 
+import math
+import numbers
+
 from dataclasses import dataclass
 
 import numpy as np
@@ -33,6 +36,12 @@ class Weights:
     lambda_m: float = 1.0
     lambda_p: float = 1.0
     lambda_s: float = 1.0
+
+    def __post_init__(self):
+        for name in ("lambda_m", "lambda_p", "lambda_s"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, numbers.Real) or not 0 <= float(value) < math.inf:
+                raise ValueError(f"{name} must be a finite number >= 0, got {value!r}")
 
 
 class Tree:
