@@ -189,6 +189,39 @@ def test_ring_major_inverse_rejects_a_bad_layout():
         ring_spectrum(torch.zeros(8, 2, 3, 5))
 
 
+def test_inverse_and_placement_reject_bad_structure(batch):
+    t_u, t_v = batch.tangent()
+    parent, s, mask = batch.parent, batch.s, batch.mask
+    cycle = parent.clone()
+    cycle[0, 2] = 2  # its own parent: the placement would never reach a root
+    cases = [
+        (dict(parent=parent.int()), r"parent must have dtype torch.int64, got torch.int32"),
+        (dict(parent=cycle), r"parent\[0, 2\] = 2 is invalid"),
+        (dict(mask=mask[:, :1]), r"mask must have the branches' leading shape \(\.\.\., N\) = \(\d+, \d+\), got \(\d+, 1\)"),
+        (dict(s=s[0]), r"s must have the branches' leading shape"),
+    ]
+    for change, message in cases:
+        args = {"parent": parent, "s": s, "mask": mask} | change
+        with pytest.raises(ValueError, match=message):
+            treegen.from_tangent(t_u, t_v, args["parent"], args["s"], args["mask"])
+        with pytest.raises(ValueError, match=message):
+            G.place_branches(batch.points, args["parent"], args["s"], args["mask"])
+    with pytest.raises(ValueError, match=r"s must lie in \[0, 1\]"):
+        treegen.TreeBatch.from_tangent(t_u, t_v, parent, s + 5, mask)
+
+
+@pytest.mark.parametrize("fn", [G.srnf, G.tangent])
+def test_fields_refuse_what_is_not_a_grid(fn):
+    with pytest.raises(ValueError, match=r"points must have shape \(\.\.\., H, W, 3\) with H >= 2 and W >= 3, got \(8, 3\)"):
+        fn(torch.zeros(8, 3))
+    with pytest.raises(ValueError, match=r"got \(2, 8, 8, 2\)"):
+        fn(torch.zeros(2, 8, 8, 2))
+    with pytest.raises(ValueError, match="points must be a floating-point tensor, got dtype torch.int64"):
+        fn(torch.zeros(2, 8, 8, 3, dtype=torch.int64))
+    with pytest.raises(TypeError, match="trees must be a TreeBatch, got Tensor"):
+        G.normalize(torch.zeros(1, 2, 8, 8, 3))
+
+
 def test_batched_results_equal_per_tree_loops(batch):
     q = treegen.srnf(batch)
     t_u, t_v = batch.tangent()

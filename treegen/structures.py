@@ -285,6 +285,8 @@ class TreeBatch:
                 f"points must have shape (B, N, H, W, 3) with (B, N) = {tuple(self.points.shape[:2])}, "
                 f"got {tuple(points.shape)}"
             )
+        if not points.is_floating_point():
+            raise ValueError(f"points must be a floating-point tensor, got dtype {points.dtype}")
         points = points * self.mask[:, :, None, None, None].to(points.dtype)
         out = TreeBatch(points, self.parent, self.s.to(points.dtype), self.mask, validate=False)
         out._depth = self._depth
@@ -353,7 +355,7 @@ class TreeBatch:
         if mask is None:
             mask = torch.ones(parent.shape, dtype=torch.bool, device=parent.device)
         points = from_tangent(t_u, t_v, parent, s, mask, origin=origin)
-        return cls(points, parent, s.to(points.dtype), mask, validate=False)
+        return cls(points, parent, s.to(points.dtype), mask)  # checks s and the masks as any TreeBatch
 
     def extent(self) -> tuple[torch.Tensor, torch.Tensor]:
         """Axis-aligned bounds of the real branches: ``(lo (B, 3), hi (B, 3))``."""

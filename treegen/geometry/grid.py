@@ -34,6 +34,16 @@ __all__ = [
 ]
 
 
+def check_grids(points, name: str = "points") -> None:
+    """Refuse anything but a floating-point tensor of grids ``(..., H, W, 3)`` with ``H >= 2``, ``W >= 3``."""
+    if not isinstance(points, torch.Tensor):
+        raise TypeError(f"{name} must be a torch.Tensor of grids (..., H, W, 3), got {type(points).__name__}")
+    if points.dim() < 3 or points.shape[-1] != 3 or points.shape[-3] < 2 or points.shape[-2] < 3:
+        raise ValueError(f"{name} must have shape (..., H, W, 3) with H >= 2 and W >= 3, got {tuple(points.shape)}")
+    if not points.is_floating_point():
+        raise ValueError(f"{name} must be a floating-point tensor, got dtype {points.dtype}")
+
+
 def grid_steps(H: int, W: int) -> tuple[float, float]:
     """Parameter steps ``(du, dv) = (1 / (H - 1), 2 pi / W)``."""
     return 1.0 / (H - 1), 2.0 * math.pi / W

@@ -7,6 +7,7 @@ import math
 import torch
 
 from ._chunks import blockwise, planes
+from .grid import check_grids
 
 __all__ = ["normals", "srnf", "sqrt_scaled"]
 
@@ -75,6 +76,7 @@ def srnf(points: torch.Tensor) -> torch.Tensor:
     ``||q||^2`` with :func:`~treegen.geometry.grid.cell_weights` is the area
     of the polyhedral surface spanned by the grid.
     """
+    check_grids(points)
     return blockwise(_srnf, points)[0]
 
 

@@ -24,7 +24,7 @@ import torch
 
 from ._cache import tensor_cache
 from ._chunks import blockwise, planes
-from .grid import grid_steps, medial_axis
+from .grid import check_grids, grid_steps, medial_axis
 from .srnf import _sqrt_scaled_planes
 
 __all__ = ["tangent", "surface_from_derivatives", "surface_from_tangent", "place_branches", "from_tangent"]
@@ -40,6 +40,7 @@ def tangent(points: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         ``(t_u, t_v)`` with ``t_u: (..., H-1, W, 3)`` and ``t_v: (..., H, W, 3)``;
         zero (with finite gradients) where a difference vanishes, so on null branches.
     """
+    check_grids(points)
     return blockwise(_tangent, points)
 
 
@@ -196,6 +197,25 @@ def _placement_shift(
     return shift
 
 
+def _check_structure(lead: tuple, parent: torch.Tensor, s: torch.Tensor, mask: torch.Tensor | None) -> None:
+    """``parent``, ``s`` and ``mask`` of branches with leading shape ``lead = (..., N)``, or a ValueError."""
+    for name, value, dtype in (("parent", parent, torch.int64), ("s", s, None), ("mask", mask, torch.bool)):
+        if value is None:
+            continue
+        if tuple(value.shape) != tuple(lead):
+            raise ValueError(f"{name} must have the branches' leading shape (..., N) = {tuple(lead)}, got {tuple(value.shape)}")
+        if dtype is not None and value.dtype != dtype:
+            raise ValueError(f"{name} must have dtype {dtype}, got {value.dtype}")
+    slot = torch.arange(lead[-1], device=parent.device)
+    bad = (parent < -1) | (parent >= slot)
+    if bool(bad.any()):
+        where = torch.nonzero(bad)[0].tolist()
+        raise ValueError(
+            f"parent{where} = {int(parent[tuple(where)])} is invalid: a parent must be -1 (root) "
+            f"or a slot before its child"
+        )
+
+
 def _apply_shift(local: torch.Tensor, shift: torch.Tensor, mask: torch.Tensor | None) -> torch.Tensor:
     if torch.is_grad_enabled() and (local.requires_grad or shift.requires_grad):
         placed = local + shift[..., None, None, :]
@@ -226,6 +246,9 @@ def place_branches(
     Returns:
         ``(..., N, H, W, 3)`` placed surfaces (a new tensor).
     """
+    if local.dim() < 4 or local.shape[-1] != 3:
+        raise ValueError(f"local must have shape (..., N, H, W, 3), got {tuple(local.shape)}")
+    _check_structure(local.shape[:-3], parent, s, mask)
     shift = _placement_shift(medial_axis(local), parent, s, mask, origin)
     return _apply_shift(local.clone(), shift, mask)
 
@@ -251,11 +274,7 @@ def from_tangent(
         ``s``; zeros on null branches.
     """
     _check_pair(t_u, t_v)
-    if parent.shape != t_v.shape[:-3] or s.shape != parent.shape:
-        raise ValueError(
-            f"parent and s must have the fields' leading shape (..., N) = {tuple(t_v.shape[:-3])}, "
-            f"got parent {tuple(parent.shape)} and s {tuple(s.shape)}"
-        )
+    _check_structure(t_v.shape[:-3], parent, s, mask)
     local, axis = blockwise(lambda a, b: _surface_kernel(a, b, True), t_u, t_v)
     return _apply_shift(local, _placement_shift(axis, parent, s, mask, origin), mask)
 

@@ -38,6 +38,10 @@ def normalize(trees, scale: bool = False):
     Returns:
         a new ``TreeBatch``; null branches stay zero.
     """
+    from ..structures import TreeBatch
+
+    if not isinstance(trees, TreeBatch):
+        raise TypeError(f"trees must be a TreeBatch, got {type(trees).__name__}")
     shift, factor = normalization(trees.points, trees.parent, trees.mask)
     points = trees.points + shift[:, None, None, None, :]
     if scale:
