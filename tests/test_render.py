@@ -29,7 +29,10 @@ def image(tree, tmp_path_factory):
     try:
         img = render_trees(tree, path=path, size=TILE)
     except RuntimeError as exc:
-        if "EGL" in str(exc):
+        import importlib.util
+
+        # pyrender is a dependency: only a missing GL library or context may skip
+        if importlib.util.find_spec("pyrender") is not None and "renderer could not start" in str(exc):
             pytest.skip(f"no offscreen OpenGL here: {exc}")
         raise
     return img, path
