@@ -226,6 +226,10 @@ def test_mode_zero_is_mean_and_modes_scale_with_sqrt_eigenvalue(trees):
     assert torch.equal(mean.mask[0], pca.layout_.mask)
     with pytest.raises(ValueError, match=r"i=4 must be a component index in \[0, 4\)"):
         pca.mode(4, [0.0])
+    D = pca.mean_.shape[0]
+    for bad in (torch.zeros(2, 5, dtype=torch.float64), torch.zeros(D, dtype=torch.float64)):
+        with pytest.raises(ValueError, match=rf"feature tensor must have shape \(B, D\) with D = {D}, got"):
+            pca.transform(bad)
 
 
 def test_fraction_picks_smallest_k(trees):

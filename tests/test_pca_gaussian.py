@@ -107,6 +107,18 @@ def test_registry_and_params(model):
 
     assert generator_class("Constant") is Constant
     assert not Constant().is_fitted
+    # the scikit-learn clone contract: type(m)(**m.get_params(deep=False)) is an unfitted copy
+    copy = type(model)(**model.get_params(deep=False))
+    assert copy.get_params() == model.get_params() and not copy.is_fitted
+    assert copy.set_params(n_components=3, truncation=2.0) is copy
+    assert copy.get_params()["n_components"] == 3 and copy.get_params()["truncation"] == 2.0
+    with pytest.raises(ValueError, match=r"unknown hyper-parameter\(s\) \['colour'\] for PCAGaussian"):
+        copy.set_params(colour="red")
+    with pytest.raises(ValueError, match="truncation must be"):
+        copy.set_params(truncation=-1.0)
+    assert copy.get_params()["truncation"] == 2.0  # a refused change changes nothing
+    with pytest.raises(ValueError, match=r"lambda_p must be a finite number > 0 .* got 'x'"):
+        PCAGaussian(lambda_p="x")
 
 
 # --------------------------------------------------------------- sampling

@@ -32,6 +32,7 @@ import math
 import torch
 
 from .geometry import cell_weights, srnf_inner
+from .stats.features import _as_float
 from .structures import TreeBatch
 
 __all__ = ["ElasticTreeLoss", "elastic_distance", "elastic_features"]
@@ -40,7 +41,7 @@ _REDUCTIONS = ("mean", "sum", "none")
 
 
 def _check_weights(lambda_m, lambda_p) -> tuple[float, float]:
-    lm, lp = float(lambda_m), float(lambda_p)
+    lm, lp = _as_float(lambda_m), _as_float(lambda_p)
     for name, v, given in (("lambda_m", lm, lambda_m), ("lambda_p", lp, lambda_p)):
         if not (v >= 0 and math.isfinite(v)):
             raise ValueError(f"{name} must be a finite number >= 0, got {given!r}")

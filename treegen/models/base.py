@@ -148,14 +148,28 @@ class TreeGenerator(torch.nn.Module):
         if not self.is_fitted:
             raise NotFittedError(f"this {type(self).__name__} is not fitted yet: call fit(X) first")
 
-    def get_params(self) -> dict:
-        """Hyper-parameters: the ``__init__`` keyword arguments and their current values."""
+    def get_params(self, deep: bool = True) -> dict:
+        """Hyper-parameters: the ``__init__`` keyword arguments and their current values.
+
+        ``deep`` is accepted for scikit-learn's ``clone``; there are no nested estimators.
+        """
         sig = inspect.signature(type(self).__init__)
         return {
             name: getattr(self, name)
             for name, p in sig.parameters.items()
             if name != "self" and p.kind in (p.POSITIONAL_OR_KEYWORD, p.KEYWORD_ONLY)
         }
+
+    def set_params(self, **params) -> "TreeGenerator":
+        """Change hyper-parameters (checked as ``__init__`` checks them); learned state is kept. Returns ``self``."""
+        current = self.get_params()
+        unknown = sorted(set(params) - set(current))
+        if unknown:
+            raise ValueError(f"unknown hyper-parameter(s) {unknown} for {type(self).__name__}; valid: {sorted(current)}")
+        type(self)(**{**current, **params})  # the constructor's checks, on a throwaway instance
+        for name, value in params.items():
+            setattr(self, name, value)
+        return self
 
     def extra_repr(self) -> str:
         return ", ".join(f"{k}={v!r}" for k, v in self.get_params().items())

@@ -29,6 +29,7 @@ from ..geometry import grid_steps
 from ..stats.features import (
     Layout,
     check_common_layout,
+    check_feature_matrix,
     feature_dim,
     layout_of,
     slot_energy,
@@ -204,10 +205,7 @@ class PCAGaussian(TreeGenerator):
     def _as_features(self, trees) -> torch.Tensor:
         if isinstance(trees, torch.Tensor):
             self._check_fitted()
-            D = self.mean_.shape[0]
-            if trees.dim() != 2 or trees.shape[1] != D:
-                raise ValueError(f"feature tensor must have shape (B, D) with D = {D}, got {tuple(trees.shape)}")
-            return trees.to(self.mean_)
+            return check_feature_matrix(trees, self.mean_)
         return self.features(trees)
 
     def encode(self, trees) -> torch.Tensor:

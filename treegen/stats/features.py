@@ -29,6 +29,7 @@ __all__ = [
     "Layout",
     "as_tree_batch",
     "check_common_layout",
+    "check_feature_matrix",
     "feature_dim",
     "features_to_tangent",
     "layout_of",
@@ -66,8 +67,24 @@ def feature_dim(N: int, H: int, W: int) -> int:
     return N * ((H - 1) * W * 3 + H * W * 3 + 1)
 
 
+def check_feature_matrix(x: torch.Tensor, mean: torch.Tensor) -> torch.Tensor:
+    """Feature vectors ``(B, D)`` for a model whose mean is ``(D,)``, on its dtype and device; else a ValueError."""
+    D = mean.shape[0]
+    if x.dim() != 2 or x.shape[1] != D:
+        raise ValueError(f"feature tensor must have shape (B, D) with D = {D}, got {tuple(x.shape)}")
+    return x.to(mean)
+
+
+def _as_float(value) -> float:
+    """``float(value)``, or NaN for what is not a number (then refused by the caller's range check)."""
+    try:
+        return float(value)
+    except (TypeError, ValueError):
+        return math.nan
+
+
 def _check_lambda_p(lambda_p) -> float:
-    lp = float(lambda_p)
+    lp = _as_float(lambda_p)
     if not (lp > 0 and math.isfinite(lp)):
         raise ValueError(
             f"lambda_p must be a finite number > 0 (the weight of s in the features; "

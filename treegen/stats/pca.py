@@ -22,6 +22,7 @@ from .features import (
     Layout,
     as_tree_batch,
     check_common_layout,
+    check_feature_matrix,
     features_to_tangent,
     layout_of,
     tree_features,
@@ -262,8 +263,8 @@ class TangentPCA:
 
     def transform(self, trees) -> torch.Tensor:
         """PCA coordinates: ``TreeBatch`` (fitted layout) or features ``(B, D)`` -> ``(B, k) float``."""
-        x = trees if isinstance(trees, torch.Tensor) else self.features(trees)
         self._check_fitted()
+        x = check_feature_matrix(trees, self.mean_) if isinstance(trees, torch.Tensor) else self.features(trees)
         return (x - self.mean_) @ self.components_.T
 
     def inverse_features(self, z: torch.Tensor) -> torch.Tensor:
