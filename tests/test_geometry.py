@@ -222,7 +222,12 @@ def test_fields_refuse_what_is_not_a_grid(fn):
         G.normalize(torch.zeros(1, 2, 8, 8, 3))
 
 
-def test_batched_results_equal_per_tree_loops(batch):
+@pytest.mark.parametrize("n_trees", [3, 12])  # 12 trees: more branches than one cache block (the chunked path)
+def test_batched_results_equal_per_tree_loops(n_trees):
+    from treegen.geometry._chunks import BLOCK
+
+    batch = make_batch(n_trees, seed=5)
+    assert (batch.batch_size * batch.num_slots > BLOCK) == (n_trees == 12)
     q = treegen.srnf(batch)
     t_u, t_v = batch.tangent()
     back = treegen.from_tangent(1.1 * t_u, t_v, batch.parent, batch.s, batch.mask)
