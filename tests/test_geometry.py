@@ -195,10 +195,10 @@ def test_inverse_and_placement_reject_bad_structure(batch):
     cycle = parent.clone()
     cycle[0, 2] = 2  # its own parent: the placement would never reach a root
     cases = [
-        (dict(parent=parent.int()), r"parent must have dtype torch.int64, got torch.int32"),
-        (dict(parent=cycle), r"parent\[0, 2\] = 2 is invalid"),
-        (dict(mask=mask[:, :1]), r"mask must have the branches' leading shape \(\.\.\., N\) = \(\d+, \d+\), got \(\d+, 1\)"),
-        (dict(s=s[0]), r"s must have the branches' leading shape"),
+        ({"parent": parent.int()}, r"parent must have dtype torch.int64, got torch.int32"),
+        ({"parent": cycle}, r"parent\[0, 2\] = 2 is invalid"),
+        ({"mask": mask[:, :1]}, r"mask must have the branches' leading shape \(\.\.\., N\) = \(\d+, \d+\), got \(\d+, 1\)"),
+        ({"s": s[0]}, r"s must have the branches' leading shape"),
     ]
     for change, message in cases:
         args = {"parent": parent, "s": s, "mask": mask} | change

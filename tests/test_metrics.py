@@ -4,18 +4,22 @@ import math
 
 import pytest
 import torch
+from conftest import smooth_pair
 
 import treegen
-from treegen.metrics.registration import cycle_consistency, evaluate_points, geodesic_lengths, layout_tangent_distance
+from treegen.metrics.registration import (
+    cycle_consistency,
+    evaluate_points,
+    geodesic_lengths,
+    layout_tangent_distance,
+)
 from treegen.registration import register
-
-from conftest import smooth_pair
 
 
 def test_evaluate_points_is_bilinear_and_periodic():
     tree = treegen.example_tree(depth=2, grid=(9, 8), dtype=torch.float64)
     P = tree.points[0]
-    N, H, W, _ = P.shape
+    _, H, W, _ = P.shape
     branch = torch.tensor([0, 1, 2, 2])
     u = torch.tensor([0.0, 3 / (H - 1), 1.0, 0.5 / (H - 1)], dtype=torch.float64)
     v = torch.tensor([0.0, 2 * math.pi * 5 / W, 2 * math.pi * 3 / W - 2 * math.pi, 2 * math.pi * 7.5 / W], dtype=torch.float64)

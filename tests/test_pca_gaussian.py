@@ -356,12 +356,12 @@ def test_load_rejects_bad_files(model, trees, tmp_path):
         "hyper.npz": (dict(params=np.array(json.dumps({"n_components": 3.5}))), r"hyper\.npz: bad hyper-parameters"),
         "dtype.npz": (dict(mask_=np.zeros(10, dtype=np.int64)), r"dtype\.npz: mask_ must have a bool dtype"),
         "variance.npz": (dict(explained_variance_=-np.ones(k)), r"variance\.npz: explained_variance_ must be > 0"),
-        "order.npz": (dict(explained_variance_=np.arange(1.0, k + 1)), r"order\.npz: .* and non-increasing"),
-        "ratio.npz": (dict(explained_variance_ratio_=np.full(k, 7.0)), r"ratio\.npz: explained_variance_ratio_ must be"),
-        "mixed.npz": (dict(components_=None), r"mixed\.npz: the float buffers must all be float32 or all float64"),
-        "int32.npz": (dict(parent_=None), r"int32\.npz: parent_ must be int64, got int32"),
-        "samples.npz": (dict(n_samples_=np.array(-5)), r"samples\.npz: n_samples_ must be at least 2"),
-        "basis.npz": (dict(components_=None), r"basis\.npz: components_ rows must be orthonormal"),
+        "order.npz": ({"explained_variance_": np.arange(1.0, k + 1)}, r"order\.npz: .* and non-increasing"),
+        "ratio.npz": ({"explained_variance_ratio_": np.full(k, 7.0)}, r"ratio\.npz: explained_variance_ratio_ must be"),
+        "mixed.npz": ({"components_": None}, r"mixed\.npz: the float buffers must all be float32 or all float64"),
+        "int32.npz": ({"parent_": None}, r"int32\.npz: parent_ must be int64, got int32"),
+        "samples.npz": ({"n_samples_": np.array(-5)}, r"samples\.npz: n_samples_ must be at least 2"),
+        "basis.npz": ({"components_": None}, r"basis\.npz: components_ rows must be orthonormal"),
     }
     with np.load(good, allow_pickle=False) as f:
         stored = {key: f[key] for key in ("components_", "parent_")}

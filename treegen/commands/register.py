@@ -41,7 +41,7 @@ def _dtype(args):
 
 
 def add_commands(sub) -> None:
-    from ..cli import npz_path, nonnegative
+    from ..cli import nonnegative, npz_path
 
     p = sub.add_parser("register", help="register SOURCE onto TARGET: distance, rotation, matching, aligned trees")
     p.add_argument("target", type=Path, help="tree file of the target")

@@ -117,7 +117,7 @@ class TreeGenerator(torch.nn.Module):
         _REGISTRY[cls.__name__] = cls
 
     # ------------------------------------------------------------- interface
-    def fit(self, X) -> "TreeGenerator":
+    def fit(self, X) -> TreeGenerator:
         """Learn from ``X``: a ``TreeBatch`` or a Dataset of ``TreeBatch`` items. Returns ``self``."""
         raise NotImplementedError(f"{type(self).__name__} must implement fit(X)")
 
@@ -160,7 +160,7 @@ class TreeGenerator(torch.nn.Module):
             if name != "self" and p.kind in (p.POSITIONAL_OR_KEYWORD, p.KEYWORD_ONLY)
         }
 
-    def set_params(self, **params) -> "TreeGenerator":
+    def set_params(self, **params) -> TreeGenerator:
         """Change hyper-parameters (checked as ``__init__`` checks them); learned state is kept. Returns ``self``."""
         current = self.get_params()
         unknown = sorted(set(params) - set(current))
@@ -192,7 +192,7 @@ class TreeGenerator(torch.nn.Module):
         return path
 
     @classmethod
-    def load(cls, path, device=None) -> "TreeGenerator":
+    def load(cls, path, device=None) -> TreeGenerator:
         """Read a model written by :meth:`save`.
 
         Called on :class:`TreeGenerator` it opens any registered class; called

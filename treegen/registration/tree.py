@@ -18,7 +18,6 @@ from __future__ import annotations
 
 import math
 import numbers
-
 from dataclasses import dataclass
 
 import numpy as np
