@@ -282,6 +282,26 @@ def test_resume_refuses_another_computation_and_damaged_files(tmp_path):
     assert matrix_progress(out)["complete"] and again.shape == (3, 3)
 
 
+def test_resume_refuses_other_trees_of_the_same_count(tmp_path):
+    from treegen.datasets import SpeciesDataset
+
+    def herbs(seed):
+        return SpeciesDataset("herb", 3, seed=seed, grid=(8, 8), max_branches=3)
+
+    distance_matrix(herbs(0), tmp_path / "s.npy", block=2, progress=False, rotation="none", reparam=False)
+    with pytest.raises(ValueError, match=r"records another computation \(source"):
+        distance_matrix(herbs(1), tmp_path / "s.npy", block=2, progress=False, rotation="none", reparam=False)
+    files = tmp_path / "trees"
+    for i in range(3):
+        save(files / f"t{i}.npz", generate_tree("herb", i, grid=(8, 8), max_branches=3))
+    distance_matrix(TreeFolderDataset(files), tmp_path / "f.npy", block=2, progress=False, rotation="none", reparam=False)
+    save(files / "t1.npz", generate_tree("herb", 100, grid=(8, 8), max_branches=3))  # same name, other tree
+    with pytest.raises(ValueError, match=r"records another computation \(source"):
+        distance_matrix(TreeFolderDataset(files), tmp_path / "f.npy", block=2, progress=False, rotation="none", reparam=False)
+    with pytest.raises(ValueError, match=r"trees must share one dtype and grid: trees\[0\] is torch.float32"):
+        distance_matrix([small_trees(1)[0], small_trees(1)[0].to(dtype=torch.float64)], tmp_path / "m.npy")
+
+
 # -------------------------------------------------------------- lazy folders
 def _rss_bytes() -> int:
     with open("/proc/self/statm") as f:

@@ -73,8 +73,10 @@ class _Source:
             self.dataset = trees
             self.n = len(trees)
             h = hashlib.sha256()
-            for path, count in zip(trees.files, trees.counts):
-                h.update(f"{path.relative_to(trees.folder)}\0{count}\0".encode())
+            for path, count in zip(trees.files, trees.counts):  # the contents: a rewritten file is other trees
+                with open(path, "rb") as f:
+                    digest = hashlib.file_digest(f, "sha256").hexdigest()
+                h.update(f"{path.relative_to(trees.folder)}\0{count}\0{digest}\0".encode())
             h.update(f"{trees.dtype}\0{trees.compact}".encode())
             self.fingerprint = f"files:{h.hexdigest()}"
         elif isinstance(trees, TreeBatch) or (isinstance(trees, (list, tuple)) and trees
@@ -82,16 +84,14 @@ class _Source:
             self.kind = "trees"
             self.items = split_trees(trees)  # views would carry the whole batch into every task
             self.n = len(self.items)
-            h = hashlib.sha256()
-            for t in self.items:
-                for x in (t.points, t.parent, t.s, t.mask):
-                    h.update(x.detach().cpu().contiguous().numpy().tobytes())
-            self.fingerprint = f"trees:{h.hexdigest()}"
+            self.fingerprint = f"trees:{_hash_trees(self.items)}"
         elif hasattr(trees, "__getitem__") and hasattr(trees, "__len__"):
             self.kind = "dataset"
             self.dataset = trees
             self.n = len(trees)
-            self.fingerprint = f"dataset:{type(trees).__module__}.{type(trees).__qualname__}:{self.n}"
+            # the items themselves (read once here): a class name and a length say nothing of the trees
+            name = f"{type(trees).__module__}.{type(trees).__qualname__}"
+            self.fingerprint = f"dataset:{name}:{_hash_trees(self._checked_item(i) for i in range(self.n))}"
         else:
             raise TypeError(
                 "trees must be a TreeBatch, a list of TreeBatch, a TreeFolderDataset or a dataset of B = 1 trees, "
@@ -108,13 +108,32 @@ class _Source:
                     self.dataset.compact)
         if self.kind == "trees":
             return ("trees", self.items[start:stop])
-        out = []
-        for i in range(start, stop):
-            t = self.dataset[i]
-            if not isinstance(t, TreeBatch) or t.batch_size != 1:
-                raise TypeError(f"trees[{i}] must be a TreeBatch of one tree (B = 1), got {t!r:.80}")
-            out.append(t)
-        return ("trees", split_trees(out))
+        return ("trees", split_trees([self._checked_item(i) for i in range(start, stop)]))
+
+    def _checked_item(self, i: int) -> TreeBatch:
+        t = self.dataset[i]
+        if not isinstance(t, TreeBatch) or t.batch_size != 1:
+            raise TypeError(f"trees[{i}] must be a TreeBatch of one tree (B = 1), got {t!r:.80}")
+        return t
+
+
+def _hash_trees(trees) -> str:
+    """SHA-256 of the trees' tensors and dtypes, in order; refuses a collection of mixed dtypes or grids."""
+    h = hashlib.sha256()
+    first = None
+    for i, t in enumerate(trees):
+        kind = (t.dtype, t.grid_size)
+        if first is None:
+            first = kind
+        elif kind != first:
+            raise ValueError(
+                f"trees must share one dtype and grid: trees[0] is {first[0]} on {first[1]}, "
+                f"trees[{i}] is {kind[0]} on {kind[1]}"
+            )
+        for x in (t.points, t.parent, t.s, t.mask):
+            h.update(str(x.dtype).encode())
+            h.update(x.detach().cpu().contiguous().numpy().tobytes())
+    return h.hexdigest()
 
 
 def _materialise(payload) -> list[TreeBatch]:
