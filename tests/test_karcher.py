@@ -54,16 +54,33 @@ def test_registered_trees_share_the_mean_layout(copies, result):
 def test_an_interrupted_mean_resumes_with_the_same_result(copies, tmp_path):
     from treegen.parallel import Checkpoint
 
-    _, items = copies
-    items = [t.to(dtype=torch.float32) for t in items]
+    _, items = copies  # float64: the checkpoint keeps the mean's dtype
     full = karcher_mean(items, iterations=3, tol=0.0, progress=False)
     ck = Checkpoint(tmp_path / "ck")
     first = karcher_mean(items, iterations=1, tol=0.0, progress=False, checkpoint=ck)
     assert ck.load_latest()[0] == 1
-    resumed = karcher_mean(items, iterations=3, tol=0.0, progress=False, checkpoint=ck)
-    assert resumed.energies[: len(first.energies)] == pytest.approx(first.energies)
-    assert resumed.energies == pytest.approx(full.energies, rel=1e-5)
-    assert torch.allclose(resumed.mean.points, full.mean.points, atol=1e-5)
+    resumed = karcher_mean(items[::-1], iterations=3, tol=0.0, progress=False, checkpoint=ck)  # order is no matter
+    assert resumed.mean.dtype == torch.float64
+    assert resumed.energies[: len(first.energies)] == pytest.approx(first.energies, rel=1e-12)
+    assert resumed.energies == pytest.approx(full.energies, rel=1e-9)
+    assert torch.allclose(resumed.mean.points, full.mean.points, atol=1e-9)
+    assert [h["iteration"] for h in resumed.history] == [0, 1, 2]
+    # other trees or another stopping rule: refused, naming what differs
+    with pytest.raises(ValueError, match=r"holds the Karcher mean of another run \(trees differs"):
+        karcher_mean(items[:3], iterations=3, tol=0.0, progress=False, checkpoint=ck)
+    with pytest.raises(ValueError, match=r"another run \(tol differs"):
+        karcher_mean(items, iterations=3, tol=1e-3, progress=False, checkpoint=ck)
+    with pytest.raises(ValueError, match=r"another run \(options differs"):
+        karcher_mean(items, iterations=3, tol=0.0, progress=False, checkpoint=ck, lambda_p=2.0)
+
+
+def test_a_converged_checkpoint_returns_at_once(copies, tmp_path):
+    _, items = copies
+    done = karcher_mean(items, iterations=6, tol=0.05, progress=False, checkpoint=tmp_path / "ck")
+    assert done.converged and done.iterations < 6
+    again = karcher_mean(items, iterations=6, tol=0.05, progress=False, checkpoint=tmp_path / "ck")
+    assert again.converged and again.iterations == 0
+    assert again.energies == done.energies and torch.equal(again.mean.points, done.mean.points)
 
 
 @pytest.mark.parametrize("name", ["processes", "dask"])
@@ -78,4 +95,7 @@ def test_every_backend_gives_the_same_mean(copies, name):
     with get_backend(name, workers=2) as backend:
         there = karcher_mean(items, iterations=2, progress=False, backend=backend)
     assert there.energies == pytest.approx(here.energies, rel=1e-6)
+    if name == "processes":  # a name works as well as a backend
+        named = karcher_mean(items, iterations=2, progress=False, backend={"name": name, "workers": 2})
+        assert named.energies == pytest.approx(here.energies, rel=1e-6)
     assert torch.allclose(there.mean.points, here.mean.points, atol=1e-8)

@@ -385,6 +385,25 @@ def test_checkpoint_round_trip_keeps_last_two(tmp_path):
     assert ck.load_latest() is None and ck.steps() == []
 
 
+def test_checkpoint_falls_back_to_the_step_before_and_survives_a_killed_resave(tmp_path):
+    ck = Checkpoint(tmp_path / "ck")
+    ck.save(1, _state(1))
+    ck.save(2, _state(2))
+    (ck.folder / "step-000000000002" / "arrays.npz").write_bytes(b"damaged")
+    with pytest.warns(UserWarning, match=r"arrays\.npz: not a readable \.npz.*resuming from the step before"):
+        step, state = ck.load_latest()
+    assert step == 1
+    _assert_state_equal(state, _state(1))
+    # a re-save of step 2 killed between moving the old copy aside and putting the new one in place
+    ck.save(2, _state(2))
+    aside = ck.folder / ".old-step-000000000002-x"
+    aside.mkdir()
+    os.replace(ck.folder / "step-000000000002", aside / "step-000000000002")
+    step, state = ck.load_latest()
+    assert step == 2 and not aside.exists()
+    _assert_state_equal(state, _state(2))
+
+
 
 def test_checkpoint_failed_save_leaves_latest(tmp_path):
     ck = Checkpoint(tmp_path / "ck")

@@ -11,6 +11,8 @@ the iteration stops when the mean stops moving.
 
 from __future__ import annotations
 
+import hashlib
+import json
 import time
 from dataclasses import dataclass, field
 
@@ -147,14 +149,22 @@ def karcher_mean(
         iterations: most iterations; tol: stop when the mean moves less than
             ``tol`` times the mean's norm (tangent space).
         max_halvings: how often a step that would raise the energy is halved before stopping.
-        backend: a :mod:`treegen.parallel` backend to register the trees with (default: in-process, batched).
+        backend: a :mod:`treegen.parallel` backend, or its name or config, to register the trees with
+            (default: in-process, batched).
         checkpoint: a :class:`treegen.parallel.Checkpoint` (or folder): state saved after
-            every iteration and resumed from when present.
+            every iteration and resumed from when present (a converged run returns at once);
+            a checkpoint of other trees, ``tol``, ``max_halvings`` or options is refused.
         options: passed on to :func:`treegen.register` (weights, rotation, ...).
 
     Returns:
         a :class:`KarcherResult`. The result does not depend on the order of the trees.
     """
+    if isinstance(backend, (str, dict)):  # a name or config: made, and closed, here
+        from .parallel import using_backend
+
+        with using_backend(backend) as made:
+            return karcher_mean(trees, iterations=iterations, tol=tol, max_halvings=max_halvings, backend=made,
+                                checkpoint=checkpoint, progress=progress, **options)
     t0 = time.perf_counter()
     items = tree_items(trees)
     if isinstance(checkpoint, (str, bytes)) or hasattr(checkpoint, "__fspath__"):
@@ -164,11 +174,16 @@ def karcher_mean(
     mean = items[initial_mean(items)]
     energies: list[float] = []
     start = 0
+    converged = False
+    history: list[dict] = []
+    run_key = _run_key(items, tol, max_halvings, options) if checkpoint is not None else None
     if checkpoint is not None:
         state = checkpoint.load_latest()
         if state is not None:
             start, saved = state
-            mean, energies = saved["mean"], list(saved["energies"])
+            _check_run_key(checkpoint, saved, run_key)
+            mean = _unpack_mean(saved, like=items[0])
+            energies, history, converged = list(saved["energies"]), list(saved["history"]), bool(saved["converged"])
     bar = None
     if progress:
         from tqdm.auto import tqdm
@@ -178,10 +193,9 @@ def karcher_mean(
     energy = float(sum(r.distance**2 for r in results))
     if not energies:
         energies.append(energy)
-    converged = False
-    history = []
-    it = start
-    for it in range(start, iterations):
+    ran = 0  # iterations run by this call
+    for it in range(start, start if converged else iterations):
+        ran += 1
         layout = common_layout(mean, results)
         target = _mean_of(layout)
         # the current mean in the same layout (its slots come first)
@@ -202,22 +216,56 @@ def karcher_mean(
         history.append({"iteration": it, "energy": energy, "step": step if accepted else 0.0, "movement": movement})
         if not accepted:
             converged = True  # no step lowers the energy: a (local) minimum
-            break
-        mean, results, energy = _compact(candidate), cand_results, cand_energy
-        energies.append(energy)
+        else:
+            mean, results, energy = _compact(candidate), cand_results, cand_energy
+            energies.append(energy)
+            converged = movement < tol
         if checkpoint is not None:
-            checkpoint.save(it + 1, {"mean": mean, "energies": energies})
+            checkpoint.save(it + 1, {**_pack_mean(mean), "energies": energies, "history": history,
+                                     "converged": converged, **run_key})
         if bar is not None:
             bar.update(1)
             bar.set_postfix(energy=f"{energy:.4g}")
-        if movement < tol:
-            converged = True
+        if converged:
             break
     if bar is not None:
         bar.close()
     registered = common_layout(mean, results)
-    return KarcherResult(mean, registered, energies, it + 1 - start if iterations > start else 0, converged,
+    return KarcherResult(mean, registered, energies, ran, converged,
                          time.perf_counter() - t0, history)
+
+
+def _run_key(items: list[TreeBatch], tol: float, max_halvings: int, options: dict) -> dict:
+    """What a checkpointed run depends on: the trees (in any order), the stopping rule and the registration options."""
+    digests = []
+    for t in items:
+        h = hashlib.sha256()
+        for x in (t.points, t.parent, t.s, t.mask):
+            h.update(str(x.dtype).encode())
+            h.update(x.detach().cpu().contiguous().numpy().tobytes())
+        digests.append(h.hexdigest())
+    trees = hashlib.sha256("".join(sorted(digests)).encode()).hexdigest()
+    return {"key_trees": trees, "key_tol": float(tol), "key_max_halvings": int(max_halvings),
+            "key_options": json.dumps(options, sort_keys=True, default=repr)}
+
+
+def _check_run_key(checkpoint, saved: dict, key: dict) -> None:
+    for name, value in key.items():
+        if saved.get(name) != value:
+            what = name.removeprefix("key_")
+            raise ValueError(
+                f"{checkpoint.folder}: holds the Karcher mean of another run ({what} differs: saved "
+                f"{saved.get(name)!r:.80}, now {value!r:.80}); use another checkpoint folder or clear() it"
+            )
+
+
+def _pack_mean(mean: TreeBatch) -> dict:
+    """The mean as tensors (a ``TreeBatch`` value would be stored in float32)."""
+    return {"mean_points": mean.points, "mean_parent": mean.parent, "mean_s": mean.s, "mean_mask": mean.mask}
+
+
+def _unpack_mean(saved: dict, like: TreeBatch) -> TreeBatch:
+    return TreeBatch(*(saved[f"mean_{k}"].to(like.device) for k in ("points", "parent", "s", "mask")))
 
 
 def _blend(a: TreeBatch, b: TreeBatch, step: float) -> TreeBatch:

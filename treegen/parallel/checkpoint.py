@@ -2,8 +2,8 @@
 
 Layout of a checkpoint folder::
 
-    latest                   {"step": 12, "folder": "step-000000000012", "previous": "step-000000000011"}
-    step-000000000011/       the step before (kept, in case the latest is damaged)
+    latest                   {"step": 12, "folder": "step-000000000012", "history": ["step-000000000012", "step-000000000011"]}
+    step-000000000011/       the step before (kept: loaded, with a warning, when the latest is damaged)
     step-000000000012/
         state.json           JSON values, and the kind of every key
         arrays.npz           tensors and numpy arrays (np.savez, loaded with allow_pickle=False)
@@ -24,6 +24,7 @@ import os
 import re
 import shutil
 import tempfile
+import warnings
 import zipfile
 from pathlib import Path
 
@@ -192,6 +193,10 @@ class Checkpoint:
         """Drop what an interrupted save left (restoring a step it had moved aside)."""
         for p in self.folder.glob(".tmp-step-*"):
             shutil.rmtree(p, ignore_errors=True)
+        self._restore_moved_aside()
+
+    def _restore_moved_aside(self) -> None:
+        """Put back a step that a save killed between its two renames had moved aside."""
         for p in self.folder.glob(".old-step-*"):
             for inner in p.iterdir():
                 if _STEP.match(inner.name) and not (self.folder / inner.name).exists():
@@ -227,15 +232,27 @@ class Checkpoint:
         """``(step, state)`` of the latest completed save, or ``None`` when there is none.
 
         Tensors come back on the CPU with their dtype; ``TreeBatch`` values as
-        loaded by :func:`treegen.io.trees.load` (float32).
+        loaded by :func:`treegen.io.trees.load` (float32). When the latest
+        step is damaged, the step before it is loaded instead, with a warning.
 
         Raises:
-            CheckpointError: a file of the latest step is missing or malformed (named).
+            CheckpointError: no kept step loads (names the latest step's problem).
         """
         pointer = self._read_pointer()
         if pointer is None:
             return None
-        return self._load(self.folder / pointer["folder"])
+        self._restore_moved_aside()
+        first_error = None
+        for name in pointer["history"]:
+            try:
+                loaded = self._load(self.folder / name)
+            except CheckpointError as exc:
+                first_error = first_error or exc
+                continue
+            if first_error is not None:
+                warnings.warn(f"{first_error}; resuming from the step before, {name}", stacklevel=2)
+            return loaded
+        raise first_error
 
     def _load(self, folder: Path) -> tuple[int, dict]:
         path = folder / "state.json"
