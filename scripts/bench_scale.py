@@ -15,7 +15,7 @@ workers, times:
 Trees: ``herb`` (11 to 16 branches), 16 x 16 grids, seed 0, float32.
 Speed-ups are over 1 worker of the same backend; the in-process row is the
 serial baseline. Worker start-up (spawning processes, importing torch) is
-timed apart. Every run's matrix is checked against the in-process one.
+timed apart. Every run's matrix is compared with the in-process one (the max |diff| column).
 
 More workers than cores cannot be faster: on a 2-core machine the 4-worker
 rows show the cost of oversubscription, not a speed-up.

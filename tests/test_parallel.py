@@ -138,8 +138,9 @@ def test_inprocess_sets_one_thread_and_restores(folder):
 
 def test_map_errors_and_configs():
     with get_backend({"name": "inprocess"}) as backend:
-        with pytest.raises(ValueError, match="math domain error"):
-            backend.map(math.sqrt, [4.0, -1.0])
+        with pytest.raises(ValueError, match="math domain error") as info:
+            backend.map(math.sqrt, [4.0, 1.0, -1.0, 9.0], chunksize=2)
+        assert info.value.__notes__ == ["treegen: raised by sqrt on item 2 of the map"]
         with pytest.raises(ValueError, match="chunksize must be an integer >= 1, got 0"):
             backend.map(math.sqrt, [1.0], chunksize=0)
         with pytest.raises(TypeError, match="fn must be a callable"):

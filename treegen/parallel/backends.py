@@ -22,8 +22,9 @@ Backends (:func:`get_backend`):
   do not survive ``fork``.
 * ``"dask"``: :mod:`dask.distributed`; a ``LocalCluster`` of single-threaded
   worker processes started here, or an existing scheduler
-  (``address="tcp://host:8786"``) for a real cluster. Tasks are retried
-  twice if a worker dies. Needs the ``scale`` extra (``dask``, ``distributed``),
+  (``address="tcp://host:8786"``) for a real cluster. A task is retried
+  twice when its worker dies or ``fn`` raises (an error that always recurs
+  is raised after the third try). Needs the ``scale`` extra (``dask``, ``distributed``),
   imported only when this backend is made.
 """
 
@@ -85,19 +86,29 @@ def _init_worker() -> None:
 _WORKER_READY = False
 
 
-def _run_chunk_in_worker(fn: Callable, chunk: list) -> list:
+def _run_chunk_in_worker(fn: Callable, chunk: list, start: int = 0) -> list:
     """``_run_chunk`` in a worker that treegen did not start itself (dask): :func:`_init_worker` once first."""
     global _WORKER_READY
     if not _WORKER_READY:
         _init_worker()
         _WORKER_READY = True
-    return _run_chunk(fn, chunk)
+    return _run_chunk(fn, chunk, start)
 
 
-def _run_chunk(fn: Callable, chunk: list) -> list:
-    """Apply ``fn`` to each item of ``chunk`` with one torch thread (the task every backend runs)."""
+def _run_chunk(fn: Callable, chunk: list, start: int = 0) -> list:
+    """Apply ``fn`` to each item of ``chunk`` (items ``start ..`` of the map) with one torch thread.
+
+    An error raised by ``fn`` gets a note naming the item it failed on.
+    """
+    out = []
     with single_threaded():
-        return [fn(item) for item in chunk]
+        for k, item in enumerate(chunk):
+            try:
+                out.append(fn(item))
+            except Exception as exc:
+                exc.add_note(f"treegen: raised by {getattr(fn, '__name__', fn)!s:.60} on item {start + k} of the map")
+                raise
+    return out
 
 
 def _run_pickled(payload: bytes) -> bytes:
@@ -107,8 +118,8 @@ def _run_pickled(payload: bytes) -> bytes:
     shared-memory reductions, which keep one open file descriptor per
     received tensor: a few thousand results exhaust the usual limit of 1024.
     """
-    fn, chunk = pickle.loads(payload)
-    return pickle.dumps(_run_chunk(fn, chunk), protocol=pickle.HIGHEST_PROTOCOL)
+    fn, chunk, start = pickle.loads(payload)
+    return pickle.dumps(_run_chunk(fn, chunk, start), protocol=pickle.HIGHEST_PROTOCOL)
 
 
 def split_trees(trees) -> list:
@@ -264,7 +275,7 @@ class InProcessBackend(Backend):
 
     def _submit_chunks(self, fn, chunks, window):
         for start, chunk in chunks:
-            yield start, _run_chunk(fn, chunk)
+            yield start, _run_chunk(fn, chunk, start)
 
 
 class ProcessBackend(Backend):
@@ -299,7 +310,7 @@ class ProcessBackend(Backend):
         try:
             while True:
                 for start, chunk in itertools.islice(chunks, window - len(pending)):
-                    payload = pickle.dumps((fn, chunk), protocol=pickle.HIGHEST_PROTOCOL)
+                    payload = pickle.dumps((fn, chunk, start), protocol=pickle.HIGHEST_PROTOCOL)
                     pending[self._pool.submit(_run_pickled, payload)] = start
                 if not pending:
                     return
@@ -397,7 +408,7 @@ class DaskBackend(Backend):
 
         def more(n):
             for start, chunk in itertools.islice(chunks, n):
-                future = submit(_run_chunk_in_worker, fn_future, chunk, retries=self.retries, pure=False)
+                future = submit(_run_chunk_in_worker, fn_future, chunk, start, retries=self.retries, pure=False)
                 pending[future.key] = (future, start)
                 yield future
 
