@@ -1,3 +1,4 @@
+import numpy as np
 import pytest
 import torch
 
@@ -43,17 +44,33 @@ def test_indexing_slicing_and_concatenation(batch):
     assert batch[0:2].batch_size == 2
     picked = batch[[2, 0]]
     assert torch.equal(picked.parent, batch.parent[[2, 0]])
-    assert batch[torch.tensor([True, False, True])].batch_size == 2
+    assert torch.equal(batch[torch.tensor([True, False, True])].points, batch.points[[0, 2]])
+    assert torch.equal(batch[[True, False, True]].points, batch.points[[0, 2]])  # a mask, not the ints 1, 0, 1
+    for same in (np.int64(1), torch.tensor(1)):  # numpy and 0-d tensor ints act as ints
+        assert torch.equal(batch[same].points, batch.points[1:2])
+    assert batch[[]].batch_size == 0
     small = make_batch(1, seed=5, nulls=False)
     joined = TreeBatch.cat([small, batch])
     assert joined.batch_size == 1 + batch.batch_size
     assert joined.num_slots == max(small.num_slots, batch.num_slots)
-    assert torch.equal(joined.num_branches_per_tree()[1:], batch.num_branches_per_tree())
+    N = batch.num_slots  # every tree keeps its structure, padded with null slots at the end
+    assert torch.equal(joined.parent[1:, :N], batch.parent) and torch.equal(joined.mask[1:, :N], batch.mask)
+    assert torch.equal(joined.points[1:, :N], batch.points) and not joined.mask[1:, N:].any()
+    assert torch.equal(joined.depth()[1:, :N], batch.depth())
     with pytest.raises(IndexError, match="out of range"):
         batch[7]
+    with pytest.raises(TypeError, match="got bool"):
+        batch[True]
+    with pytest.raises(IndexError, match=r"a bool index must have shape \(3,\)"):
+        batch[[True, False]]
+    with pytest.raises(IndexError, match=r"tree indices must lie in \[-3, 2\], got \[0, 5\]"):
+        batch[[0, 5]]
+    with pytest.raises(IndexError, match="1-D of integers or bools, got torch.float32"):
+        batch[torch.tensor([0.0, 1.0])]
 
 
 def test_to_clone_detach(batch):
+    assert batch.to(torch.float32).points.dtype == torch.float32  # a dtype first, as with tensors
     f32 = batch.to(dtype=torch.float32)
     assert f32.points.dtype == torch.float32 and f32.s.dtype == torch.float32 and f32.parent.dtype == torch.int64
     c = batch.clone()
@@ -110,6 +127,9 @@ def _valid():
         (lambda p, par, s, m: (p[:, :, :2], par, s, m), r"grid must be at least 3x3 .* got 2x6"),
         (lambda p, par, s, m: (p[:, :, :, :2], par, s, m), r"grid must be at least 3x3 .* got 5x2"),
         (lambda p, par, s, m: (p, torch.tensor([[-1, -1, 0]]), s, m), r"tree 0 must have exactly one real root branch .* got 2"),
+        (lambda p, par, s, m: (p, par, torch.tensor([[0.5, 0.3, 0.2]]), m), r"the root has s = 0 .* got s\[0, 0\] = 0.5"),
+        (lambda p, par, s, m: (p, par, s, torch.tensor([[True, True, False]])),
+         r"null branches are stored as zeros, got non-zero points in null slot 2 of tree 0"),
     ],
 )
 def test_bad_input_is_rejected_with_a_clear_message(edit, message):

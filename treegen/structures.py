@@ -18,6 +18,7 @@ from __future__ import annotations
 
 from typing import Sequence
 
+import numpy as np
 import torch
 
 __all__ = ["TreeBatch", "tree_items", "branch_depth"]
@@ -135,6 +136,13 @@ class TreeBatch:
             raise ValueError(
                 f"tree {b} must have exactly one real root branch (parent -1), got {int(roots[b])}"
             )
+        root_s = mask & (parent == -1) & (s != 0)
+        if bool(root_s.any()):
+            b, k = torch.nonzero(root_s)[0].tolist()
+            raise ValueError(f"the root has s = 0 (it hangs from nothing), got s[{b}, {k}] = {float(s[b, k])}")
+        if not bool(mask.all()) and bool(p[~mask].any()):
+            b, k = torch.nonzero(~mask & p.flatten(2).ne(0).any(-1))[0].tolist()
+            raise ValueError(f"null branches are stored as zeros, got non-zero points in null slot {k} of tree {b}")
 
     # -------------------------------------------------------------- properties
     @property
@@ -234,15 +242,33 @@ class TreeBatch:
 
     # ------------------------------------------------------ indexing and moves
     def __getitem__(self, index) -> "TreeBatch":
-        """Select trees: an int, a slice, a list of ints, or a bool/int64 tensor."""
+        """Select trees: an int (also numpy's or a 0-d tensor), a slice, a list of ints, or a 1-D bool/int tensor.
+
+        Every result keeps the batch dimension (``batch[0]`` is a batch of one tree).
+        """
+        B = self.batch_size
+        if isinstance(index, torch.Tensor) and index.dim() == 0 and not index.is_floating_point() \
+                and index.dtype != torch.bool:
+            index = int(index)
+        elif isinstance(index, np.integer):
+            index = int(index)
+        if isinstance(index, bool):
+            raise TypeError("TreeBatch index must be int, slice, list or tensor, got bool (use a bool tensor as a mask)")
         if isinstance(index, int):
-            if not -self.batch_size <= index < self.batch_size:
-                raise IndexError(f"tree index {index} out of range for a batch of {self.batch_size}")
+            if not -B <= index < B:
+                raise IndexError(f"tree index {index} out of range for a batch of {B}")
             index = slice(index, index + 1 if index != -1 else None)
-        elif isinstance(index, (list, tuple)):
-            index = torch.as_tensor(index, dtype=torch.int64, device=self.device)
-        elif isinstance(index, torch.Tensor):
-            index = index.to(self.device)
+        elif isinstance(index, (list, tuple, np.ndarray, torch.Tensor)):
+            empty = isinstance(index, (list, tuple)) and len(index) == 0
+            index = torch.as_tensor(index, dtype=torch.int64 if empty else None, device=self.device)
+            if index.dtype == torch.bool:
+                if index.shape != (B,):
+                    raise IndexError(f"a bool index must have shape ({B},) (one per tree), got {tuple(index.shape)}")
+            elif index.is_floating_point() or index.is_complex() or index.dim() != 1:
+                raise IndexError(f"an index tensor must be 1-D of integers or bools, got {index.dtype} of shape {tuple(index.shape)}")
+            elif len(index) and not bool(((index >= -B) & (index < B)).all()):
+                raise IndexError(f"tree indices must lie in [-{B}, {B - 1}], got {index.tolist()[:8]}")
+            index = index.to(torch.int64) if index.dtype != torch.bool else index
         elif not isinstance(index, slice):
             raise TypeError(f"TreeBatch index must be int, slice, list or tensor, got {type(index).__name__}")
         out = TreeBatch(self.points[index], self.parent[index], self.s[index], self.mask[index], validate=False)
@@ -257,7 +283,9 @@ class TreeBatch:
         return out
 
     def to(self, device=None, dtype: torch.dtype | None = None) -> "TreeBatch":
-        """Move to ``device`` and/or cast ``points`` and ``s`` to the float ``dtype``."""
+        """Move to ``device`` and/or cast ``points`` and ``s`` to the float ``dtype`` (``to(torch.float64)`` works too)."""
+        if isinstance(device, torch.dtype):
+            device, dtype = None, device if dtype is None else dtype
         if dtype is not None and not dtype.is_floating_point:
             raise ValueError(f"dtype must be a floating-point dtype, got {dtype}")
         out = TreeBatch(

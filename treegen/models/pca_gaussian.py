@@ -348,7 +348,7 @@ class PCAGaussian(TreeGenerator):
             mask = self.mask_.expand(B, N)
         t_v[:, :, 0].mul_(math.sqrt(2.0))  # end rings: half weight (trapezoid in u)
         t_v[:, :, H - 1].mul_(math.sqrt(2.0))
-        s = s.mul_(1.0 / math.sqrt(float(self.lambda_p))).clamp_(0.0, 1.0)
+        s = s.mul_(1.0 / math.sqrt(float(self.lambda_p))).clamp_(0.0, 1.0).masked_fill_(self.parent_ < 0, 0.0)
         return t_u, t_v, s, mask.contiguous()
 
     def _decode_block(self, z: torch.Tensor) -> TreeBatch:

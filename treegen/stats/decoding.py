@@ -100,7 +100,7 @@ def decode_trees(
     nu, nv = N * (H - 1) * W * 3, N * H * W * 3
     parent = layout.parent.to(dev)
     s = torch.addmm(mean[nu + nv :][None], z, components[:, nu + nv :])
-    s = s.mul_(1.0 / math.sqrt(float(lambda_p))).clamp_(0.0, 1.0)
+    s = s.mul_(1.0 / math.sqrt(float(lambda_p))).clamp_(0.0, 1.0).masked_fill_(parent < 0, 0.0)  # roots: s = 0
     cols_u, cols_v, scale, energy_weight = _ring_columns(H, W)
     cols_u, cols_v = cols_u.to(dev), cols_v.to(dev)
     scale = scale.to(dev, dt).repeat_interleave(3)[:, None, None]  # (R*3, 1, 1): features -> rows

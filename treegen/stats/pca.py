@@ -346,5 +346,5 @@ def _features_to_trees(x: torch.Tensor, layout: Layout, lambda_p: float, mask=No
         if bool(orphan.any()):
             b, k = torch.nonzero(orphan)[0].tolist()
             raise ValueError(f"mask makes slot {k} of tree {b} real under a null parent {int(parent[b, k])}")
-    s = s.clamp(0.0, 1.0)
+    s = s.clamp(0.0, 1.0).masked_fill(parent < 0, 0.0)  # roots: s = 0, not rounding noise
     return TreeBatch.from_tangent(t_u, t_v, parent.contiguous(), s.contiguous(), mask.contiguous())
