@@ -8,9 +8,12 @@ import torch
 
 from treegen import TreeBatch
 from treegen import geometry as G
+from treegen.datasets import SpeciesDataset
 from treegen.data import (
     SPECIES,
+    LeafParams,
     LevelParams,
+    SectionParams,
     generate_tree,
     generate_trees,
     list_species,
@@ -248,3 +251,27 @@ def test_bad_arguments_are_named():
         LevelParams(children=(1, 2), length=(0.5, 0.6), angle=(30, 40), length_profile="round")
     with pytest.raises(ValueError, match=r"LevelParams.angle must be a \(low, high\) pair .* got \(30, 200\)"):
         LevelParams(children=(1, 2), length=(0.5, 0.6), angle=(30, 200))
+    with pytest.raises(ValueError, match=r"LevelParams.radius must be a \(low, high\) pair .* within \[0.001, 1.0\], got \(0, 0\)"):
+        LevelParams(children=(1, 2), length=(0.5, 0.6), angle=(30, 40), radius=(0, 0))  # a zero-radius tube
+    with pytest.raises(ValueError, match=r"LeafParams.flatness must be"):
+        LeafParams(count=(2, 3), length=(0.1, 0.2), flatness=(0.0, 0.0))
+    with pytest.raises(ValueError, match=r"SectionParams: the largest ellipticity, lobe, ridge and buttress amplitudes add up to 1.4"):
+        SectionParams(ellipticity=(0.4, 0.4), lobe_amplitude=(0.4, 0.4), ridge_amplitude=(0.2, 0.2), buttress_amplitude=(0.4, 0.4))
+    with pytest.raises(ValueError, match=r"grid must be \(H, W\) with integers >= 3, got 32"):
+        SpeciesDataset("herb", 4, seed=0, grid=32)  # at construction, not in a worker
+    with pytest.raises(ValueError, match="max_branches must be None or an integer >= 1, got 0"):
+        SpeciesDataset("herb", 4, seed=0, max_branches=0)
+    with pytest.raises(TypeError, match="index must be an integer, got Tensor"):
+        SpeciesDataset("herb", 4, seed=0)[torch.tensor(1.7)]
+
+
+def test_sharp_bends_are_clipped_to_the_curvature_limit():
+    weeping = SPECIES["weeping"]
+    bent = replace(weeping, branches=tuple(replace(b, gravity=(30.0, 30.0)) for b in weeping.branches), max_branches=120)
+    t = generate_tree(bent, 0, grid=(32, 16), dtype=torch.float64)
+    ax = t.medial_axis()[0]
+    a, b = ax[:, 1:-1] - ax[:, :-2], ax[:, 2:] - ax[:, 1:-1]
+    cos = (a * b).sum(-1) / (a.norm(dim=-1) * b.norm(dim=-1))
+    curvature = torch.arccos(cos.clamp(-1, 1)) / (0.5 * (a.norm(dim=-1) + b.norm(dim=-1)))
+    radius = ring_distances(t).amax(-1)[:, 1:-1]
+    assert (radius * curvature).max() <= bent.curvature_limit * 1.01

@@ -21,7 +21,7 @@ import numpy as np
 import torch
 from torch.utils.data import Dataset
 
-from .data.species import SpeciesParams, generate_tree, get_species, tree_seed
+from .data.species import SpeciesParams, check_options, generate_tree, get_species, tree_seed
 from .io.trees import TreeFileError, load
 from .structures import TreeBatch
 
@@ -47,7 +47,8 @@ def collate_trees(items: Sequence[TreeBatch]) -> TreeBatch:
 
 
 def _index(length: int, index) -> int:
-    if isinstance(index, torch.Tensor) and index.numel() == 1:
+    if isinstance(index, torch.Tensor) and index.numel() == 1 and not index.is_floating_point() \
+            and index.dtype != torch.bool:
         index = int(index)
     if not isinstance(index, (int, np.integer)) or isinstance(index, bool):
         raise TypeError(f"index must be an integer, got {type(index).__name__}")
@@ -183,6 +184,7 @@ class SpeciesDataset(Dataset):
             raise ValueError(f"n must be an integer >= 1, got {n!r}")
         self.params = get_species(species)
         tree_seed(seed, 0)  # checks the seed
+        check_options(self.params, grid, dtype, max_branches)  # here, not in a worker's first item
         self.n = int(n)
         self.seed = int(seed)
         self.grid = tuple(grid)

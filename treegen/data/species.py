@@ -119,7 +119,7 @@ class LevelParams:
 
     def __post_init__(self):
         _check_fields(self, {
-            "children": {}, "length": {}, "angle": {"high": 180.0}, "radius": {"high": 1.0},
+            "children": {}, "length": {"low": 1e-3}, "angle": {"high": 180.0}, "radius": {"low": 1e-3, "high": 1.0},
             "taper": {"low": 1e-3, "high": 1.0}, "whorl": {"low": 1, "integer": True},
             "s": {"high": 1.0}, "divergence": {"high": 360.0}, "gravity": {}, "phototropism": {},
             "wiggle": {},
@@ -163,8 +163,8 @@ class LeafParams:
 
     def __post_init__(self):
         _check_fields(self, {
-            "count": {}, "length": {}, "width": {}, "flatness": {"high": 1.0}, "petiole": {"high": 0.9},
-            "petiole_radius": {}, "whorl": {"low": 1, "integer": True}, "s": {"high": 1.0},
+            "count": {}, "length": {"low": 1e-3}, "width": {"low": 1e-3}, "flatness": {"low": 1e-3, "high": 1.0},
+            "petiole": {"high": 0.9}, "petiole_radius": {"low": 1e-4}, "whorl": {"low": 1, "integer": True}, "s": {"high": 1.0},
             "divergence": {"high": 360.0}, "angle": {"high": 180.0}, "gravity": {}, "phototropism": {},
             "wiggle": {},
         })
@@ -217,6 +217,14 @@ class SectionParams:
             value = getattr(self, name)
             if not (isinstance(value, (int, float)) and 0.0 <= value <= 1.0):
                 raise ValueError(f"SectionParams.{name} must be a number in [0, 1], got {value!r}")
+        # the modulations add up on one ring: their sum must leave every radius well above 0
+        amplitudes = ("ellipticity", "lobe_amplitude", "ridge_amplitude", "buttress_amplitude")
+        total = sum(float(getattr(self, name)[1]) for name in amplitudes)
+        if total > 0.6:
+            raise ValueError(
+                f"SectionParams: the largest ellipticity, lobe, ridge and buttress amplitudes add up to {total:.3g}; "
+                "they must add up to at most 0.6, so that sections stay star-shaped with outward normals"
+            )
 
 
 @dataclass(frozen=True)
@@ -290,7 +298,7 @@ _CONIFER = SpeciesParams(
     name="conifer",
     description=(
         "excurrent conifer: straight dominant leader, whorls of short near-horizontal branches "
-        "shortening upwards (500-2,500 branches, median ~1,850)"
+        "shortening upwards (about 450-2,350 branches, median ~1,100)"
     ),
     levels=(3, 4),
     trunk_length=(10.0, 16.0),
@@ -319,7 +327,7 @@ _BROADLEAF = SpeciesParams(
     name="broadleaf",
     description=(
         "decurrent broadleaf: "
-        "short trunk splitting into competing limbs, spreading rounded crown (250-2,000 branches, median ~1,300)"
+        "short trunk splitting into competing limbs, spreading rounded crown (about 190-1,700 branches, median ~630)"
     ),
     levels=(4, 5),
     trunk_length=(2.5, 4.0),
@@ -353,7 +361,7 @@ _SHRUB = SpeciesParams(
     name="shrub",
     description=(
         "multi-stemmed shrub: "
-        "a very short basal branch with several stems, dense and low (25-175 branches, median ~100)"
+        "a very short basal branch with several stems, dense and low (about 30-160 branches, median ~70)"
     ),
     levels=(3, 4),
     trunk_length=(0.06, 0.1),
@@ -382,7 +390,7 @@ _WEEPING = SpeciesParams(
     name="weeping",
     description=(
         "weeping tree: "
-        "scaffold limbs arch up, long branchlets hang down under gravity (50-375 branches, median ~270)"
+        "scaffold limbs arch up, long branchlets hang down under gravity (about 50-340 branches, median ~130)"
     ),
     levels=(3, 4),
     trunk_length=(2.0, 3.2),
@@ -411,7 +419,7 @@ _HERB = SpeciesParams(
     name="herb",
     description=(
         "herbaceous plant: "
-        "thin stem and side shoots bearing flat leaves with petioles (9-17 branches)"
+        "thin stem and side shoots bearing flat leaves with petioles (9-18 branches)"
     ),
     levels=(2, 2),
     trunk_length=(0.3, 0.6),
@@ -462,7 +470,7 @@ _BENCHMARK = SpeciesParams(
 SPECIES: dict[str, SpeciesParams] = {
     p.name: p for p in (_CONIFER, _BROADLEAF, _SHRUB, _WEEPING, _HERB, _BENCHMARK)
 }
-"""The presets by name; ``benchmark`` (about 15,000 branches, for speed tests) comes last."""
+"""The presets by name; ``benchmark`` (up to 15,000 branches, for speed tests) comes last."""
 
 
 def list_species() -> list[str]:
@@ -500,11 +508,23 @@ def _check_seed(seed) -> None:
 
 
 def _check_grid(grid) -> tuple[int, int]:
-    ok = isinstance(grid, (tuple, list)) and len(grid) == 2
+    ok = isinstance(grid, (tuple, list)) and len(grid) == 2  # an int is refused here too, by name
     ok = ok and all(isinstance(g, (int, np.integer)) and not isinstance(g, bool) and g >= MIN_GRID for g in grid)
     if not ok:
         raise ValueError(f"grid must be (H, W) with integers >= {MIN_GRID}, got {grid!r}")
     return int(grid[0]), int(grid[1])
+
+
+def check_options(params: SpeciesParams, grid, dtype, max_branches) -> tuple[int, int, int]:
+    """``(H, W, branch cap)`` of generation options, or a ValueError naming the bad one."""
+    H, W = _check_grid(grid)
+    if not (isinstance(dtype, torch.dtype) and dtype.is_floating_point and not dtype.is_complex):
+        raise ValueError(f"dtype must be a floating-point torch dtype, got {dtype!r}")
+    if max_branches is None:
+        return H, W, params.max_branches
+    if isinstance(max_branches, (int, np.integer)) and not isinstance(max_branches, bool) and max_branches >= 1:
+        return H, W, int(max_branches)
+    raise ValueError(f"max_branches must be None or an integer >= 1, got {max_branches!r}")
 
 
 def generate_tree(
@@ -531,15 +551,7 @@ def generate_tree(
     """
     params = get_species(species)
     _check_seed(seed)
-    H, W = _check_grid(grid)
-    if not (isinstance(dtype, torch.dtype) and dtype.is_floating_point and not dtype.is_complex):
-        raise ValueError(f"dtype must be a floating-point torch dtype, got {dtype!r}")
-    if max_branches is None:
-        cap = params.max_branches
-    elif isinstance(max_branches, (int, np.integer)) and not isinstance(max_branches, bool) and max_branches >= 1:
-        cap = int(max_branches)
-    else:
-        raise ValueError(f"max_branches must be None or an integer >= 1, got {max_branches!r}")
+    H, W, cap = check_options(params, grid, dtype, max_branches)
     rng = np.random.default_rng(int(seed))
     points, parent, s = grow(params, rng, (H, W), dtype, cap)
     if not np.isfinite(points).all():  # cannot happen with valid parameters; checked cheaply in numpy
