@@ -253,9 +253,10 @@ def _check_run_key(checkpoint, saved: dict, key: dict) -> None:
     for name, value in key.items():
         if saved.get(name) != value:
             what = name.removeprefix("key_")
+            was = "not recorded (an older treegen)" if name not in saved else f"saved {saved[name]!r:.80}"
             raise ValueError(
-                f"{checkpoint.folder}: holds the Karcher mean of another run ({what} differs: saved "
-                f"{saved.get(name)!r:.80}, now {value!r:.80}); use another checkpoint folder or clear() it"
+                f"{checkpoint.folder}: holds the Karcher mean of another run ({what} differs: {was}, "
+                f"now {value!r:.80}); remove that folder (or call clear()) to start afresh"
             )
 
 

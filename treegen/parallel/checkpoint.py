@@ -157,6 +157,9 @@ class Checkpoint:
         self._remove_temporaries()
         name = f"step-{step:012d}"
         tmp = Path(tempfile.mkdtemp(prefix=f".tmp-{name}-", dir=self.folder))
+        umask = os.umask(0)
+        os.umask(umask)
+        tmp.chmod(0o777 & ~umask)  # mkdtemp makes 0700 folders; a step folder gets a plain mkdir's mode
         final, old = self.folder / name, None
         try:
             with atomic_write(tmp / "arrays.npz") as f:
