@@ -72,6 +72,24 @@ def test_a_failed_refit_leaves_the_last_complete_run(tmp_path, monkeypatch):
     assert not [p for p in run.iterdir() if p.name.startswith(".")]
 
 
+def test_a_refit_on_a_changed_folder_starts_afresh(tmp_path):
+    from treegen.data.species import generate_tree
+    from treegen.pipeline import run_fit
+
+    folder = tmp_path / "trees"
+    for i in range(4):
+        treegen.save(folder / f"t{i}.npz", generate_tree("herb", i, grid=(12, 12), max_branches=5))
+    cfg = validate_config({"data": {"species": None, "folder": str(folder), "n": 4}, "grid": [12, 12],
+                           "karcher": {"iterations": 2}, "model": {"n_components": 2}, "samples": 0,
+                           "render": False, "output": str(tmp_path / "run")})
+    first = run_fit(cfg, progress=False)
+    treegen.save(folder / "t2.npz", generate_tree("herb", 40, grid=(12, 12), max_branches=5))
+    second = run_fit(cfg, progress=False)  # same config, other trees: the old checkpoint is not resumed
+    assert second["karcher_energies"][0] != first["karcher_energies"][0]
+    again = run_fit(cfg, progress=False)  # unchanged: resumed, the same result
+    assert again["karcher_energies"] == second["karcher_energies"]
+
+
 @pytest.mark.parametrize(
     "text, message",
     [

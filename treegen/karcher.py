@@ -22,7 +22,11 @@ import torch
 from .geometry import from_tangent, tangent_inner
 from .structures import TreeBatch, tree_items
 
-__all__ = ["KarcherResult", "karcher_mean", "sequential_mean", "common_layout", "initial_mean"]
+__all__ = ["CheckpointMismatch", "KarcherResult", "karcher_mean", "sequential_mean", "common_layout", "initial_mean"]
+
+
+class CheckpointMismatch(ValueError):
+    """A checkpoint folder holds the state of another run (other trees, stopping rule or options)."""
 
 
 @dataclass
@@ -254,7 +258,7 @@ def _check_run_key(checkpoint, saved: dict, key: dict) -> None:
         if saved.get(name) != value:
             what = name.removeprefix("key_")
             was = "not recorded (an older treegen)" if name not in saved else f"saved {saved[name]!r:.80}"
-            raise ValueError(
+            raise CheckpointMismatch(
                 f"{checkpoint.folder}: holds the Karcher mean of another run ({what} differs: {was}, "
                 f"now {value!r:.80}); remove that folder (or call clear()) to start afresh"
             )

@@ -199,7 +199,7 @@ def _fit_into(cfg: dict, out: Path, stage: Path, progress: bool) -> dict:
     """The fit of :func:`run_fit`, its files written into ``stage`` (checkpoints into ``out``); returns the summary."""
     from torch.utils.tensorboard import SummaryWriter
 
-    from .karcher import karcher_mean
+    from .karcher import CheckpointMismatch, karcher_mean
     from .models import PCAGaussian
 
     torch.manual_seed(cfg["seed"])
@@ -219,8 +219,15 @@ def _fit_into(cfg: dict, out: Path, stage: Path, progress: bool) -> dict:
 
         key = {k: cfg[k] for k in ("data", "grid", "weights", "registration", "karcher")}
         digest = hashlib.sha256(json.dumps(key, sort_keys=True).encode()).hexdigest()[:16]
-        km = karcher_mean(trees, iterations=cfg["karcher"]["iterations"], tol=cfg["karcher"]["tol"],
-                          backend=backend, progress=progress, checkpoint=out / "checkpoint" / digest, **reg)
+        run = dict(iterations=cfg["karcher"]["iterations"], tol=cfg["karcher"]["tol"], backend=backend, progress=progress)
+        folder = out / "checkpoint" / digest
+        try:
+            km = karcher_mean(trees, checkpoint=folder, **run, **reg)
+        except CheckpointMismatch:  # the same config on other trees (a changed folder): start afresh
+            from .parallel import Checkpoint
+
+            Checkpoint(folder).clear()
+            km = karcher_mean(trees, checkpoint=folder, **run, **reg)
     finally:
         if backend is not None:
             backend.close()
