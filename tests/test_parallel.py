@@ -303,6 +303,20 @@ def test_resume_refuses_other_trees_of_the_same_count(tmp_path):
         distance_matrix([small_trees(1)[0], small_trees(1)[0].to(dtype=torch.float64)], tmp_path / "m.npy")
 
 
+def test_a_second_writer_is_refused_while_the_first_works(tmp_path):
+    from treegen._atomic import exclusive
+
+    trees = small_trees(2)
+    with exclusive(tmp_path / "d.npy.lock", "held here"):  # as another process holding the matrix would
+        code = ("import sys, treegen; from treegen.parallel import distance_matrix; "
+                "from treegen.data.species import generate_trees; "
+                "distance_matrix(generate_trees('herb', 2, 0, grid=(8, 8), max_branches=4), sys.argv[1], progress=False)")
+        res = subprocess.run([sys.executable, "-c", code, str(tmp_path / "d.npy")], capture_output=True, text=True)
+        assert res.returncode != 0 and "d.npy.lock: this distance matrix is being written by another process" in res.stderr
+    assert not (tmp_path / "d.npy").exists()
+    distance_matrix(trees, tmp_path / "d.npy", progress=False)  # released: works
+
+
 # -------------------------------------------------------------- lazy folders
 def _rss_bytes() -> int:
     with open("/proc/self/statm") as f:

@@ -175,6 +175,16 @@ def karcher_mean(
         from .parallel.checkpoint import Checkpoint
 
         checkpoint = Checkpoint(checkpoint)
+    if checkpoint is None:
+        return _karcher(items, iterations, tol, max_halvings, backend, None, progress, options, t0)
+    from ._atomic import exclusive
+
+    with exclusive(checkpoint.folder / "lock", "this Karcher checkpoint"):
+        return _karcher(items, iterations, tol, max_halvings, backend, checkpoint, progress, options, t0)
+
+
+def _karcher(items, iterations, tol, max_halvings, backend, checkpoint, progress, options, t0) -> KarcherResult:
+    """The iterations of :func:`karcher_mean` (the checkpoint, if any, locked by the caller)."""
     mean = items[initial_mean(items)]
     energies: list[float] = []
     start = 0

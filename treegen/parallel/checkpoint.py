@@ -13,7 +13,8 @@ Layout of a checkpoint folder::
 renames it into place (``os.replace``), then replaces the ``latest``
 pointer; the pointer is the commit, so a failure (an exception, a killed
 process) at any moment leaves the previous latest step loadable. One
-process writes to a folder at a time.
+process writes to a folder at a time (:func:`treegen.karcher_mean` holds a
+lock file ``lock`` in it for the whole run).
 """
 
 from __future__ import annotations

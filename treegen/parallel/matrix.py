@@ -35,7 +35,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from .._atomic import atomic_write
+from .._atomic import atomic_write, exclusive
 from ..registration.register import register_pairs
 from ..structures import TreeBatch
 from .backends import split_trees, using_backend
@@ -334,14 +334,20 @@ def distance_matrix(
         ValueError: bad ``block``, an empty collection, or a sidecar that
             records another computation (or is malformed: file and line named).
 
-    One process works on a given ``out`` at a time (the sidecar has one writer).
+    One process works on a given ``out`` at a time (a lock file ``out + ".lock"`` enforces it).
     """
     if not isinstance(block, int) or isinstance(block, bool) or block < 1:
         raise ValueError(f"block must be an integer >= 1, got {block!r}")
     _check_options(register_options, pairs_per_batch)
     source = _Source(trees)
-    n = source.n
     out = Path(out)
+    with exclusive(out.with_name(out.name + ".lock"), "this distance matrix"):
+        return _fill_matrix(source, out, block, resume, backend, progress, pairs_per_batch, register_options)
+
+
+def _fill_matrix(source, out: Path, block, resume, backend, progress, pairs_per_batch, register_options):
+    """The work of :func:`distance_matrix` on the locked ``out``."""
+    n = source.n
     side = sidecar_path(out)
     blocks = _blocks(n, block)
     meta = {
