@@ -144,6 +144,10 @@ def test_trees_with_different_grids_in_one_list_are_rejected():
         TreeBatch([a[0], b[0]], [a[1], b[1]], [a[2], b[2]])
     with pytest.raises(ValueError, match=r"parent\[1\] must have shape \(2,\)"):
         TreeBatch([a[0], a[0]], [a[1], a[1][:1]], [a[2], a[2]])
+    with pytest.raises(ValueError, match=r"share a dtype and device; got tree 0: torch.float32 on cpu, tree 1: torch.float64"):
+        TreeBatch([a[0], a[0].double()], [a[1], a[1]], [a[2], a[2]])
+    with pytest.raises(ValueError, match=r"mask must be None or a list of 2 tensors to match points, got a list of 1"):
+        TreeBatch([a[0], a[0]], [a[1], a[1]], [a[2], a[2]], [torch.ones(2, dtype=torch.bool)])
 
 
 def test_cat_rejects_mixed_grids():

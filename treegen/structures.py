@@ -432,7 +432,8 @@ def _pad_lists(points, parent, s, mask):
             got = len(value) if isinstance(value, (list, tuple)) else type(value).__name__
             raise ValueError(f"{name} must be a list of {n} tensors to match points, got {got}")
     if mask is not None and (not isinstance(mask, (list, tuple)) or len(mask) != n):
-        raise ValueError(f"mask must be None or a list of {n} tensors to match points")
+        got = f"a list of {len(mask)}" if isinstance(mask, (list, tuple)) else type(mask).__name__
+        raise ValueError(f"mask must be None or a list of {n} tensors to match points, got {got}")
     grids = []
     for i, p in enumerate(points):
         if not isinstance(p, torch.Tensor) or p.dim() != 4 or p.shape[-1] != 3:
@@ -443,6 +444,12 @@ def _pad_lists(points, parent, s, mask):
         raise ValueError(
             "all trees in one list must share a grid (H, W); got "
             + ", ".join(f"tree {i}: {g[0]}x{g[1]}" for i, g in enumerate(grids))
+        )
+    kinds = [(p.dtype, p.device) for p in points]
+    if len(set(kinds)) > 1:  # padding into the first tree's dtype would round the others silently
+        raise ValueError(
+            "all trees in one list must share a dtype and device; got "
+            + ", ".join(f"tree {i}: {d} on {dev}" for i, (d, dev) in enumerate(kinds))
         )
     n_max = max(p.shape[0] for p in points)
     H, W = grids[0]
