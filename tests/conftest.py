@@ -68,7 +68,7 @@ def reparameterize(tree: TreeBatch, seed: int = 0, amplitude: float = 0.05, shif
     from treegen.registration.reparam import ReparamBasis, jacobian_det, sample_surface
 
     g = torch.Generator().manual_seed(seed)
-    basis = ReparamBasis()
+    basis = ReparamBasis(3, 2)  # the warp's basis, fixed apart from the registration's default
     N = tree.num_slots
     H, W = tree.grid_size
     coef = amplitude * (2 * torch.rand(N, basis.num_coefficients, generator=g, dtype=tree.dtype) - 1)
@@ -79,7 +79,7 @@ def reparameterize(tree: TreeBatch, seed: int = 0, amplitude: float = 0.05, shif
     return tree.with_points(pts[None]), coef, k
 
 
-def smooth_pair(depth: int = 3, children: int = 3, factor: int = 4, seed: int = 0, amplitude: float = 0.05, rotation_seed: int = 3, ridges: float = 0.0, copy_seed: int = 0):
+def smooth_pair(depth: int = 3, children: int = 3, factor: int = 4, seed: int = 0, amplitude: float = 0.05, rotation_seed: int = 3, ridges: float = 0.0, copy_seed: int = 0, basis=None):
     """A tree on a 33x32 grid and a rotated, sibling-permuted, reparameterised copy.
 
     Both are sampled from one fine (1 + 32 factor) x (32 factor) surface, so
@@ -87,7 +87,8 @@ def smooth_pair(depth: int = 3, children: int = 3, factor: int = 4, seed: int = 
     the coarse grid itself would give. Returns ``(target, source, truth)``
     with ``truth`` holding the rotation, the slot permutation ``old_slot``,
     the coefficients and shifts, and the fine tree. ``copy_seed`` draws
-    another copy (reparameterisation and permutation) of the same tree.
+    another copy (reparameterisation and permutation) of the same tree;
+    ``basis`` is the warp's basis (default ``(3, 2)``).
     """
     from treegen.geometry import place_branches
     from treegen.registration.reparam import ReparamBasis, jacobian_det
@@ -96,7 +97,7 @@ def smooth_pair(depth: int = 3, children: int = 3, factor: int = 4, seed: int = 
     coarse_pts = fine.points[:, :, ::factor, ::factor]
     target = fine.with_points(place_branches(coarse_pts, fine.parent, fine.s, fine.mask))
     g = torch.Generator().manual_seed(seed + 1 + 1000 * copy_seed)
-    basis = ReparamBasis()
+    basis = ReparamBasis(3, 2) if basis is None else basis  # the warp's basis, fixed apart from the registration's
     N = fine.num_slots
     coef = amplitude * (2 * torch.rand(N, basis.num_coefficients, generator=g, dtype=torch.float64) - 1)
     coef = coef / torch.arange(1, basis.num_coefficients + 1, dtype=torch.float64).sqrt()

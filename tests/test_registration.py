@@ -84,6 +84,11 @@ def test_distance_is_nearly_symmetric():
     b = treegen.normalize(a.with_points(b_pts))
     d_ab, d_ba = treegen.distance(a, b), treegen.distance(b, a)
     assert d_ab > 0 and abs(d_ab - d_ba) <= 0.05 * max(d_ab, d_ba)
+    # the reparameterisation helps both ways: it does not stall at the identity (grid points,
+    # where a bilinear interpolant has a kink) when registering one way round
+    for target, source in ((a, b), (b, a)):
+        shift_only = register(target, source, reparam=False).distance
+        assert register(target, source).distance < 0.97 * shift_only
 
 
 def test_removing_a_branch_costs_exactly_that_branch():

@@ -30,9 +30,15 @@ __all__ = ["ReparamBasis", "warp_srnf", "sample_surface", "optimize_reparam", "j
 
 @dataclass(frozen=True)
 class ReparamBasis:
-    """Sizes of the basis: ``u_modes`` (M) and ``v_harmonics`` (K)."""
+    """Sizes of the basis: ``u_modes`` (M) and ``v_harmonics`` (K).
 
-    u_modes: int = 3
+    ``(4, 2)`` by default: with ``(3, 2)`` the inverse of a warp of that same
+    basis is not representable, and rotated, permuted, warped copies
+    registered back with a cycle-consistency error of about 1.3% at
+    eps = 0.01 (about 0.7% with ``(4, 2)``, for 2-3% more time).
+    """
+
+    u_modes: int = 4
     v_harmonics: int = 2
 
     @property
@@ -150,17 +156,20 @@ def jacobian_det(coef: torch.Tensor, basis: ReparamBasis, H: int, W: int) -> tor
     return torch.minimum(cells, _node_det_min(coef, basis, H, W))
 
 
-def _sample(field: torch.Tensor, gu: torch.Tensor, gv: torch.Tensor, on_cells: bool) -> torch.Tensor:
-    """Bilinear samples of ``field (P, R, W, 3)`` at ``(gu, gv) (P, r, w)``, periodic in ``v``, clamped in ``u``."""
+def _sample(field: torch.Tensor, gu: torch.Tensor, gv: torch.Tensor, on_cells: bool, mode: str = "bilinear") -> torch.Tensor:
+    """Samples of ``field (P, R, W, 3)`` at ``(gu, gv) (P, r, w)``, periodic in ``v``, clamped in ``u``.
+
+    ``mode``: ``grid_sample``'s, ``"bilinear"`` or ``"bicubic"``.
+    """
     P, R, W, _ = field.shape
     H = R + 1 if on_cells else R
     x = field.permute(0, 3, 1, 2)
-    x = torch.cat([x[..., -1:], x, x[..., :1]], dim=-1)  # wrap one column each side
+    x = torch.cat([x[..., -2:], x, x[..., :2]], dim=-1)  # wrap two columns each side (four taps for bicubic)
     turns = torch.remainder(gv / (2.0 * math.pi), 1.0)
-    col = turns * W - (0.5 if on_cells else 0.0) + 1.0  # index into the padded columns
+    col = turns * W - (0.5 if on_cells else 0.0) + 2.0  # index into the padded columns
     row = gu * (H - 1) - (0.5 if on_cells else 0.0)
-    grid = torch.stack([2.0 * col / (W + 1) - 1.0, 2.0 * row / max(R - 1, 1) - 1.0], dim=-1)
-    out = F.grid_sample(x, grid, mode="bilinear", padding_mode="border", align_corners=True)
+    grid = torch.stack([2.0 * col / (W + 3) - 1.0, 2.0 * row / max(R - 1, 1) - 1.0], dim=-1)
+    out = F.grid_sample(x, grid, mode=mode, padding_mode="border", align_corners=True)
     return out.permute(0, 2, 3, 1)
 
 
@@ -253,45 +262,61 @@ def _optimize_block(
     no_shift = torch.zeros_like(shift)
     qt_eval = qt[:, ::stride, ::stride]
 
-    def energy(c):
+    def energy(c, mode):
         """Energy ``(P,)`` (on every ``stride``-th cell) and the smallest ``det D gamma`` over all cells and nodes ``(P,)``."""
         gu, gv, det = gamma_at(c, no_shift, basis, "cell", H, W)
         low = torch.minimum(det.detach().flatten(1).amin(1), _node_det_min(c.detach(), basis, H, W))
         gu, gv, det = gu[:, ::stride, ::stride], gv[:, ::stride, ::stride], det[:, ::stride, ::stride]
-        warped = _sample(qs, gu, gv, on_cells=True) * det.clamp(min=0).sqrt()[..., None]
+        warped = _sample(qs, gu, gv, on_cells=True, mode=mode) * det.clamp(min=0).sqrt()[..., None]
         return weight * stride**2 * (qt_eval - warped).square().sum((1, 2, 3)), low
 
-    coef = torch.zeros(P, basis.num_coefficients, dtype=dtype, device=device) if init is None else init.detach().clone()
-    with torch.enable_grad():
-        c = coef.clone().requires_grad_(True)
-        e, _ = energy(c)
-        (g,) = torch.autograd.grad(e.sum(), c)
-    e0 = e.detach()
-    e_cur, g_cur = e0.clone(), g
-    # per-coefficient RMS of past gradients: weakly determined modes (sliding
-    # along a near-cylinder) get steps as long as the strongly determined ones
-    rms = g.square()
-    lr = torch.full((P,), step, dtype=dtype, device=device)
-    done = torch.zeros(P, dtype=torch.bool, device=device)
-    for _ in range(iterations):
-        scaled = g_cur / (rms.sqrt() + 1e-12 * rms.sqrt().amax(1, keepdim=True) + 1e-30)
-        direction = scaled / scaled.norm(dim=1, keepdim=True).clamp(min=1e-30)
-        trial = coef - lr[:, None] * direction
+    def descend(coef, mode, iterations):
+        """Preconditioned descent with per-pair step control: ``(coef, energy, start energy)``."""
         with torch.enable_grad():
-            c = trial.clone().requires_grad_(True)
-            e, low = energy(c)
+            c = coef.clone().requires_grad_(True)
+            e, _ = energy(c, mode)
             (g,) = torch.autograd.grad(e.sum(), c)
-        e = e.detach()
-        accept = (low > det_min) & (e < e_cur) & ~done
-        gain = torch.where(accept, (e_cur - e) / e0.clamp(min=1e-30), torch.zeros_like(e))
-        coef = torch.where(accept[:, None], trial, coef)
-        e_cur = torch.where(accept, e, e_cur)
-        g_cur = torch.where(accept[:, None], g, g_cur)
-        rms = torch.where(accept[:, None], 0.9 * rms + 0.1 * g.square(), rms)
-        lr = torch.where(accept, lr * 1.3, lr * 0.5)
-        # a pair that stopped improving and whose step has shrunk is frozen, so
-        # each pair's result does not depend on the others in the batch
-        done = done | ((gain <= tol) & (lr <= step * 1e-2))
-        if bool(done.all()):
-            break
+        e0 = e.detach()
+        e_cur, g_cur = e0.clone(), g
+        # per-coefficient RMS of past gradients: weakly determined modes (sliding
+        # along a near-cylinder) get steps as long as the strongly determined ones
+        rms = g.square()
+        lr = torch.full((P,), step, dtype=dtype, device=device)
+        done = torch.zeros(P, dtype=torch.bool, device=device)
+        for _ in range(iterations):
+            scaled = g_cur / (rms.sqrt() + 1e-12 * rms.sqrt().amax(1, keepdim=True) + 1e-30)
+            direction = scaled / scaled.norm(dim=1, keepdim=True).clamp(min=1e-30)
+            trial = coef - lr[:, None] * direction
+            with torch.enable_grad():
+                c = trial.clone().requires_grad_(True)
+                e, low = energy(c, mode)
+                (g,) = torch.autograd.grad(e.sum(), c)
+            e = e.detach()
+            accept = (low > det_min) & (e < e_cur) & ~done
+            gain = torch.where(accept, (e_cur - e) / e0.clamp(min=1e-30), torch.zeros_like(e))
+            coef = torch.where(accept[:, None], trial, coef)
+            e_cur = torch.where(accept, e, e_cur)
+            g_cur = torch.where(accept[:, None], g, g_cur)
+            rms = torch.where(accept[:, None], 0.9 * rms + 0.1 * g.square(), rms)
+            lr = torch.where(accept, lr * 1.3, lr * 0.5)
+            # a pair that stopped improving and whose step has shrunk is frozen, so
+            # each pair's result does not depend on the others in the batch
+            done = done | ((gain <= tol) & (lr <= step * 1e-2))
+            if bool(done.all()):
+                break
+        return coef, e_cur, e0
+
+    coef = torch.zeros(P, basis.num_coefficients, dtype=dtype, device=device) if init is None else init.detach().clone()
+    # At gamma = id every sample sits on a grid point, where the bilinear interpolant has a kink:
+    # its energy can be a local minimum in every direction there, so a pair could stall at the start
+    # registered one way and not the other. A third of the steps descend a bicubic (smooth) energy
+    # first; the rest the bilinear one (torch's bicubic kernel is only first-order accurate), from
+    # wherever the first phase got to, if that is better in the bilinear energy.
+    e0 = energy(coef, "bilinear")[0]
+    first = iterations // 3
+    if first:
+        moved = descend(coef, "bicubic", first)[0]
+        better = energy(moved, "bilinear")[0] < e0
+        coef = torch.where(better[:, None], moved, coef)
+    coef, e_cur, _ = descend(coef, "bilinear", iterations - first)
     return coef, e_cur, e0
