@@ -83,6 +83,18 @@ def test_a_converged_checkpoint_returns_at_once(copies, tmp_path):
     assert again.energies == done.energies and torch.equal(again.mean.points, done.mean.points)
 
 
+def test_trees_of_different_sizes_in_one_padded_batch():
+    from treegen.data import generate_trees
+
+    batch = generate_trees("herb", n=5, seed=0, grid=(8, 8))  # 12 to 16 branches, padded with null slots
+    assert len(set(batch.num_branches_per_tree().tolist())) > 1
+    padded = karcher_mean(batch, iterations=2, progress=False, rotation="upright")
+    compact = karcher_mean(batch.tree_list(), iterations=2, progress=False, rotation="upright")
+    assert padded.energies == pytest.approx(compact.energies, rel=1e-9)
+    assert padded.registered.batch_size == 5 and bool(padded.mean.mask.all())
+    assert sequential_mean(batch, rotation="upright").batch_size == 1
+
+
 @pytest.mark.parametrize("name", ["processes", "dask"])
 def test_every_backend_gives_the_same_mean(copies, name):
     from treegen.parallel import get_backend

@@ -185,7 +185,7 @@ def karcher_mean(
 
 def _karcher(items, iterations, tol, max_halvings, backend, checkpoint, progress, options, t0) -> KarcherResult:
     """The iterations of :func:`karcher_mean` (the checkpoint, if any, locked by the caller)."""
-    mean = items[initial_mean(items)]
+    mean = _compact(items[initial_mean(items)])  # without its padding: registration layouts drop null slots
     energies: list[float] = []
     start = 0
     converged = False
