@@ -11,7 +11,7 @@ import trimesh
 
 import treegen
 from treegen import TreeBatch
-from treegen.io.mesh import branch_colors, export_mesh, grid_faces, tree_to_mesh
+from treegen.io.mesh import Z_UP_TO_Y_UP, branch_colors, export_mesh, grid_faces, tree_to_mesh
 
 GRID = (8, 6)  # small and H != W, so a swapped axis would show
 
@@ -130,6 +130,9 @@ def test_export_round_trip(tree, tmp_path, suffix):
     path = export_mesh(tree, tmp_path / f"tree{suffix}", colors="depth")
     assert path == tmp_path / f"tree{suffix}" and path.is_file()
     loaded = trimesh.load(path, force="mesh")
+    if suffix == ".glb":  # glTF is +Y up: the tree's +z is the file's +y
+        assert np.allclose(loaded.vertices[:, 1].max(), mesh.vertices[:, 2].max(), atol=1e-5)
+        loaded.apply_transform(np.linalg.inv(Z_UP_TO_Y_UP))
     # Formats may reorder or merge vertices: compare the point sets both ways.
     scale = float(np.abs(mesh.vertices).max())
     assert nearest_distance(mesh.vertices, loaded.vertices).max() <= 1e-5 * scale

@@ -12,7 +12,7 @@ from treegen import TreeBatch
 from treegen.cli import main
 from treegen.data.tubes import tube_surface
 from treegen.geometry import interpolate_axis
-from treegen.io.mesh import tree_to_mesh
+from treegen.io.mesh import Z_UP_TO_Y_UP, tree_to_mesh
 from treegen.io.mesh_import import MeshImportError, load_parts, mesh_to_tree, parts_to_tree
 from treegen.io.raycast import TriangleIndex
 from treegen.io.swc import Skeleton, read_swc, skeleton_to_tree, tree_paths, tree_to_skeleton, write_swc
@@ -219,8 +219,19 @@ def _scene_file(truth, tmp_path):
         sub = mesh.submesh([np.nonzero(mesh.face_attributes["branch"] == b)[0]], append=True)
         scene.add_geometry(sub, node_name=f"branch{b}")
     path = tmp_path / "parts.glb"
+    scene.apply_transform(Z_UP_TO_Y_UP)  # glTF is +Y up, as treegen writes it
     scene.export(path)
     return path
+
+
+def test_a_glb_written_y_up_is_read_back_z_up(tmp_path):
+    from treegen.io.mesh import export_mesh
+    from treegen.io.mesh_import import load_mesh
+
+    tree = treegen.example_tree(depth=2, grid=(8, 8), dtype=torch.float64)
+    mesh = tree_to_mesh(tree)
+    back = load_mesh(export_mesh(tree, tmp_path / "t.glb"))
+    assert np.allclose(np.sort(back.vertices, axis=0), np.sort(mesh.vertices, axis=0), atol=1e-5)
 
 
 def test_load_parts_errors(tmp_path):

@@ -28,6 +28,7 @@ from ..structures import TreeBatch
 
 __all__ = [
     "MESH_FORMATS",
+    "Z_UP_TO_Y_UP",
     "branch_colors",
     "export_mesh",
     "grid_faces",
@@ -36,6 +37,9 @@ __all__ = [
 
 #: File types :func:`export_mesh` writes, keyed by file suffix.
 MESH_FORMATS = {".obj": "obj", ".ply": "ply", ".glb": "glb", ".stl": "stl", ".off": "off"}
+
+# glTF (GLB) is +Y up and treegen +Z up: rotate about x on the way out (and back on the way in)
+Z_UP_TO_Y_UP = np.array([[1.0, 0, 0, 0], [0, 0, 1, 0], [0, -1, 0, 0], [0, 0, 0, 1]])
 
 COLOR_MODES = ("depth", "branch")
 
@@ -226,12 +230,17 @@ def export_mesh(trees: TreeBatch, path, index: int = 0, colors=None, file_type: 
         file_type: ``"obj"``, ``"ply"``, ``"glb"``, ``"stl"`` or ``"off"``
             to override the suffix.
 
+    GLB files are written +Y up, as glTF viewers expect (treegen is +Z up);
+    :mod:`treegen.io.mesh_import` turns them back.
+
     The whole file is encoded in memory first, so a failure (of the mesh,
     the encoder or the disk) leaves no file and no partial file behind.
     """
     path = Path(path)
     kind = _file_type(path, file_type)
     mesh = tree_to_mesh(trees, index=index, colors=colors)
+    if kind == "glb":
+        mesh.apply_transform(Z_UP_TO_Y_UP)
     data = mesh.export(file_type=kind)
     if isinstance(data, str):  # text formats come back as str
         data = data.encode("utf-8")

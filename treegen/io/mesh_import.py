@@ -152,10 +152,19 @@ class MeshImport(NamedTuple):
 
 
 # --------------------------------------------------------------------------- loading
+def _z_up(obj, name: str):
+    """A loaded mesh or scene in treegen's +Z-up frame: glTF files (GLB) are +Y up."""
+    if name.lower().endswith((".glb", ".gltf")):
+        from .mesh import Z_UP_TO_Y_UP
+
+        obj.apply_transform(np.linalg.inv(Z_UP_TO_Y_UP))
+    return obj
+
+
 def load_mesh(mesh):
     """A ``trimesh.Trimesh`` from a mesh, a scene or a file (OBJ, PLY, STL, GLB, OFF, ...).
 
-    Scenes are flattened with their transforms. Raises ``FileNotFoundError``
+    Scenes are flattened with their transforms; GLB/glTF files (+Y up) are turned +Z up. Raises ``FileNotFoundError``
     or :class:`MeshImportError` (no triangles) naming the file.
     """
     import trimesh
@@ -166,7 +175,7 @@ def load_mesh(mesh):
         if not Path(mesh).is_file():
             raise FileNotFoundError(f"{mesh}: no such mesh file")
         try:
-            mesh = trimesh.load(mesh)
+            mesh = _z_up(trimesh.load(mesh), name)
         except Exception as exc:  # trimesh raises many kinds for unreadable files
             raise MeshImportError(f"{name}: cannot read as a mesh ({type(exc).__name__}: {exc})") from exc
     if isinstance(mesh, trimesh.Scene):
@@ -200,7 +209,7 @@ def load_parts(mesh_or_scene, min_faces: int = 8) -> list:
             raise FileNotFoundError(f"{obj}: no such mesh file")
         kwargs = {"split_objects": True, "split_groups": True, "group_material": False} if name.lower().endswith(".obj") else {}
         try:
-            obj = trimesh.load(obj, **kwargs)
+            obj = _z_up(trimesh.load(obj, **kwargs), name)
         except Exception as exc:
             raise MeshImportError(f"{name}: cannot read as a mesh ({type(exc).__name__}: {exc})") from exc
     if isinstance(obj, trimesh.Scene):
