@@ -79,7 +79,7 @@ def test_a_converged_checkpoint_returns_at_once(copies, tmp_path):
     done = karcher_mean(items, iterations=6, tol=0.05, progress=False, checkpoint=tmp_path / "ck")
     assert done.converged and done.iterations < 6
     again = karcher_mean(items, iterations=6, tol=0.05, progress=False, checkpoint=tmp_path / "ck")
-    assert again.converged and again.iterations == 0
+    assert again.converged and again.iterations == done.iterations  # none run again
     assert again.energies == done.energies and torch.equal(again.mean.points, done.mean.points)
 
 

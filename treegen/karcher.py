@@ -37,7 +37,7 @@ class KarcherResult:
         mean: the mean tree (``B = 1``).
         registered: every input tree registered onto the mean, ``(n, N, H, W, 3)`` in one common layout with it.
         energies: ``sum_i d(mean, tree_i)^2`` at the start of each iteration (never rising).
-        iterations: iterations run; converged: whether the mean stopped moving.
+        iterations: iterations run, those resumed from a checkpoint included; converged: whether the mean stopped moving.
     """
 
     mean: TreeBatch
@@ -207,7 +207,7 @@ def _karcher(items, iterations, tol, max_halvings, backend, checkpoint, progress
     energy = float(sum(r.distance**2 for r in results))
     if not energies:
         energies.append(energy)
-    ran = 0  # iterations run by this call
+    ran = 0  # iterations run by this call (after ``start`` resumed ones)
     for it in range(start, start if converged else iterations):
         ran += 1
         layout = common_layout(mean, results)
@@ -245,7 +245,7 @@ def _karcher(items, iterations, tol, max_halvings, backend, checkpoint, progress
     if bar is not None:
         bar.close()
     registered = common_layout(mean, results)
-    return KarcherResult(mean, registered, energies, ran, converged,
+    return KarcherResult(mean, registered, energies, start + ran, converged,
                          time.perf_counter() - t0, history)
 
 

@@ -72,7 +72,8 @@ def cmd_generate(args) -> int:
         "seconds": seconds,
     }
     lines = [
-        f"wrote {len(files)} {params.name} tree(s) to {out} ({files[0]} ... {Path(files[-1]).name})",
+        f"wrote {len(files)} {params.name} tree(s) to {out} "
+        + (f"({Path(files[0]).name})" if len(files) == 1 else f"({Path(files[0]).name} ... {Path(files[-1]).name})"),
         f"branches per tree: min {min(branches)}, mean {sum(branches) / len(branches):.1f}, max {max(branches)}",
         f"{seconds:.2f} s",
     ]
