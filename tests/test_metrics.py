@@ -37,6 +37,17 @@ def test_cycle_consistency_of_a_tree_with_itself_is_zero():
     assert out["mapped"] == 1.0
     assert out["mean"] < 1e-9
     assert all(share == 0.0 for share in out["errors"].values())
+    assert out["errors_all"] == out["errors"]
+
+
+def test_cycle_consistency_counts_unmatched_points_among_all():
+    tree = treegen.example_tree(depth=2, children=3, grid=(12, 12), dtype=torch.float64)
+    keep = [0, 1, 2]  # the root and two of its three children
+    pruned = treegen.TreeBatch(tree.points[:, keep], tree.parent[:, keep], tree.s[:, keep])
+    out = cycle_consistency(pruned, tree)  # the third child of tree has no counterpart
+    assert out["mapped"] == pytest.approx(3 / 4)
+    for e, share in out["errors_all"].items():
+        assert share == pytest.approx(out["errors"][e] * 3 / 4 + 1 / 4)
 
 
 @pytest.fixture(scope="module")

@@ -71,8 +71,9 @@ def cycle_consistency(t1: TreeBatch, t2: TreeBatch, eps=EPSILONS, **options) -> 
     3-D on the scaled ``t2``.
 
     Returns:
-        ``{"errors": {eps: share}, "mean": mean distance, "mapped": share of t2's
-        points on matched branches}``.
+        ``{"errors": {eps: share of the mapped points}, "errors_all": {eps: share
+        of all of t2's points, those without a counterpart counted as errors},
+        "mean": mean distance, "mapped": share of t2's points mapped both ways}``.
     """
     from ..registration.register import register
 
@@ -94,8 +95,10 @@ def cycle_consistency(t1: TreeBatch, t2: TreeBatch, eps=EPSILONS, **options) -> 
     x_back = evaluate_points(src.points[0], b2[ok], u2[ok], v2[ok])
     dist = (x - x_back).norm(dim=1)
     n = max(int(ok.sum()), 1)
+    unmapped = int((~ok).sum())
     return {
         "errors": {float(e): float((dist > e).sum()) / n for e in eps},
+        "errors_all": {float(e): float((dist > e).sum() + unmapped) / max(len(ok), 1) for e in eps},
         "mean": float(dist.mean()) if dist.numel() else 0.0,
         "mapped": float(ok.float().mean()),
     }
