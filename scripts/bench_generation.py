@@ -53,7 +53,7 @@ def main():
     mean, tps = results.get(args.target_species) or measure(args.target_species, grid, args.trees)[:2]
     verdict = "met" if tps >= 10 else "NOT met"
     print(f"target: trees of ~100 branches ({args.target_species}, mean {mean:.0f} branches): "
-          f"{tps:.1f} trees/s (target >= 10 trees/s): {verdict}")
+          f"{tps:.1f} trees/s (issue 3's target >= 10 trees/s): {verdict}")
     times = []
     for seed in range(4):  # the first one also pays for fresh memory (page faults); median of the others
         t0 = time.perf_counter()

@@ -24,6 +24,7 @@ import treegen
 from treegen import TreeBatch
 from treegen.geometry import place_branches
 from treegen.models import PCAGaussian
+from treegen.runtime import add_allocator_option, apply_allocator_option
 
 TARGET = 1000.0
 
@@ -95,10 +96,9 @@ def main():
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--dtype", default="float32", choices=["float32", "float64"])
     ap.add_argument("--device", default="cpu")
+    add_allocator_option(ap)
     args = ap.parse_args()
-    from treegen.runtime import tune_allocator
-
-    tune_allocator()
+    apply_allocator_option(args)
     torch.set_num_threads(args.threads)
     dtype = getattr(torch, args.dtype)
     H, W = args.grid
@@ -155,7 +155,7 @@ def table(args, train: TreeBatch, source: str, nc) -> None:
     N = model.parent_.shape[0]
     real = int(model.mask_.sum())
     print(
-        f"device={args.device} threads={torch.get_num_threads()} dtype={args.dtype} base={source} "
+        f"device={args.device} threads={torch.get_num_threads()} allocator={args.allocator} dtype={args.dtype} base={source} "
         f"slots={N} real={real} grid={H}x{W} train={train.batch_size} k={model.n_components_} "
         f"D={model.mean_.shape[0]:,} fit={fit_s:.2f}s"
     )

@@ -64,7 +64,7 @@ def main():
         f"device={args.device} threads={torch.get_num_threads()} dtype={args.dtype} grid={H}x{W} "
         f"batch={n} branches allocator={args.allocator}"
     )
-    print(f"{'operation':<24}{'ms/batch':>10}{'grids/s':>12}{'target':>10}{'ok':>5}")
+    print(f"{'operation':<24}{'ms/batch':>10}{'grids/s':>12}{'target':>10}{'ok':>5}  (target: issue 2)")
     for name, fn in ops.items():
         with torch.no_grad():
             t = bench(fn, args.repeats)

@@ -1,24 +1,33 @@
-"""Registration benchmark: time and peak memory by tree size, the paper's Tables 1 and 2.
+"""Registration benchmark: time and peak memory by tree size, the paper's Tables 1 and 2, reparameterisation speed.
 
-Prints three tables:
+Prints:
 
-1. seconds and peak memory (resident set, measured in a fresh process per
-   size) to register pairs of generated trees of about 50, 500, 5,000 and
-   15,000 branches (targets on 2 CPU cores: 50 branches under 0.5 s, 15,000
-   under 60 s and 8 GB);
-2. cycle-consistency error (share of points with ||x - x'|| > eps after
-   source -> target -> source, trees in the unit sphere) over 16 pairs of one
-   species, and over 16 synthetic ground-truth pairs (a tree and a rotated,
-   sibling-permuted, reparameterised copy);
-3. geodesic length after / before registration over the same 16 pairs;
-4. the loss of the pruned (large-tree) matching against the exhaustive one
-   on the same pairs.
+1. seconds and peak memory (resident set, a fresh process per size) to
+   register pairs of generated trees of about 50, 500, 5,000 and 15,000
+   branches: the median of ``--repeats`` warm calls up to 500 branches, one
+   cold call above (say so in the table). Targets on 2 CPU cores: 50
+   branches under 0.5 s, 15,000 under 60 s and 8 GiB;
+2. one 32x32 surface pair's local reparameterisation, amortised over a
+   batch of pairs (target: under 10 ms);
+3. the cycle-consistency error (points with ``||x - x'|| > eps`` after
+   source -> target -> source, trees in the unit sphere): over the points
+   mapped both ways, and over all points with the unmapped ones counted as
+   errors (the paper's "percentage of points"), with the share mapped;
+   over 16 random pairs of one species and 16 synthetic ground-truth pairs
+   (a tree and a rotated, sibling-permuted copy warped by a random
+   diffeomorphism from a basis other than the registration's), where the
+   error against the true correspondence is printed too. Target: under 1%
+   at eps = 0.01 on the synthetic pairs;
+4. the geodesic length after / before registration, as the paper's ratio
+   of mean lengths (0.49) and as the mean of the per-pair ratios;
+5. the loss of the pruned (large-tree) matching against the exhaustive one.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import math
 import statistics
 import subprocess
 import sys
@@ -26,11 +35,21 @@ import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / "tests"))  # conftest.smooth_pair: the synthetic ground truth of the tests
 
 SIZES = {50: ("broadleaf", 50), 500: ("broadleaf", 500), 5000: ("benchmark", 5000), 15000: ("benchmark", 15000)}
+TIME_TARGETS = {50: 0.5, 15000: 60.0}  # seconds (design.md section 4); 15,000 branches also under 8 GiB
+MEMORY_TARGET_GIB = 8.0
+CYCLE_TARGET = 0.01  # share of points at eps = 0.01 (design.md: under 1% on synthetic ground truth)
+PAPER_RATIO = 0.49
+REPARAM_TARGET_MS = 10.0
 
 
-def _one_size(size: int) -> dict:
+def _verdict(ok: bool) -> str:
+    return "yes" if ok else "NO"
+
+
+def _one_size(size: int, repeats: int, allocator: str) -> dict:
     import resource
 
     import torch
@@ -39,24 +58,89 @@ def _one_size(size: int) -> dict:
     from treegen.registration import register
     from treegen.runtime import tune_allocator
 
-    tune_allocator()
+    if allocator == "tuned":
+        tune_allocator()
     torch.set_num_threads(2)
     species, cap = SIZES[size]
     a = generate_tree(species, 1, max_branches=cap)
     b = generate_tree(species, 2, max_branches=cap)
-    if size <= 500:  # warm caches (basis tables, solver) as a user's second call would
-        register(generate_tree(species, 3, max_branches=20), generate_tree(species, 4, max_branches=20))
-    t0 = time.perf_counter()
-    r = register(a, b)
-    seconds = time.perf_counter() - t0
+    warm = size <= 500
+    times = []
+    for _ in range(max(1, repeats) if warm else 1):
+        t0 = time.perf_counter()
+        r = register(a, b)
+        times.append(time.perf_counter() - t0)
+    if warm and len(times) > 1:
+        times = times[1:]  # the first call builds the basis tables and solver matrices
     peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20  # KiB -> GiB
     return {
         "branches": [int(a.num_branches_per_tree()), int(b.num_branches_per_tree())],
-        "seconds": seconds,
+        "seconds": statistics.median(times),
+        "runs": len(times),
+        "warm": warm and repeats > 1,
         "peak_gib": peak,
         "strategy": r.strategy,
         "ratio": r.distance / r.distance_before,
     }
+
+
+def _time_table(args) -> None:
+    print(f"registration time and peak memory (a fresh process per size, 2 threads, allocator={args.allocator})")
+    print(f"{'size':>7}{'branches':>14}{'strategy':>12}{'runs':>9}{'seconds':>9}{'peak GiB':>10}{'d/d0':>8}"
+          f"{'target':>14}{'ok':>5}")
+    for size in args.sizes:
+        cmd = [sys.executable, __file__, "--one-size", str(size), "--repeats", str(args.repeats),
+               "--allocator", args.allocator]
+        out = subprocess.run(cmd, capture_output=True, text=True)
+        if out.returncode != 0:
+            print(f"{size:>7}  failed: {out.stderr.strip().splitlines()[-1] if out.stderr else out.returncode}")
+            continue
+        r = json.loads(out.stdout.strip().splitlines()[-1])
+        br = "/".join(map(str, r["branches"]))
+        runs = f"{r['runs']} {'warm' if r['warm'] else 'cold'}"
+        target, ok = "-", "-"
+        if size in TIME_TARGETS:
+            target = f"< {TIME_TARGETS[size]:g} s"
+            good = r["seconds"] < TIME_TARGETS[size]
+            if size == 15000:
+                target += f", {MEMORY_TARGET_GIB:g} GiB"
+                good = good and r["peak_gib"] < MEMORY_TARGET_GIB
+            ok = _verdict(good)
+        print(f"{size:>7}{br:>14}{r['strategy']:>12}{runs:>9}{r['seconds']:>9.2f}{r['peak_gib']:>10.2f}"
+              f"{r['ratio']:>8.3f}{target:>14}{ok:>5}")
+
+
+def _reparam_speed(n_pairs: int, repeats: int) -> None:
+    """One 32x32 pair's reparameterisation, amortised in a batch, as register() runs it (two rounds)."""
+    import torch
+
+    from treegen.data.species import generate_tree
+    from treegen.registration.reparam import ReparamBasis, optimize_reparam
+
+    a = generate_tree("broadleaf", 1, max_branches=n_pairs)
+    b = generate_tree("broadleaf", 2, max_branches=n_pairs)
+    qa, qb = a.srnf()[0], b.srnf()[0]
+    P = min(qa.shape[0], qb.shape[0])
+    qa, qb = qa[:P], qb[:P]
+    shift = torch.zeros(P, dtype=torch.int64)
+    basis = ReparamBasis()
+
+    def run():
+        coef = None
+        for _ in range(2):  # register() refines twice, from the first round's result
+            coef, _, _ = optimize_reparam(qa, qb, shift, basis, iterations=30, init=coef)
+        return coef
+
+    run()
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        run()
+        times.append(time.perf_counter() - t0)
+    ms = 1000 * statistics.median(times) / P
+    print(f"\nlocal reparameterisation, {P} pairs of 32x32 branch surfaces in one batch "
+          f"({basis.num_coefficients} coefficients, 2 x 30 steps), median of {repeats}")
+    print(f"  {ms:.2f} ms per pair (target < {REPARAM_TARGET_MS:g} ms): {_verdict(ms < REPARAM_TARGET_MS)}")
 
 
 def _pairs(species: str, n: int, grid):
@@ -65,32 +149,82 @@ def _pairs(species: str, n: int, grid):
     return [(generate_tree(species, 100 + 2 * i, grid=grid), generate_tree(species, 101 + 2 * i, grid=grid)) for i in range(n)]
 
 
-def _synthetic_pairs(n: int):
-    sys.path.insert(0, str(ROOT / "tests"))
+def _synthetic_pairs(n: int, amplitude: float):
+    import torch
+
     from conftest import smooth_pair
+    from treegen.registration.reparam import ReparamBasis
 
     out = []
     for i in range(n):
-        target, source, _ = smooth_pair(depth=3, children=3, seed=i, amplitude=0.02, factor=2, rotation_seed=50 + i)
-        out.append((target.to(dtype=__import__("torch").float32), source.to(dtype=__import__("torch").float32)))
+        # warps from (3, 2): the registration searches another basis, so its inverse is not simply in it
+        target, source, truth = smooth_pair(depth=3, children=3, seed=i, amplitude=amplitude, factor=2,
+                                            rotation_seed=50 + i, basis=ReparamBasis(3, 2))
+        out.append((target, source, truth))
     return out
 
 
-def _quality(pairs, label: str) -> None:
+def _truth_errors(target, source, truth, eps) -> dict:
+    """Share of source grid points whose registered counterpart is farther than ``eps`` from the true one.
+
+    Distances in units of the target scaled into the unit sphere (as the cycle
+    consistency's); a point mapped to the wrong branch counts as an error.
+    """
+    import torch
+
+    from treegen.registration import register
+    from treegen.registration.reparam import _sample
+
+    r = register(target, source)
+    H, W = source.grid_size
+    N = source.num_slots
+    u = torch.arange(H, dtype=torch.float64) / (H - 1)
+    v = torch.arange(W, dtype=torch.float64) * (2 * math.pi / W)
+    uu, vv = (x.flatten() for x in torch.meshgrid(u, v, indexing="ij"))
+    branch = torch.arange(N).repeat_interleave(H * W)
+    tb, tu, tv, ok = r.map_points(branch, uu.repeat(N), vv.repeat(N))
+    old = torch.as_tensor(truth["old_slot"])
+    right = ok & (tb == old[branch])
+    true_pts = _sample(truth["fine"].points[0][old], truth["gu"][old], truth["gv"][old], on_cells=False).reshape(-1, 3)
+    got = _sample(target.points[0][tb.clamp(min=0).reshape(N, -1)[:, 0]], tu.reshape(N, H, W), tv.reshape(N, H, W),
+                  on_cells=False).reshape(-1, 3)
+    radius = float((target.points[0] - target.points[0, 0, 0].mean(0)).norm(dim=-1).max())  # normalize(scale=True)
+    dist = (got - true_pts).norm(dim=1) / radius
+    return {e: float(((dist > e) | ~right).double().mean()) for e in eps}
+
+
+def _quality(pairs, label: str, truth: bool = False) -> None:
     from treegen.metrics.registration import EPSILONS, cycle_consistency, geodesic_lengths
 
-    cycles, ratios = [], []
-    for t1, t2 in pairs:
-        cycles.append(cycle_consistency(t1, t2)["errors"])
-        before, after = geodesic_lengths(t1, t2)
-        ratios.append(after / before)
-    print(f"\ncycle-consistency error, {label} ({len(pairs)} pairs)")
-    print(f"{'eps':>6}{'mean %':>10}{'median %':>10}{'std %':>10}")
+    cycles, before, after, truths = [], [], [], []
+    for t1, t2, *rest in pairs:
+        t1f, t2f = (t.to(dtype=__import__("torch").float32) for t in (t1, t2))
+        cycles.append(cycle_consistency(t1f, t2f))
+        b, a = geodesic_lengths(t1f, t2f)
+        before.append(b)
+        after.append(a)
+        if truth:
+            truths.append(_truth_errors(t1, t2, rest[0], EPSILONS))
+    mapped = [c["mapped"] for c in cycles]
+    print(f"\ncycle-consistency error, {label} ({len(pairs)} pairs; points mapped both ways: "
+          f"mean {100 * statistics.mean(mapped):.1f}%, min {100 * min(mapped):.1f}%)")
+    head = f"{'eps':>6}{'mapped: mean %':>16}{'median %':>10}{'all: mean %':>13}{'median %':>10}"
+    print(head + (f"{'vs truth: mean %':>18}" if truth else ""))
     for e in EPSILONS:
-        vals = [100 * c[e] for c in cycles]
-        print(f"{e:>6}{statistics.mean(vals):>10.2f}{statistics.median(vals):>10.2f}{statistics.pstdev(vals):>10.2f}")
-    print(f"geodesic length after / before registration: mean {statistics.mean(ratios):.3f}, "
-          f"median {statistics.median(ratios):.3f}, std {statistics.pstdev(ratios):.3f} (paper: 0.49)")
+        m = [100 * c["errors"][e] for c in cycles]
+        a = [100 * c["errors_all"][e] for c in cycles]
+        line = f"{e:>6}{statistics.mean(m):>16.2f}{statistics.median(m):>10.2f}{statistics.mean(a):>13.2f}{statistics.median(a):>10.2f}"
+        if truth:
+            line += f"{statistics.mean(100 * t[e] for t in truths):>18.2f}"
+        print(line)
+    if truth:
+        worst = statistics.mean(c["errors_all"][0.01] for c in cycles)
+        print(f"  target: under {100 * CYCLE_TARGET:g}% at eps = 0.01 over all points: {_verdict(worst < CYCLE_TARGET)}")
+    ratio_of_means = statistics.mean(after) / statistics.mean(before)
+    ratios = [a / b for a, b in zip(after, before)]
+    print(f"geodesic length after / before registration: {ratio_of_means:.3f} as a ratio of mean lengths "
+          f"(paper: {PAPER_RATIO}; lower: {_verdict(ratio_of_means < PAPER_RATIO)}); per pair: mean "
+          f"{statistics.mean(ratios):.3f}, median {statistics.median(ratios):.3f}, std {statistics.pstdev(ratios):.3f}")
 
 
 def _strategy_loss(pairs) -> None:
@@ -109,31 +243,38 @@ def _strategy_loss(pairs) -> None:
 
 
 def main() -> None:
+    from treegen.runtime import add_allocator_option
+
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--sizes", type=int, nargs="*", default=list(SIZES), choices=list(SIZES))
+    ap.add_argument("--repeats", type=int, default=5, help="warm timing runs per size up to 500 branches")
     ap.add_argument("--pairs", type=int, default=16)
-    ap.add_argument("--species", default="shrub", help="species of the 16 pairs of tables 2 and 3")
+    ap.add_argument("--species", default="shrub", help="species of the random pairs")
+    ap.add_argument("--amplitudes", type=float, nargs="*", default=[0.02, 0.05],
+                    help="warp amplitudes of the synthetic pairs (the tests use 0.02 and 0.05)")
+    ap.add_argument("--reparam-pairs", type=int, default=256)
     ap.add_argument("--one-size", type=int, help=argparse.SUPPRESS)
+    add_allocator_option(ap)
     args = ap.parse_args()
     if args.one_size is not None:
-        print(json.dumps(_one_size(args.one_size)))
+        print(json.dumps(_one_size(args.one_size, args.repeats, args.allocator)))
         return
-    print("registration time and peak memory (one fresh process per size, 2 threads)")
-    print(f"{'target':>8}{'branches':>14}{'strategy':>12}{'seconds':>10}{'peak GiB':>10}{'d/d0':>8}")
-    for size in args.sizes:
-        out = subprocess.run([sys.executable, __file__, "--one-size", str(size)], capture_output=True, text=True)
-        if out.returncode != 0:
-            print(f"{size:>8}  failed: {out.stderr.strip().splitlines()[-1] if out.stderr else out.returncode}")
-            continue
-        r = json.loads(out.stdout.strip().splitlines()[-1])
-        br = "/".join(map(str, r["branches"]))
-        print(f"{size:>8}{br:>14}{r['strategy']:>12}{r['seconds']:>10.2f}{r['peak_gib']:>10.2f}{r['ratio']:>8.3f}")
     import torch
 
+    from treegen.runtime import apply_allocator_option
+
+    apply_allocator_option(args)
     torch.set_num_threads(2)
+    if args.sizes:
+        _time_table(args)
+    if args.reparam_pairs:
+        _reparam_speed(args.reparam_pairs, 3)
     if args.pairs:
         _quality(_pairs(args.species, args.pairs, (32, 32)), f"random pairs of '{args.species}'")
-        _quality(_synthetic_pairs(args.pairs), "synthetic ground truth (tree vs rotated, permuted, reparameterised copy)")
+        for amplitude in args.amplitudes:
+            _quality(_synthetic_pairs(args.pairs, amplitude),
+                     f"synthetic ground truth, warp amplitude {amplitude:g} (tree vs rotated, permuted, warped copy)",
+                     truth=True)
         _strategy_loss(_pairs(args.species, args.pairs, (32, 32)))
 
 

@@ -32,7 +32,7 @@ from treegen.io.mesh import tree_to_mesh
 from treegen.io.mesh_import import load_mesh, mesh_to_tree
 from treegen.io.swc import read_swc, skeleton_to_tree, tree_paths
 from treegen.metrics import representation_error
-from treegen.runtime import tune_allocator
+from treegen.runtime import add_allocator_option, apply_allocator_option
 
 DATA = Path(__file__).resolve().parents[1] / "tests" / "data"
 NEURON = ("neuron_1734350788.obj", "neuron_1734350788.swc")
@@ -67,8 +67,10 @@ def main() -> None:
     ap.add_argument("--samples", type=int, default=20000, help="surface samples per mesh for the distance")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--quick", action="store_true", help="16x16 and 32x32 only, 5000 samples")
+    add_allocator_option(ap)
     args = ap.parse_args()
-    tune_allocator()
+    apply_allocator_option(args)
+    print(f"allocator={args.allocator}")
     grids = [(16, 16), (32, 32)] if args.quick else [(16, 16), (32, 32), (64, 64)]
     samples = 5000 if args.quick else args.samples
     warnings.simplefilter("ignore")  # missed rays are reported in the table

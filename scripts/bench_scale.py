@@ -36,7 +36,7 @@ import numpy as np
 from treegen.data.species import generate_trees
 from treegen.parallel import available_cpus, distance_matrix, get_backend, split_trees
 from treegen.registration import register
-from treegen.runtime import tune_allocator
+from treegen.runtime import add_allocator_option, apply_allocator_option
 
 MATRIX_OPTIONS = {"rotation": "none", "reparam": False}
 
@@ -80,8 +80,10 @@ def main():
     ap.add_argument("--block", type=int, default=25, help="block side of the matrix (default 25)")
     ap.add_argument("--workers", type=int, nargs="+", default=[1, 2, 4])
     ap.add_argument("--backends", nargs="+", default=["processes", "dask"], choices=["processes", "dask"])
+    add_allocator_option(ap)
     args = ap.parse_args()
-    tune_allocator()
+    apply_allocator_option(args)
+    print(f"allocator={args.allocator}")
 
     trees = generate_trees(args.species, args.n, 0, grid=tuple(args.grid))
     items = split_trees(trees)  # one tree per task, not views of the whole batch

@@ -1,8 +1,9 @@
 """Statistics benchmark: 7-step geodesics between registered trees, and the end-to-end fit of the default species.
 
-Target (2 CPU cores): a 7-step geodesic between registered trees of about
-100 branches in under 0.1 s. The fit row times ``treegen fit`` on
-``configs/shrub.yaml`` (data, Karcher mean, PCA, previews). Generation
+Targets (2 CPU cores): a 7-step geodesic between registered trees (design.md,
+issue 5; here shrubs of 37 and 100 branches) in under 0.1 s; the fit row times
+``treegen fit`` on ``configs/shrub.yaml`` (data, Karcher mean, PCA, previews)
+against the 10 minutes issue 5 allows the README's main job. Generation
 throughput is measured by ``scripts/bench_generation_pca.py``.
 """
 
@@ -14,6 +15,8 @@ from pathlib import Path
 
 import torch
 
+from treegen.runtime import add_allocator_option, apply_allocator_option
+
 ROOT = Path(__file__).resolve().parents[1]
 
 
@@ -21,14 +24,14 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--repeats", type=int, default=20)
     ap.add_argument("--no-fit", action="store_true", help="skip the end-to-end fit")
+    add_allocator_option(ap)
     args = ap.parse_args()
     from treegen.data.species import generate_tree
     from treegen.geodesic import geodesic
     from treegen.registration import register
-    from treegen.runtime import tune_allocator
-
-    tune_allocator()
+    apply_allocator_option(args)
     torch.set_num_threads(2)
+    print(f"threads=2 allocator={args.allocator}")
     a = generate_tree("shrub", 11, max_branches=100)
     b = generate_tree("shrub", 12, max_branches=100)
     layout = register(a, b, rotation="upright").layout
