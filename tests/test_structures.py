@@ -69,6 +69,15 @@ def test_indexing_slicing_and_concatenation(batch):
         batch[torch.tensor([0.0, 1.0])]
 
 
+def test_fingerprint_tells_equal_batches_from_others(batch):
+    assert batch.clone().fingerprint() == batch.fingerprint()
+    moved = batch.clone()
+    moved.points[0, 0, 0, 0, 0] += 1e-12
+    assert moved.fingerprint() != batch.fingerprint()
+    assert batch.to(torch.float32).fingerprint() != batch.fingerprint()
+    assert batch[[1, 0]].fingerprint() != batch[[0, 1]].fingerprint()
+
+
 def test_to_clone_detach(batch):
     assert batch.to(torch.float32).points.dtype == torch.float32  # a dtype first, as with tensors
     f32 = batch.to(dtype=torch.float32)

@@ -251,14 +251,7 @@ def _karcher(items, iterations, tol, max_halvings, backend, checkpoint, progress
 
 def _run_key(items: list[TreeBatch], tol: float, max_halvings: int, options: dict) -> dict:
     """What a checkpointed run depends on: the trees (in any order), the stopping rule and the registration options."""
-    digests = []
-    for t in items:
-        h = hashlib.sha256()
-        for x in (t.points, t.parent, t.s, t.mask):
-            h.update(str(x.dtype).encode())
-            h.update(x.detach().cpu().contiguous().numpy().tobytes())
-        digests.append(h.hexdigest())
-    trees = hashlib.sha256("".join(sorted(digests)).encode()).hexdigest()
+    trees = hashlib.sha256("".join(sorted(t.fingerprint() for t in items)).encode()).hexdigest()
     return {"key_trees": trees, "key_tol": float(tol), "key_max_halvings": int(max_halvings),
             "key_options": json.dumps(options, sort_keys=True, default=repr)}
 

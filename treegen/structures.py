@@ -385,6 +385,16 @@ class TreeBatch:
         points = from_tangent(t_u, t_v, parent, s, mask, origin=origin)
         return cls(points, parent, s.to(points.dtype), mask)  # checks s and the masks as any TreeBatch
 
+    def fingerprint(self) -> str:
+        """SHA-256 (hex) of the four tensors' dtypes, shapes and values: equal for equal batches on any device."""
+        import hashlib
+
+        h = hashlib.sha256()
+        for x in (self.points, self.parent, self.s, self.mask):
+            h.update(f"{x.dtype}{tuple(x.shape)}".encode())
+            h.update(x.detach().cpu().contiguous().view(torch.uint8).numpy().tobytes())  # any dtype, bfloat16 too
+        return h.hexdigest()
+
     def extent(self) -> tuple[torch.Tensor, torch.Tensor]:
         """Axis-aligned bounds of the real branches: ``(lo (B, 3), hi (B, 3))``."""
         m = self.mask[:, :, None, None, None]

@@ -130,9 +130,7 @@ def _hash_trees(trees) -> str:
                 f"trees must share one dtype and grid: trees[0] is {first[0]} on {first[1]}, "
                 f"trees[{i}] is {kind[0]} on {kind[1]}"
             )
-        for x in (t.points, t.parent, t.s, t.mask):
-            h.update(str(x.dtype).encode())
-            h.update(x.detach().cpu().contiguous().numpy().tobytes())
+        h.update(t.fingerprint().encode())
     return h.hexdigest()
 
 
