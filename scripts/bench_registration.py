@@ -27,7 +27,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import statistics
 import subprocess
 import sys
@@ -150,7 +149,6 @@ def _pairs(species: str, n: int, grid):
 
 
 def _synthetic_pairs(n: int, amplitude: float):
-    import torch
 
     from conftest import smooth_pair
     from treegen.registration.reparam import ReparamBasis
@@ -170,24 +168,10 @@ def _truth_errors(target, source, truth, eps) -> dict:
     Distances in units of the target scaled into the unit sphere (as the cycle
     consistency's); a point mapped to the wrong branch counts as an error.
     """
-    import torch
-
+    from conftest import mapped_and_true_points
     from treegen.registration import register
-    from treegen.registration.reparam import _sample
 
-    r = register(target, source)
-    H, W = source.grid_size
-    N = source.num_slots
-    u = torch.arange(H, dtype=torch.float64) / (H - 1)
-    v = torch.arange(W, dtype=torch.float64) * (2 * math.pi / W)
-    uu, vv = (x.flatten() for x in torch.meshgrid(u, v, indexing="ij"))
-    branch = torch.arange(N).repeat_interleave(H * W)
-    tb, tu, tv, ok = r.map_points(branch, uu.repeat(N), vv.repeat(N))
-    old = torch.as_tensor(truth["old_slot"])
-    right = ok & (tb == old[branch])
-    true_pts = _sample(truth["fine"].points[0][old], truth["gu"][old], truth["gv"][old], on_cells=False).reshape(-1, 3)
-    got = _sample(target.points[0][tb.clamp(min=0).reshape(N, -1)[:, 0]], tu.reshape(N, H, W), tv.reshape(N, H, W),
-                  on_cells=False).reshape(-1, 3)
+    got, true_pts, right, _ = mapped_and_true_points(target, source, truth, register(target, source))
     radius = float((target.points[0] - target.points[0, 0, 0].mean(0)).norm(dim=-1).max())  # normalize(scale=True)
     dist = (got - true_pts).norm(dim=1) / radius
     return {e: float(((dist > e) | ~right).double().mean()) for e in eps}

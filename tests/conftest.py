@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import pytest
 import torch
@@ -114,3 +116,25 @@ def smooth_pair(depth: int = 3, children: int = 3, factor: int = 4, seed: int = 
     src = treegen.normalize(src.with_points(src.points @ R.T))
     truth = {"rotation": R, "old_slot": old, "coef": coef, "shift": shift, "gu": gu, "gv": gv, "fine": fine}
     return target, src, truth
+
+
+def mapped_and_true_points(target: TreeBatch, source: TreeBatch, truth: dict, result):
+    """Every source grid point mapped by a registration ``result``, and where it truly came from on the target.
+
+    For a pair of :func:`smooth_pair`. Returns ``(got (M, 3), true (M, 3),
+    right_branch (M,) bool, mapped (M,) bool)``, ``M = N H W`` points.
+    """
+    from treegen.registration.reparam import _sample
+
+    H, W = source.grid_size
+    N = source.num_slots
+    u = torch.arange(H, dtype=torch.float64) / (H - 1)
+    v = torch.arange(W, dtype=torch.float64) * (2 * math.pi / W)
+    uu, vv = (x.flatten() for x in torch.meshgrid(u, v, indexing="ij"))
+    branch = torch.arange(N).repeat_interleave(H * W)
+    tb, tu, tv, ok = result.map_points(branch, uu.repeat(N), vv.repeat(N))
+    old = torch.as_tensor(truth["old_slot"])
+    true_pts = _sample(truth["fine"].points[0][old], truth["gu"][old], truth["gv"][old], on_cells=False).reshape(-1, 3)
+    got = _sample(target.points[0][tb.clamp(min=0).reshape(N, -1)[:, 0]], tu.reshape(N, H, W), tv.reshape(N, H, W),
+                  on_cells=False).reshape(-1, 3)
+    return got, true_pts, ok & (tb == old[branch]), ok

@@ -6,11 +6,11 @@ import torch
 
 import treegen
 from treegen import TreeBatch
-from treegen.registration.reparam import ReparamBasis, _sample, jacobian_det, optimize_reparam
+from treegen.registration.reparam import ReparamBasis, jacobian_det, optimize_reparam
 from treegen.registration.register import Weights, matching_energy, register, register_pairs
 from treegen.registration.tree import Tree, match_exhaustive, match_pruned
 
-from conftest import make_batch, permute_siblings, smooth_pair
+from conftest import make_batch, mapped_and_true_points, permute_siblings, smooth_pair
 
 
 @pytest.fixture(scope="module")
@@ -44,20 +44,8 @@ def test_a_rotated_permuted_reparameterised_copy_registers_back(pair):
 
 def test_mapped_points_land_on_their_true_counterparts(pair):
     target, source, truth, r = pair
-    H, W = source.grid_size
-    N = source.num_slots
-    u = torch.arange(H, dtype=torch.float64) / (H - 1)
-    v = torch.arange(W, dtype=torch.float64) * (2 * math.pi / W)
-    uu, vv = (x.flatten() for x in torch.meshgrid(u, v, indexing="ij"))
-    branch = torch.arange(N).repeat_interleave(H * W)
-    tb, tu, tv, ok = r.map_points(branch, uu.repeat(N), vv.repeat(N))
-    assert ok.all()
-    old = torch.as_tensor(truth["old_slot"])
-    assert torch.equal(tb, old[branch])
-    # where each source grid point really came from on the target branch
-    gu, gv = truth["gu"][old], truth["gv"][old]  # (N, H, W) parameters on the original branches
-    true_pts = _sample(truth["fine"].points[0][old], gu, gv, on_cells=False).reshape(-1, 3)
-    got = _sample(target.points[0][tb.reshape(N, -1)[:, 0]], tu.reshape(N, H, W), tv.reshape(N, H, W), on_cells=False).reshape(-1, 3)
+    got, true_pts, right_branch, mapped = mapped_and_true_points(target, source, truth, r)
+    assert mapped.all() and right_branch.all()
     lo, hi = target.extent()
     size = float((hi - lo).norm())
     assert float((got - true_pts).norm(dim=1).max()) < 0.01 * size
