@@ -72,6 +72,9 @@ def test_an_interrupted_mean_resumes_with_the_same_result(copies, tmp_path):
         karcher_mean(items, iterations=3, tol=1e-3, progress=False, checkpoint=ck)
     with pytest.raises(ValueError, match=r"another run \(options differs"):
         karcher_mean(items, iterations=3, tol=0.0, progress=False, checkpoint=ck, lambda_p=2.0)
+    # the same run spelled otherwise (a default given, an int for a float): resumed, nothing run again
+    same = karcher_mean(items, iterations=3, tol=0.0, progress=False, checkpoint=ck, lambda_m=1, rotation="so3")
+    assert same.energies == resumed.energies
 
 
 def test_a_converged_checkpoint_returns_at_once(copies, tmp_path):

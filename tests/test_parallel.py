@@ -140,7 +140,8 @@ def test_map_errors_and_configs():
     with get_backend({"name": "inprocess"}) as backend:
         with pytest.raises(ValueError, match="math domain error") as info:
             backend.map(math.sqrt, [4.0, 1.0, -1.0, 9.0], chunksize=2)
-        assert info.value.__notes__ == ["treegen: raised by sqrt on item 2 of the map"]
+        if sys.version_info >= (3, 11):  # exception notes
+            assert info.value.__notes__ == ["treegen: raised by sqrt on item 2 of the map"]
         with pytest.raises(ValueError, match="chunksize must be an integer >= 1, got 0"):
             backend.map(math.sqrt, [1.0], chunksize=0)
         with pytest.raises(TypeError, match="fn must be a callable"):
@@ -299,7 +300,7 @@ def test_resume_refuses_other_trees_of_the_same_count(tmp_path):
     save(files / "t1.npz", generate_tree("herb", 100, grid=(8, 8), max_branches=3))  # same name, other tree
     with pytest.raises(ValueError, match=r"records another computation \(source"):
         distance_matrix(TreeFolderDataset(files), tmp_path / "f.npy", block=2, progress=False, rotation="none", reparam=False)
-    with pytest.raises(ValueError, match=r"trees must share one dtype and grid: trees\[0\] is torch.float32"):
+    with pytest.raises(ValueError, match=r"trees must share one dtype and grid: trees\[0\] is torch.float32 with grid \(8, 8\)"):
         distance_matrix([small_trees(1)[0], small_trees(1)[0].to(dtype=torch.float64)], tmp_path / "m.npy")
 
 
@@ -417,6 +418,10 @@ def test_checkpoint_falls_back_to_the_step_before_and_survives_a_killed_resave(t
     step, state = ck.load_latest()
     assert step == 2 and not aside.exists()
     _assert_state_equal(state, _state(2))
+    pointer = json.loads((ck.folder / "latest").read_text())
+    (ck.folder / "latest").write_text(json.dumps({**pointer, "history": []}))
+    with pytest.raises(CheckpointError, match=r"latest:1: history must be a list of step folders"):
+        ck.load_latest()
 
 
 

@@ -70,6 +70,10 @@ def test_a_failed_refit_leaves_the_last_complete_run(tmp_path, monkeypatch):
     assert (run / "model.npz").read_bytes() != before["model.npz"]
     assert load_config(run / "config.yaml")["data"]["seed"] == 4
     assert not [p for p in run.iterdir() if p.name.startswith(".")]
+    (run / "previews").mkdir()
+    (run / "previews" / "mean.png").write_bytes(b"an older run's preview")
+    run_fit(other, progress=False)  # render: false writes no previews, and keeps none of an older run
+    assert not (run / "previews").exists()
 
 
 def test_a_refit_on_a_changed_folder_starts_afresh(tmp_path):

@@ -48,7 +48,7 @@ def test_indexing_slicing_and_concatenation(batch):
     assert torch.equal(batch[[True, False, True]].points, batch.points[[0, 2]])  # a mask, not the ints 1, 0, 1
     for same in (np.int64(1), torch.tensor(1)):  # numpy and 0-d tensor ints act as ints
         assert torch.equal(batch[same].points, batch.points[1:2])
-    assert batch[[]].batch_size == 0
+    assert batch[[]].batch_size == 0 and batch[np.array([])].batch_size == 0
     small = make_batch(1, seed=5, nulls=False)
     joined = TreeBatch.cat([small, batch])
     assert joined.batch_size == 1 + batch.batch_size
@@ -136,7 +136,7 @@ def _valid():
         (lambda p, par, s, m: (p[:, :, :2], par, s, m), r"grid must be at least 3x3 .* got 2x6"),
         (lambda p, par, s, m: (p[:, :, :, :2], par, s, m), r"grid must be at least 3x3 .* got 5x2"),
         (lambda p, par, s, m: (p, torch.tensor([[-1, -1, 0]]), s, m), r"tree 0 must have exactly one real root branch .* got 2"),
-        (lambda p, par, s, m: (p, par, torch.tensor([[0.5, 0.3, 0.2]]), m), r"the root has s = 0 .* got s\[0, 0\] = 0.5"),
+        (lambda p, par, s, m: (p, par, torch.tensor([[0.5, 0.3, 0.2]]), m), r"s of the root branch must be 0 .* got s\[0, 0\] = 0.5"),
         (lambda p, par, s, m: (p, par, s, torch.tensor([[True, True, False]])),
          r"null branches are stored as zeros, got non-zero points in null slot 2 of tree 0"),
     ],

@@ -251,9 +251,18 @@ def _karcher(items, iterations, tol, max_halvings, backend, checkpoint, progress
 
 def _run_key(items: list[TreeBatch], tol: float, max_halvings: int, options: dict) -> dict:
     """What a checkpointed run depends on: the trees (in any order), the stopping rule and the registration options."""
-    trees = hashlib.sha256("".join(sorted(t.fingerprint() for t in items)).encode()).hexdigest()
+    import inspect
+
+    from .registration import register_pairs
+
+    # the same run however it is spelled: padded or compact trees, defaults given or not, 1 or 1.0
+    trees = hashlib.sha256("".join(sorted(_compact(t).fingerprint() for t in items)).encode()).hexdigest()
+    bound = inspect.signature(register_pairs).bind([], [], **options)
+    bound.apply_defaults()
+    settled = {k: float(v) if isinstance(v, (int, float)) and not isinstance(v, bool) else v
+               for k, v in bound.arguments.items() if k not in ("targets", "sources")}
     return {"key_trees": trees, "key_tol": float(tol), "key_max_halvings": int(max_halvings),
-            "key_options": json.dumps(options, sort_keys=True, default=repr)}
+            "key_options": json.dumps(settled, sort_keys=True, default=repr)}
 
 
 def _check_run_key(checkpoint, saved: dict, key: dict) -> None:

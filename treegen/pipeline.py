@@ -184,8 +184,22 @@ def run_fit(cfg: dict, out: Path | None = None, progress: bool = True) -> dict:
     return summary
 
 
+_RUN_OUTPUTS = ("config.yaml", "model.npz", "mean.npz", "registered.npz", "previews", "tensorboard")
+
+
 def _publish(stage: Path, out: Path) -> None:
-    """Move every file and folder of ``stage`` into ``out``, replacing what is there."""
+    """Move every file and folder of ``stage`` into ``out``, replacing what is there.
+
+    Outputs of an earlier fit that this one did not write (previews, with
+    ``render: false``) are removed, so the folder holds one run's files.
+    """
+    for name in _RUN_OUTPUTS:
+        old = out / name
+        if not (stage / name).exists() and (old.exists() or old.is_symlink()):
+            if old.is_dir() and not old.is_symlink():
+                old.rename(stage / f".old-{name}")  # removed with the stage
+            else:
+                old.unlink()
     for item in sorted(stage.iterdir()):
         if item.name.startswith(".old-"):
             continue

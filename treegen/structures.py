@@ -139,9 +139,10 @@ class TreeBatch:
         root_s = mask & (parent == -1) & (s != 0)
         if bool(root_s.any()):
             b, k = torch.nonzero(root_s)[0].tolist()
-            raise ValueError(f"the root has s = 0 (it hangs from nothing), got s[{b}, {k}] = {float(s[b, k])}")
-        if not bool(mask.all()) and bool(p[~mask].any()):
-            b, k = torch.nonzero(~mask & p.flatten(2).ne(0).any(-1))[0].tolist()
+            raise ValueError(f"s of the root branch must be 0 (it hangs from nothing), got s[{b}, {k}] = {float(s[b, k])}")
+        nonzero_null = ~mask & p.abs().amax(dim=(2, 3, 4)).ne(0) if not bool(mask.all()) else None
+        if nonzero_null is not None and bool(nonzero_null.any()):
+            b, k = torch.nonzero(nonzero_null)[0].tolist()
             raise ValueError(f"null branches are stored as zeros, got non-zero points in null slot {k} of tree {b}")
 
     # -------------------------------------------------------------- properties
@@ -259,7 +260,7 @@ class TreeBatch:
                 raise IndexError(f"tree index {index} out of range for a batch of {B}")
             index = slice(index, index + 1 if index != -1 else None)
         elif isinstance(index, (list, tuple, np.ndarray, torch.Tensor)):
-            empty = isinstance(index, (list, tuple)) and len(index) == 0
+            empty = len(index) == 0 if not isinstance(index, torch.Tensor) else index.numel() == 0 and index.dtype != torch.bool
             index = torch.as_tensor(index, dtype=torch.int64 if empty else None, device=self.device)
             if index.dtype == torch.bool:
                 if index.shape != (B,):

@@ -199,6 +199,8 @@ def _placement_shift(
 
 def _check_structure(lead: tuple, parent: torch.Tensor, s: torch.Tensor, mask: torch.Tensor | None) -> None:
     """``parent``, ``s`` and ``mask`` of branches with leading shape ``lead = (..., N)``, or a ValueError."""
+    if len(lead) == 0:
+        raise ValueError("the fields must have a branch dimension: (..., N, H-1, W, 3) and (..., N, H, W, 3)")
     for name, value, dtype in (("parent", parent, torch.int64), ("s", s, None), ("mask", mask, torch.bool)):
         if value is None:
             continue
@@ -212,7 +214,7 @@ def _check_structure(lead: tuple, parent: torch.Tensor, s: torch.Tensor, mask: t
         where = torch.nonzero(bad)[0].tolist()
         raise ValueError(
             f"parent{where} = {int(parent[tuple(where)])} is invalid: a parent must be -1 (root) "
-            f"or a slot before its child"
+            f"or a slot before its child, i.e. in [-1, {where[-1] - 1}]"
         )
 
 

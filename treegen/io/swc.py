@@ -245,7 +245,7 @@ def read_swc(path, *, forest: str = "error") -> Skeleton:
         for c in (0, 1, 6):
             if not math.isfinite(vals[c]) or vals[c] != int(vals[c]) or abs(vals[c]) >= 2**53:
                 raise SWCError(
-                    f"{path}:{lines[k]}: column {c + 1} ({names[c]}) must be an integer of at most 2^53, got {fields[c]!r}"
+                    f"{path}:{lines[k]}: column {c + 1} ({names[c]}) must be an integer below 2^53, got {fields[c]!r}"
                 )
         ids[k], types[k], parent_ids[k] = int(vals[0]), int(vals[1]), int(vals[6])
         xyzr[k] = vals[2:6]

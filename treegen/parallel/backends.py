@@ -106,7 +106,8 @@ def _run_chunk(fn: Callable, chunk: list, start: int = 0) -> list:
             try:
                 out.append(fn(item))
             except Exception as exc:
-                exc.add_note(f"treegen: raised by {getattr(fn, '__name__', fn)!s:.60} on item {start + k} of the map")
+                if hasattr(exc, "add_note"):  # Python 3.11+
+                    exc.add_note(f"treegen: raised by {getattr(fn, '__name__', fn)!s:.60} on item {start + k} of the map")
                 raise
     return out
 

@@ -223,7 +223,12 @@ class Checkpoint:
             raise CheckpointError(f"{self._pointer}:{exc.lineno}: not valid JSON ({exc.msg})") from exc
         if not isinstance(pointer, dict) or pointer.get("format") != FORMAT or not _STEP.match(str(pointer.get("folder"))):
             raise CheckpointError(f"{self._pointer}:1: not a treegen checkpoint pointer")
-        pointer.setdefault("history", [pointer["folder"]])
+        history = pointer.setdefault("history", [pointer["folder"]])
+        if not isinstance(history, list) or not history or history[0] != pointer["folder"] \
+                or not all(_STEP.match(str(h)) for h in history):
+            raise CheckpointError(
+                f"{self._pointer}:1: history must be a list of step folders starting with {pointer['folder']!r}, got {history!r:.120}"
+            )
         return pointer
 
     def steps(self) -> list[int]:

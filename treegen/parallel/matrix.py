@@ -74,8 +74,7 @@ class _Source:
             self.n = len(trees)
             h = hashlib.sha256()
             for path, count in zip(trees.files, trees.counts):  # the contents: a rewritten file is other trees
-                with open(path, "rb") as f:
-                    digest = hashlib.file_digest(f, "sha256").hexdigest()
+                digest = _file_sha256(path)
                 h.update(f"{path.relative_to(trees.folder)}\0{count}\0{digest}\0".encode())
             h.update(f"{trees.dtype}\0{trees.compact}".encode())
             self.fingerprint = f"files:{h.hexdigest()}"
@@ -117,6 +116,14 @@ class _Source:
         return t
 
 
+def _file_sha256(path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for chunk in iter(lambda: f.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()
+
+
 def _hash_trees(trees) -> str:
     """SHA-256 of the trees' tensors and dtypes, in order; refuses a collection of mixed dtypes or grids."""
     h = hashlib.sha256()
@@ -127,8 +134,8 @@ def _hash_trees(trees) -> str:
             first = kind
         elif kind != first:
             raise ValueError(
-                f"trees must share one dtype and grid: trees[0] is {first[0]} on {first[1]}, "
-                f"trees[{i}] is {kind[0]} on {kind[1]}"
+                f"trees must share one dtype and grid: trees[0] is {first[0]} with grid {first[1]}, "
+                f"trees[{i}] is {kind[0]} with grid {kind[1]}"
             )
         h.update(t.fingerprint().encode())
     return h.hexdigest()
