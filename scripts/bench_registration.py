@@ -4,8 +4,9 @@ Prints:
 
 1. seconds and peak memory (resident set, a fresh process per size) to
    register pairs of generated trees of about 50, 500, 5,000 and 15,000
-   branches: the median of ``--repeats`` warm calls up to 500 branches, one
-   cold call above (say so in the table). Targets on 2 CPU cores: 50
+   branches: up to 500 branches the median of ``--repeats`` calls less the
+   first (which builds the basis tables), one cold call above (the table
+   says which). Targets on 2 CPU cores: 50
    branches under 0.5 s, 15,000 under 60 s and 8 GiB;
 2. one 32x32 surface pair's local reparameterisation, amortised over a
    batch of pairs (target: under 10 ms);
