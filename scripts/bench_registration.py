@@ -152,6 +152,7 @@ def _pairs(species: str, n: int, grid):
 def _synthetic_pairs(n: int, amplitude: float):
 
     from conftest import smooth_pair
+
     from treegen.registration.reparam import ReparamBasis
 
     out = []
@@ -170,6 +171,7 @@ def _truth_errors(target, source, truth, eps) -> dict:
     consistency's); a point mapped to the wrong branch counts as an error.
     """
     from conftest import mapped_and_true_points
+
     from treegen.registration import register
 
     got, true_pts, right, _ = mapped_and_true_points(target, source, truth, register(target, source))
@@ -179,7 +181,11 @@ def _truth_errors(target, source, truth, eps) -> dict:
 
 
 def _quality(pairs, label: str, truth: bool = False) -> None:
-    from treegen.metrics.registration import EPSILONS, cycle_consistency, geodesic_lengths
+    from treegen.metrics.registration import (
+        EPSILONS,
+        cycle_consistency,
+        geodesic_lengths,
+    )
 
     cycles, before, after, truths = [], [], [], []
     for t1, t2, *rest in pairs:

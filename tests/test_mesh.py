@@ -11,7 +11,13 @@ import trimesh
 
 import treegen
 from treegen import TreeBatch
-from treegen.io.mesh import Z_UP_TO_Y_UP, branch_colors, export_mesh, grid_faces, tree_to_mesh
+from treegen.io.mesh import (
+    Z_UP_TO_Y_UP,
+    branch_colors,
+    export_mesh,
+    grid_faces,
+    tree_to_mesh,
+)
 
 GRID = (8, 6)  # small and H != W, so a swapped axis would show
 

@@ -312,7 +312,8 @@ def test_a_second_writer_is_refused_while_the_first_works(tmp_path):
         code = ("import sys, treegen; from treegen.parallel import distance_matrix; "
                 "from treegen.data.species import generate_trees; "
                 "distance_matrix(generate_trees('herb', 2, 0, grid=(8, 8), max_branches=4), sys.argv[1], progress=False)")
-        res = subprocess.run([sys.executable, "-c", code, str(tmp_path / "d.npy")], capture_output=True, text=True)
+        res = subprocess.run([sys.executable, "-c", code, str(tmp_path / "d.npy")], capture_output=True, text=True,
+                             check=False)
         assert res.returncode != 0 and "d.npy.lock: this distance matrix is being written by another process" in res.stderr
     assert not (tmp_path / "d.npy").exists()
     distance_matrix(trees, tmp_path / "d.npy", progress=False)  # released: works

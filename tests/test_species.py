@@ -8,7 +8,6 @@ import torch
 
 from treegen import TreeBatch
 from treegen import geometry as G
-from treegen.datasets import SpeciesDataset
 from treegen.data import (
     SPECIES,
     LeafParams,
@@ -19,6 +18,7 @@ from treegen.data import (
     list_species,
     tree_seed,
 )
+from treegen.datasets import SpeciesDataset
 
 NAMES = [n for n in list_species() if n != "benchmark"]
 GRID = (10, 12)

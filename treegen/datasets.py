@@ -21,7 +21,13 @@ import numpy as np
 import torch
 from torch.utils.data import Dataset
 
-from .data.species import SpeciesParams, check_options, generate_tree, get_species, tree_seed
+from .data.species import (
+    SpeciesParams,
+    check_options,
+    generate_tree,
+    get_species,
+    tree_seed,
+)
 from .io.trees import TreeFileError, load
 from .structures import TreeBatch
 

@@ -233,7 +233,8 @@ def _fit_into(cfg: dict, out: Path, stage: Path, progress: bool) -> dict:
 
         key = {k: cfg[k] for k in ("data", "grid", "weights", "registration", "karcher")}
         digest = hashlib.sha256(json.dumps(key, sort_keys=True).encode()).hexdigest()[:16]
-        run = dict(iterations=cfg["karcher"]["iterations"], tol=cfg["karcher"]["tol"], backend=backend, progress=progress)
+        run = {"iterations": cfg["karcher"]["iterations"], "tol": cfg["karcher"]["tol"], "backend": backend,
+               "progress": progress}
         folder = out / "checkpoint" / digest
         try:
             km = karcher_mean(trees, checkpoint=folder, **run, **reg)

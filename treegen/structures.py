@@ -248,10 +248,9 @@ class TreeBatch:
         Every result keeps the batch dimension (``batch[0]`` is a batch of one tree).
         """
         B = self.batch_size
-        if isinstance(index, torch.Tensor) and index.dim() == 0 and not index.is_floating_point() \
-                and index.dtype != torch.bool:
-            index = int(index)
-        elif isinstance(index, np.integer):
+        integer_tensor = isinstance(index, torch.Tensor) and index.dim() == 0 and not index.is_floating_point() \
+            and index.dtype != torch.bool
+        if integer_tensor or isinstance(index, np.integer):  # one tree, as an int would select
             index = int(index)
         if isinstance(index, bool):
             raise TypeError("TreeBatch index must be int, slice, list or tensor, got bool (use a bool tensor as a mask)")
