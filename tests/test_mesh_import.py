@@ -141,8 +141,13 @@ def test_a_skeleton_that_leaves_the_mesh_is_an_error_or_a_warning_with_the_count
     mesh = tree_to_mesh(truth)
     skel = tree_to_skeleton(truth)
     away = Skeleton.from_arrays(skel.xyz + [5.0, 0, 0], skel.radius, skel.parent)
-    with pytest.raises(MeshImportError, match=r"the skeleton leaves the mesh: (\d+) of \1 rays \(100%\) found no surface"):
+    with pytest.raises(MeshImportError, match=r"the mesh and the skeleton do not fit: the surface lies a median [\d.]+ skeleton radii"):
         mesh_to_tree(mesh, away, grid=(16, 16), recenter=False)
+    branching = treegen.example_tree(grid=(24, 24), dtype=torch.float64)
+    scaled = tree_to_mesh(branching)
+    scaled.apply_scale(8.0)  # a mesh in other units than its skeleton, the root at the origin
+    with pytest.raises(MeshImportError, match=r"do not fit: the surface lies a median [\d.]+ skeleton radii"):
+        mesh_to_tree(scaled, tree_to_skeleton(branching), grid=(16, 16))
     # the last third of the skeleton sticks out of the tube's end
     xyz = skel.xyz.copy()
     tail = np.arange(len(xyz)) > 0.6 * len(xyz)
@@ -286,7 +291,7 @@ def test_cli_convert_round_trips_and_writes_nothing_on_failure(tmp_path, capsys)
     far_swc = write_swc(tmp_path / "far.swc", far)
     bad = tmp_path / "bad.npz"
     assert main(["convert", str(mesh_path), "--skeleton", str(far_swc), "--out", str(bad)]) == 2
-    assert "the skeleton leaves the mesh" in capsys.readouterr().err
+    assert "far.swc do not fit: the surface lies a median" in capsys.readouterr().err
     assert main(["convert", str(mesh_path), "--out", str(bad)]) == 2
     assert "give its skeleton with --skeleton SWC, or --parts" in capsys.readouterr().err
     assert main(["convert", str(swc), "--representation", "surface", "--out", str(bad)]) == 2

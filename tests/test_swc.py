@@ -54,6 +54,10 @@ def test_reads_comments_tabs_unsorted_ids_and_type_codes(tmp_path):
     assert skel.lines.tolist() == [4, 5, 6, 7, 8]
     assert skel.root == 0
     assert skel.num_children().tolist() == [2, 1, 1, 0, 0]
+    # the same file saved by Windows tools: a byte-order mark and CRLF line ends
+    (tmp_path / "windows.swc").write_bytes(b"\xef\xbb\xbf" + GOOD.replace("\n", "\r\n").encode())
+    again = read_swc(tmp_path / "windows.swc")
+    assert again.ids.tolist() == skel.ids.tolist() and np.array_equal(again.xyz, skel.xyz)
 
 
 def test_parent_may_come_after_its_child(tmp_path):

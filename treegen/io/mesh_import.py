@@ -662,6 +662,7 @@ def mesh_to_tree(
     """
     t0 = time.perf_counter()
     H, W = _check_grid(grid)
+    names = [str(x) if isinstance(x, (str, Path)) else f"the {what}" for x, what in ((mesh, "mesh"), (skeleton, "skeleton"))]
     mesh = load_mesh(mesh)
     paths = as_paths(skeleton, hierarchy=hierarchy, min_branch_nodes=min_branch_nodes, soma=soma, forest=forest)
     axis, r_skel, s = resample_branches(paths, H, smooth=smooth)
@@ -673,6 +674,7 @@ def mesh_to_tree(
     # (the distance may raise it at most to 3 skeleton radii: a skeleton far from its mesh stays far)
     typical = np.median(r_skel, axis=1, keepdims=True)
     near = np.median(d_near, axis=1, keepdims=True)
+    _check_units(d_near, r_skel, *names)
     r_ref = np.maximum(r_skel, np.where(typical > 0, np.minimum(near, 3.0 * typical), near))
     r_ref = np.maximum(r_ref, 1e-6 * float(mesh.scale))
     r_search = np.maximum(r_ref, d_near)
@@ -687,6 +689,22 @@ def mesh_to_tree(
             bar.close()
     extra = {"recentered_rings": int(moved.sum())}
     return _finish(r, status, origin, frames, r_skel, paths.parent, s, (H, W), dtype, t0, paths.dropped, "mesh+skeleton", attach=attach, extra=extra)
+
+
+def _check_units(d_near: np.ndarray, r_skel: np.ndarray, mesh_name: str, skeleton_name: str) -> None:
+    """Refuse a mesh and skeleton in different units or places: the surface should lie about a skeleton radius off the axis.
+
+    (Matching units give medians of 0.4-1 here; a factor of 8 between them, about 19.)
+    """
+    has_radius = r_skel > 0
+    if not has_radius.any():
+        return  # a skeleton without radii says nothing about its units
+    ratio = float(np.median(d_near[has_radius] / r_skel[has_radius]))
+    if not 0.2 <= ratio <= 5.0:
+        raise MeshImportError(
+            f"{mesh_name} and {skeleton_name} do not fit: the surface lies a median {ratio:.3g} skeleton radii "
+            "from the axis (about 1 expected); check that they share coordinates and units"
+        )
 
 
 def _face_parts(mesh) -> np.ndarray:

@@ -209,7 +209,7 @@ def read_swc(path, *, forest: str = "error") -> Skeleton:
     if not path.is_file():
         raise FileNotFoundError(f"{path}: no such SWC file")
     try:
-        text = path.read_text(encoding="utf-8", errors="replace")
+        text = path.read_text(encoding="utf-8-sig", errors="replace")
     except OSError as exc:
         raise SWCError(f"{path}: cannot read ({exc})") from exc
     rows, lines = [], []
