@@ -254,7 +254,7 @@ def test_real_neuron_converts_and_beats_the_baseline():
         warnings.simplefilter("ignore")  # the decimated mesh misses part of the thin skeleton
         tree, report = mesh_to_tree(mesh, skel, grid=(16, 16))
     assert isinstance(tree, TreeBatch) and tree.num_slots > 300
-    assert report.missed.sum() < 0.5 * report.rays
+    assert report.missed.sum() < 0.25 * report.rays  # 17% here (the import refuses at 50%)
     assert attached_exactly(tree) < 1e-6 * float(np.linalg.norm(mesh.extents))
     ours = representation_error(mesh, tree, samples=4000)
     base = representation_error(mesh, skeleton_to_tree(skel, grid=(16, 16)), samples=4000)
@@ -278,7 +278,7 @@ def test_cli_convert_round_trips_and_writes_nothing_on_failure(tmp_path, capsys)
     out2 = tmp_path / "surface.npz"
     assert main(["convert", str(mesh_path), "--skeleton", str(swc), "--out", str(out2), "--grid", "16", "16", "--error", "--json"]) == 0
     payload = json.loads(capsys.readouterr().out)
-    assert payload["branches"] == treegen.load(out2).num_slots
+    assert payload["branches"] == treegen.load(out2).num_slots == 3  # the Y's stem and two arms
     assert payload["rays"]["rays"] == payload["branches"] * 256
     assert 0 <= payload["error"]["mean"] < 0.01
 
