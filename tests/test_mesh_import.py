@@ -261,6 +261,18 @@ def test_real_neuron_converts_and_beats_the_baseline():
     assert ours["mean"] < base["mean"]
 
 
+def test_the_order_of_the_faces_does_not_matter():
+    # rays through shared edges and vertices meet several faces at one point: counted once, ties sorted by kind
+    mesh = trimesh.load(NEURON_MESH, process=False)
+    shuffled = trimesh.Trimesh(mesh.vertices, mesh.faces[np.random.default_rng(0).permutation(len(mesh.faces))], process=False)
+    skel = read_swc(NEURON_SWC)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        a, _ = mesh_to_tree(mesh, skel, grid=(16, 16))
+        b, _ = mesh_to_tree(shuffled, skel, grid=(16, 16))
+    assert torch.equal(a.points, b.points)
+
+
 def test_cli_convert_round_trips_and_writes_nothing_on_failure(tmp_path, capsys):
     truth = y_tree(H=32, W=32)
     mesh_path = tmp_path / "y.ply"

@@ -694,13 +694,16 @@ def mesh_to_tree(
 def _check_units(d_near: np.ndarray, r_skel: np.ndarray, mesh_name: str, skeleton_name: str) -> None:
     """Refuse a mesh and skeleton in different units or places: the surface should lie about a skeleton radius off the axis.
 
-    (Matching units give medians of 0.4-1 here; a factor of 8 between them, about 19.)
+    Matching units give medians of 0.4-1 on tubes and a neuron, a factor of 2
+    or more between the units 15 and above. Only "too far" is refused: flat
+    parts (leaf blades, whose radius is their half-width) bring the surface
+    much nearer than the radius (a herb: 0.15).
     """
     has_radius = r_skel > 0
     if not has_radius.any():
         return  # a skeleton without radii says nothing about its units
     ratio = float(np.median(d_near[has_radius] / r_skel[has_radius]))
-    if not 0.2 <= ratio <= 5.0:
+    if ratio > 5.0:
         raise MeshImportError(
             f"{mesh_name} and {skeleton_name} do not fit: the surface lies a median {ratio:.3g} skeleton radii "
             "from the axis (about 1 expected); check that they share coordinates and units"

@@ -235,9 +235,16 @@ def cast_rings(
             progress(n)
     parts = [np.concatenate(x) for x in zip(*out)] if out else [np.zeros(0)] * 5
     ring, ray, t, face, exiting = parts
-    order = np.lexsort((t, ray, ring))
+    # a ray through a shared edge or vertex meets each of its faces at exactly the same distance (cut
+    # points are computed from edges in canonical vertex order): count such a point once per crossing
+    # kind, and sort ties by kind, so that the order of the faces cannot change the result
+    order = np.lexsort((exiting, t, ray, ring))
+    ring, ray, t, face, exiting = (x[order] for x in (ring, ray, t, face, exiting))
+    dup = np.zeros(len(t), bool)
+    dup[1:] = (ring[1:] == ring[:-1]) & (ray[1:] == ray[:-1]) & (t[1:] == t[:-1]) & (exiting[1:] == exiting[:-1])
+    keep = ~dup
     return RingHits(
-        ring[order].astype(np.int64), ray[order].astype(np.int64), t[order], face[order].astype(np.int64), exiting[order].astype(bool)
+        ring[keep].astype(np.int64), ray[keep].astype(np.int64), t[keep], face[keep].astype(np.int64), exiting[keep].astype(bool)
     )
 
 
