@@ -261,6 +261,11 @@ def test_real_neuron_converts_and_beats_the_baseline():
     assert ours["mean"] < base["mean"]
 
 
+def test_a_mesh_whose_parts_are_not_tubes_is_refused_by_name():
+    with pytest.raises(MeshImportError, match=r"neuron_1734350788\.obj: the axes fitted to the parts leave them: \d+ of"):
+        parts_to_tree(NEURON_MESH, grid=(16, 16))
+
+
 def test_the_order_of_the_faces_does_not_matter():
     # rays through shared edges and vertices meet several faces at one point: counted once, ties sorted by kind
     mesh = trimesh.load(NEURON_MESH, process=False)

@@ -561,16 +561,17 @@ def _attach_weights(valid: np.ndarray, attach: str) -> np.ndarray | None:
     return 0.5 * (1.0 + np.cos(np.pi * x))
 
 
-def _finish(r, status, origin, frames, fallback, parent, s, grid, dtype, t0, dropped, source, warn_missing=True, extra=None, attach="blend"):
+def _finish(r, status, origin, frames, fallback, parent, s, grid, dtype, t0, dropped, source, warn_missing=True, extra=None,
+            attach="blend", names=""):
     R, H, W = r.shape
     valid = status == 0
     n_missed = int((status == 1).sum())
     total = r.size
     if n_missed > MAX_MISSED * total:
-        raise MeshImportError(
-            f"the skeleton leaves the mesh: {n_missed} of {total} rays ({100.0 * n_missed / total:.0f}%) found no "
-            "surface around the axis; check that mesh and skeleton share coordinates and units"
-        )
+        share = f"{n_missed} of {total} rays ({100.0 * n_missed / total:.0f}%) found no surface around the axis"
+        if source == "parts":
+            raise MeshImportError(f"{names}: the axes fitted to the parts leave them: {share}; are the parts tubes?")
+        raise MeshImportError(f"{names}: the skeleton leaves the mesh: {share}; check that they share coordinates and units")
     r, filled_ring, filled_u, skel = _fill(r, valid, fallback)
     _, N1, N2 = frames
     pts = origin[:, :, None, :] + r[..., None] * ring_directions(N1, N2, W)
@@ -688,7 +689,8 @@ def mesh_to_tree(
         if bar is not None:
             bar.close()
     extra = {"recentered_rings": int(moved.sum())}
-    return _finish(r, status, origin, frames, r_skel, paths.parent, s, (H, W), dtype, t0, paths.dropped, "mesh+skeleton", attach=attach, extra=extra)
+    return _finish(r, status, origin, frames, r_skel, paths.parent, s, (H, W), dtype, t0, paths.dropped, "mesh+skeleton",
+                   attach=attach, extra=extra, names=" and ".join(names))
 
 
 def _check_units(d_near: np.ndarray, r_skel: np.ndarray, mesh_name: str, skeleton_name: str) -> None:
@@ -1085,4 +1087,5 @@ def parts_to_tree(
         if bar is not None:
             bar.close()
     extra = {"parts": P, "part_of_branch": order.tolist()}
-    return _finish(r, status, origin, frames, r_h, par_slot, s, (H, W), dtype, t0, 0, "parts", extra=extra)
+    name = str(mesh_or_scene) if isinstance(mesh_or_scene, (str, Path)) else "the mesh"
+    return _finish(r, status, origin, frames, r_h, par_slot, s, (H, W), dtype, t0, 0, "parts", extra=extra, names=name)
