@@ -208,6 +208,8 @@ def test_inverse_and_placement_reject_bad_structure(batch):
             G.place_branches(batch.points, args["parent"], args["s"], args["mask"])
     with pytest.raises(ValueError, match=r"s must lie in \[0, 1\]"):
         treegen.TreeBatch.from_tangent(t_u, t_v, parent, s + 5, mask)
+    with pytest.raises(ValueError, match=r"must have a branch dimension.*got parent of shape \(\)"):
+        treegen.from_tangent(t_u[0, 0], t_v[0, 0], parent[0, 0], s[0, 0])
 
 
 @pytest.mark.parametrize("fn", [G.srnf, G.tangent])

@@ -68,6 +68,10 @@ def _merge(base: dict, extra: dict, where: str, source: str) -> dict:
     return out
 
 
+def _finite_nonnegative(value) -> bool:
+    return not isinstance(value, bool) and isinstance(value, (int, float)) and 0 <= value < float("inf")
+
+
 def validate_config(cfg: dict, source: str = "config") -> dict:
     """Fill defaults and check every value; raises ``ValueError`` naming the key."""
     cfg = _merge(DEFAULT_CONFIG, cfg or {}, "", source)
@@ -88,7 +92,7 @@ def validate_config(cfg: dict, source: str = "config") -> dict:
     if data["max_branches"] is not None and (isinstance(data["max_branches"], bool) or not isinstance(data["max_branches"], int) or data["max_branches"] < 1):
         raise ValueError(f"{source}: data.max_branches must be an integer >= 1 or null, got {data['max_branches']!r}")
     for key, value in cfg["weights"].items():
-        if isinstance(value, bool) or not isinstance(value, (int, float)) or not 0 <= value < float("inf"):
+        if not _finite_nonnegative(value):
             raise ValueError(f"{source}: weights.{key} must be a finite number >= 0, got {value!r}")
     reg = cfg["registration"]
     if reg["rotation"] not in ("so3", "upright", "none"):
@@ -99,7 +103,7 @@ def validate_config(cfg: dict, source: str = "config") -> dict:
     if not isinstance(k["iterations"], int) or k["iterations"] < 1:
         raise ValueError(f"{source}: karcher.iterations must be an integer >= 1, got {k['iterations']!r}")
     tol = k["tol"]
-    if isinstance(tol, bool) or not isinstance(tol, (int, float)) or not 0 <= tol < float("inf"):
+    if not _finite_nonnegative(tol):
         raise ValueError(f"{source}: karcher.tol must be a finite number >= 0, got {tol!r}")
     from .models import PCAGaussian
 

@@ -200,7 +200,10 @@ def _placement_shift(
 def _check_structure(lead: tuple, parent: torch.Tensor, s: torch.Tensor, mask: torch.Tensor | None) -> None:
     """``parent``, ``s`` and ``mask`` of branches with leading shape ``lead = (..., N)``, or a ValueError."""
     if len(lead) == 0:
-        raise ValueError("the fields must have a branch dimension: (..., N, H-1, W, 3) and (..., N, H, W, 3)")
+        raise ValueError(
+            "the fields must have a branch dimension, (..., N, H-1, W, 3) and (..., N, H, W, 3), and parent (..., N); "
+            f"got parent of shape {tuple(parent.shape)}"
+        )
     for name, value, dtype in (("parent", parent, torch.int64), ("s", s, None), ("mask", mask, torch.bool)):
         if value is None:
             continue
