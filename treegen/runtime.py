@@ -21,13 +21,16 @@ _M_TRIM_THRESHOLD = -1
 _M_MMAP_THRESHOLD = -3
 
 
-def tune_allocator(keep_bytes: int = 1 << 30) -> bool:
-    """Let glibc's ``malloc`` keep up to ``keep_bytes`` of freed memory for reuse.
+def tune_allocator(keep_bytes: int = 2**31 - 1) -> bool:
+    """Let glibc's ``malloc`` serve and keep up to ``keep_bytes`` of memory for reuse.
 
-    Sets ``M_MMAP_THRESHOLD`` (allocations served from the reusable heap up
-    to 512 MiB) and ``M_TRIM_THRESHOLD`` (free heap kept before returning it
-    to the system). Returns ``True`` when applied, ``False`` where the C
-    library is not glibc (nothing is changed there).
+    Sets ``M_MMAP_THRESHOLD`` (allocations below ``keep_bytes`` come from the
+    reusable heap, not from ``mmap``) and ``M_TRIM_THRESHOLD`` (free heap kept
+    before returning it to the system). The default, just under 2 GiB (the
+    largest value glibc takes), covers a ``sample(1000)`` of 100-branch trees
+    (1.2 GB), so a loop of such calls writes into warm pages. Returns ``True``
+    when applied, ``False`` where the C library is not glibc (nothing is
+    changed there).
     """
     if not sys.platform.startswith("linux"):
         return False
@@ -39,7 +42,7 @@ def tune_allocator(keep_bytes: int = 1 << 30) -> bool:
         return False
     mallopt.argtypes = [ctypes.c_int, ctypes.c_int]
     keep = int(min(keep_bytes, 2**31 - 1))
-    ok = mallopt(_M_MMAP_THRESHOLD, min(keep, 1 << 29)) == 1
+    ok = mallopt(_M_MMAP_THRESHOLD, keep) == 1
     ok = (mallopt(_M_TRIM_THRESHOLD, keep) == 1) and ok
     return ok
 
