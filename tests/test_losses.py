@@ -144,3 +144,5 @@ def test_errors(pair):
         elastic_distance(t1, t2, lambda_m=-1)
     with pytest.raises(TypeError, match=r"t2 must be a TreeBatch, got Tensor"):
         elastic_distance(t1, t2.points)
+    with pytest.raises(ValueError, match=r"t1 and t2 must share a dtype, got torch.float64 and torch.float32"):
+        elastic_distance(t1.to(torch.float64), t2.to(torch.float32))

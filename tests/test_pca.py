@@ -251,8 +251,8 @@ def test_fraction_picks_smallest_k(trees):
         (7, r"n_components=7 must be between 1 and min\(n_samples, n_features\)=5"),
         (0, r"n_components=0 must be >= 1"),
         (1.5, r"n_components=1.5 as a float is a fraction of the variance and must be in \(0, 1\]"),
-        ("half", r"n_components must be None, an int >= 1 or a float in \(0, 1\]"),
-        (True, r"n_components must be None, an int >= 1 or a float in \(0, 1\]"),
+        ("half", r"n_components must be an int >= 1 or a float in \(0, 1\], or None, got .half."),
+        (True, r"n_components must be an int >= 1 or a float in \(0, 1\], or None, got True"),
     ],
 )
 def test_n_components_errors(trees, value, message):

@@ -73,11 +73,22 @@ def test_fit_accepts_a_dataset(trees, model):
     for name in PCAGaussian._buffer_names:
         torch.testing.assert_close(getattr(other, name), getattr(model, name))
 
+    class Stream(torch.utils.data.IterableDataset):  # has __len__, and Dataset's __getitem__ that raises
+        def __iter__(self):
+            return (trees[i] for i in range(trees.batch_size))
+
+        def __len__(self):
+            return trees.batch_size
+
+    streamed = PCAGaussian(n_components=0.95).fit(Stream())
+    torch.testing.assert_close(streamed.components_, model.components_)
+
 
 @pytest.mark.parametrize(
     "kwargs, message",
     [
         (dict(n_components=None), r"n_components must be an int >= 1 or a float in \(0, 1\], got None"),
+        (dict(n_components="3"), r"n_components must be an int >= 1 or a float in \(0, 1\], got '3'"),
         (dict(n_components=2.0), r"n_components=2.0 as a float is a fraction"),
         (dict(lambda_p=-1), r"lambda_p must be a finite number > 0"),
         (dict(truncation=0), r"truncation must be None or a number of standard deviations > 0, got 0"),
@@ -220,6 +231,10 @@ def test_truncation_default_from_init_and_extreme_bounds(trees):
         assert bool(torch.isfinite(x).all()) and float(x.abs().max()) <= bound
     x = truncated_normal((20000,), 40.0, gen(1), dtype=torch.float64)
     assert abs(float(x.var()) - 1) < 5 * math.sqrt(2 / 20000)
+    # math.inf lifts the model's bound for one call: plain normal draws
+    free = m.sample_latent(2000, gen(0), truncation=math.inf) / m.explained_variance_.sqrt()
+    assert float(free.abs().max()) > 2.5
+    torch.testing.assert_close(free, torch.randn(2000, 3, generator=gen(0), dtype=free.dtype))
 
 
 def test_min_branch_fraction_drops_weak_branches_with_descendants(trees):
@@ -326,6 +341,44 @@ def test_save_load_round_trip(model, tmp_path):
     a, b = model.sample(25, gen(11)), loaded.sample(25, gen(11))
     assert torch.equal(a.points, b.points) and torch.equal(a.mask, b.mask) and torch.equal(a.s, b.s)
     assert [p.name for p in tmp_path.iterdir()] == ["model.npz"]  # no temporary left behind
+
+
+def test_state_dict_loads_into_a_fresh_or_differently_fitted_model(model, trees):
+    state = model.state_dict()
+    fresh = PCAGaussian(n_components=0.95)
+    assert fresh.__sklearn_is_fitted__() is False
+    assert not fresh.load_state_dict(state).missing_keys
+    assert fresh.__sklearn_is_fitted__() is True
+    for name in PCAGaussian._buffer_names:
+        assert torch.equal(getattr(fresh, name), getattr(model, name)), name
+    assert torch.equal(fresh.sample(5, gen(3)).points, model.sample(5, gen(3)).points)
+    other = PCAGaussian(n_components=2).fit(trees)  # another k: buffers take the incoming shapes
+    other.load_state_dict(state)
+    assert other.n_components_ == model.n_components_
+    torch.testing.assert_close(other.encode(trees[:3]), model.encode(trees[:3]))
+    # as a submodule of a user's network, through the usual checkpoint round trip
+    net, copy = torch.nn.ModuleDict({"gen": model}), torch.nn.ModuleDict({"gen": PCAGaussian()})
+    copy.load_state_dict(net.state_dict())
+    assert torch.equal(copy["gen"].mean_, model.mean_)
+
+
+def test_state_dict_with_a_bad_state_is_refused_and_changes_nothing(model):
+    state = dict(model.state_dict())
+    state["components_"] = 2 * state["components_"]
+    target = PCAGaussian(n_components=0.95)
+    with pytest.raises(RuntimeError, match=r"PCAGaussian state: .*orthonormal"):
+        target.load_state_dict(state)
+    assert not target.is_fitted
+
+
+def test_empty_batches_encode_to_empty_coordinates(model):
+    empty = model.sample(0)
+    assert empty.batch_size == 0
+    assert model.encode(empty).shape == (0, model.n_components_)
+    assert model.log_likelihood(empty).shape == (0,)
+    assert model.features(empty).shape == (0, model.mean_.shape[0])
+    loss = treegen.ElasticTreeLoss()
+    assert loss.features(empty).shape[0] == 0
 
 
 def _rewrite(src, dst, **changes):

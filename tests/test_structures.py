@@ -90,6 +90,8 @@ def test_to_clone_detach(batch):
     assert not t.detach().points.requires_grad
     with pytest.raises(ValueError, match="floating-point dtype"):
         batch.to(dtype=torch.int32)
+    moved = batch.to("cpu", torch.float64, non_blocking=True)  # the DataLoader / training-loop spelling
+    assert moved.points.dtype == torch.float64 and torch.equal(moved.mask, batch.mask)
 
 
 def test_depth_and_children_follow_the_parent_chain(batch):
@@ -164,3 +166,5 @@ def test_cat_rejects_mixed_grids():
     b = treegen.example_tree(depth=1, grid=(9, 8))
     with pytest.raises(ValueError, match="share one grid"):
         TreeBatch.cat([a, b])
+    with pytest.raises(ValueError, match=r"share a dtype and device; got batch 0: torch.float32 on cpu, batch 1: torch.float64 on cpu"):
+        TreeBatch.cat([a.to(torch.float32), a.to(torch.float64)])

@@ -57,6 +57,8 @@ def _check_pair(t1: TreeBatch, t2: TreeBatch) -> None:
         raise ValueError(f"t1 and t2 must hold the same number of trees (or one of them 1), got {B1} and {B2}")
     if t1.grid_size != t2.grid_size:
         raise ValueError(f"t1 and t2 must share a grid, got {t1.grid_size} and {t2.grid_size}")
+    if t1.dtype != t2.dtype:
+        raise ValueError(f"t1 and t2 must share a dtype, got {t1.dtype} and {t2.dtype}: convert one with .to(dtype)")
     if t1.num_slots != t2.num_slots:
         raise ValueError(
             f"t1 and t2 are not in a common layout: N={t1.num_slots} and N={t2.num_slots} slots; "
@@ -123,8 +125,7 @@ def elastic_features(trees: TreeBatch, lambda_m: float = 1.0, lambda_p: float = 
     H, W = trees.grid_size
     w = cell_weights(H, W, trees.dtype, trees.device)[..., None]
     q = trees.srnf() * (w * lm).sqrt()
-    B = trees.batch_size
-    return torch.cat([q.reshape(B, -1), trees.s.reshape(B, -1) * math.sqrt(lp)], dim=1)
+    return torch.cat([q.flatten(1), trees.s * math.sqrt(lp)], dim=1)
 
 
 class ElasticTreeLoss(torch.nn.Module):

@@ -282,20 +282,28 @@ class TreeBatch:
             out._depth = fn(self._depth)
         return out
 
-    def to(self, device=None, dtype: torch.dtype | None = None) -> "TreeBatch":
-        """Move to ``device`` and/or cast ``points`` and ``s`` to the float ``dtype`` (``to(torch.float64)`` works too)."""
+    def to(self, device=None, dtype: torch.dtype | None = None, non_blocking: bool = False) -> "TreeBatch":
+        """Move to ``device`` and/or cast ``points`` and ``s`` to the float ``dtype`` (``to(torch.float64)`` works too).
+
+        ``non_blocking`` as for ``Tensor.to`` (asynchronous copies from pinned memory).
+        """
         if isinstance(device, torch.dtype):
             device, dtype = None, device if dtype is None else dtype
         if dtype is not None and not dtype.is_floating_point:
             raise ValueError(f"dtype must be a floating-point dtype, got {dtype}")
+        nb = bool(non_blocking)
         out = TreeBatch(
-            self.points.to(device=device, dtype=dtype),
-            self.parent.to(device=device),
-            self.s.to(device=device, dtype=dtype),
-            self.mask.to(device=device),
+            self.points.to(device=device, dtype=dtype, non_blocking=nb),
+            self.parent.to(device=device, non_blocking=nb),
+            self.s.to(device=device, dtype=dtype, non_blocking=nb),
+            self.mask.to(device=device, non_blocking=nb),
             validate=False,
         )
         return out
+
+    def pin_memory(self) -> "TreeBatch":
+        """A copy in page-locked memory, which ``DataLoader(pin_memory=True)`` calls on each batch."""
+        return self._new(torch.Tensor.pin_memory)
 
     def cpu(self) -> "TreeBatch":
         return self.to("cpu")
@@ -344,6 +352,12 @@ class TreeBatch:
         grids = {b.grid_size for b in batches}
         if len(grids) > 1:
             raise ValueError(f"all batches must share one grid (H, W), got {sorted(grids)}")
+        kinds = [(b.dtype, b.device) for b in batches]
+        if len(set(kinds)) > 1:  # as for lists of trees: no silent promotion or rounding
+            raise ValueError(
+                "all batches must share a dtype and device; got "
+                + ", ".join(f"batch {i}: {d} on {dev}" for i, (d, dev) in enumerate(kinds))
+            )
         n = max(b.num_slots for b in batches)
         padded = [b.pad_to(n) for b in batches]
         return TreeBatch(

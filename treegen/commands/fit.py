@@ -50,7 +50,7 @@ def add_commands(sub) -> None:
     p.add_argument("-n", type=int, default=8, help="number of trees")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", type=Path, required=True)
-    p.add_argument("--truncation", type=float, default=None, help="bound in standard deviations (default: the model's)")
+    p.add_argument("--truncation", type=float, default=None, help="bound in standard deviations (default: the model's; inf: no bound)")
     p.add_argument("--no-render", action="store_true")
     p.add_argument("--no-meshes", action="store_true")
     p.add_argument("--json", action="store_true")

@@ -143,6 +143,30 @@ class TreeGenerator(torch.nn.Module):
     def is_fitted(self) -> bool:
         return all(getattr(self, name, None) is not None for name in self._buffer_names)
 
+    def __sklearn_is_fitted__(self) -> bool:
+        # learned state lives in buffers, which scikit-learn's check_is_fitted does not see
+        return self.is_fitted
+
+    def _load_from_state_dict(self, state_dict, prefix, local_metadata, strict, missing_keys, unexpected_keys, error_msgs):
+        # Unfitted buffers are None and left out of state_dict(), so torch would call a fitted
+        # model's keys unexpected: give each incoming learned buffer a slot of its shape first
+        # (a fitted model keeps its own dtype and device, as any module does). A whole learned
+        # state is checked as a model file is, before anything is overwritten.
+        incoming = {n: state_dict[prefix + n] for n in self._buffer_names if isinstance(state_dict.get(prefix + n), torch.Tensor)}
+        if len(incoming) == len(self._buffer_names):
+            try:
+                self._check_state({n: v.detach().cpu().numpy() for n, v in incoming.items()}, self.get_params())
+            except ValueError as exc:
+                error_msgs.append(f"{type(self).__name__} state: {exc}")
+                return
+        for name, value in incoming.items():
+            current = self._buffers.get(name)
+            if current is None:
+                self._buffers[name] = torch.empty_like(value)
+            elif current.shape != value.shape:
+                self._buffers[name] = current.new_empty(value.shape)
+        super()._load_from_state_dict(state_dict, prefix, local_metadata, strict, missing_keys, unexpected_keys, error_msgs)
+
     def _check_fitted(self) -> None:
         """Raise :class:`NotFittedError` unless every buffer has been learned."""
         if not self.is_fitted:

@@ -124,9 +124,7 @@ class PCAGaussian(TreeGenerator):
         min_branch_fraction: float = 0.0,
     ) -> None:
         super().__init__()
-        if n_components is None:
-            raise ValueError("n_components must be an int >= 1 or a float in (0, 1], got None")
-        _check_n_components(n_components)
+        _check_n_components(n_components, allow_none=False)
         _check_lambda_p(lambda_p)
         _check_truncation(truncation)
         if isinstance(min_branch_fraction, bool) or not isinstance(min_branch_fraction, numbers.Real) or not (
@@ -238,7 +236,8 @@ class PCAGaussian(TreeGenerator):
 
         With a truncation bound ``c`` (argument, else the model's
         ``truncation``), each ``z_i / sqrt(lambda_i)`` is drawn from the standard
-        normal truncated to ``[-c, c]`` by inverse-CDF sampling. :meth:`sample`
+        normal truncated to ``[-c, c]`` by inverse-CDF sampling; ``math.inf``
+        samples without a bound (also on a model with one). :meth:`sample`
         with the same ``generator`` state decodes exactly these coordinates.
         """
         self._check_fitted()
@@ -247,7 +246,7 @@ class PCAGaussian(TreeGenerator):
         c = _check_truncation(self.truncation if truncation is None else truncation)
         k = self.n_components_
         dev, dt = self.mean_.device, self.mean_.dtype
-        if c is None:
+        if c is None or math.isinf(c):
             eps = torch.randn((int(n), k), generator=generator, dtype=dt, device=dev)
         else:
             eps = truncated_normal((int(n), k), c, generator=generator, dtype=dt, device=dev)
@@ -262,7 +261,7 @@ class PCAGaussian(TreeGenerator):
             n: number of trees.
             generator: a ``torch.Generator`` on the model's device, for reproducible draws.
             truncation: bound in standard deviations for this call (default: the
-                model's ``truncation``).
+                model's ``truncation``; ``math.inf``: no bound).
 
         Returns:
             ``TreeBatch (n, N, H, W, 3)`` of surfaces in the model's layout, masks

@@ -21,6 +21,7 @@ import math
 from typing import NamedTuple
 
 import torch
+from torch.utils.data import IterableDataset
 
 from ..geometry import u_edge_weights, v_edge_weights
 from ..structures import TreeBatch
@@ -116,13 +117,8 @@ def tangent_features(t_u: torch.Tensor, t_v: torch.Tensor, s: torch.Tensor, lamb
         )
     wu = u_edge_weights(H, W, t_u.dtype, t_u.device).sqrt()[..., None]
     wv = v_edge_weights(H, W, t_v.dtype, t_v.device).sqrt()[..., None]
-    lead = t_v.shape[:-4]
-    return torch.cat(
-        [
-            (t_u * wu).reshape(*lead, -1),
-            (t_v * wv).reshape(*lead, -1),
-            (s.to(t_v.dtype) * math.sqrt(lp)).reshape(*lead, -1),
-        ],
+    return torch.cat(  # flatten, not reshape(..., -1): a batch of 0 trees has no size to infer
+        [(t_u * wu).flatten(-4), (t_v * wv).flatten(-4), (s.to(t_v.dtype) * math.sqrt(lp)).flatten(-1)],
         dim=-1,
     )
 
@@ -252,7 +248,8 @@ def as_tree_batch(X, what: str = "X") -> TreeBatch:
     """
     if isinstance(X, TreeBatch):
         return X
-    if hasattr(X, "__len__") and hasattr(X, "__getitem__"):
+    # an IterableDataset inherits a __getitem__ that raises: iterate it
+    if hasattr(X, "__len__") and hasattr(X, "__getitem__") and not isinstance(X, IterableDataset):
         items = [X[i] for i in range(len(X))]
     else:
         try:

@@ -37,16 +37,15 @@ _GRAM_RTOL = 1e-7
 _BLOCK_ELEMENTS = 1 << 22  # float64 elements per column block of the Gram products
 
 
-def _check_n_components(n_components) -> None:
-    if n_components is None:
+def _check_n_components(n_components, allow_none: bool = True) -> None:
+    none = ", or None" if allow_none else ""
+    if n_components is None and allow_none:
         return
     if isinstance(n_components, bool) or not isinstance(n_components, numbers.Real):
-        raise ValueError(
-            f"n_components must be None, an int >= 1 or a float in (0, 1], got {n_components!r}"
-        )
+        raise ValueError(f"n_components must be an int >= 1 or a float in (0, 1]{none}, got {n_components!r}")
     if isinstance(n_components, numbers.Integral):
         if int(n_components) < 1:
-            raise ValueError(f"n_components={n_components} must be >= 1 (or a float in (0, 1], or None)")
+            raise ValueError(f"n_components={n_components} must be >= 1 (or a float in (0, 1]{none})")
     elif not (0.0 < float(n_components) <= 1.0):
         raise ValueError(
             f"n_components={n_components} as a float is a fraction of the variance and must be in (0, 1]"
