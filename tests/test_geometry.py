@@ -199,6 +199,9 @@ def test_inverse_and_placement_reject_bad_structure(batch):
         ({"parent": cycle}, r"parent\[0, 2\] = 2 is invalid"),
         ({"mask": mask[:, :1]}, r"mask must have the branches' leading shape \(\.\.\., N\) = \(\d+, \d+\), got \(\d+, 1\)"),
         ({"s": s[0]}, r"s must have the branches' leading shape"),
+        ({"s": s.masked_fill(parent >= 0, 1.5)}, r"s must lie in \[0, 1\] \(the bifurcation point along the parent\), got s\[0, 1\] = 1.5"),
+        ({"s": s.masked_fill(parent >= 0, float("nan"))}, r"s must lie in \[0, 1\].*got s\[0, 1\] = nan"),
+        ({"s": (s > 0.5).long()}, r"s must be a floating-point tensor, got dtype torch.int64"),
     ]
     for change, message in cases:
         args = {"parent": parent, "s": s, "mask": mask} | change
@@ -208,8 +211,14 @@ def test_inverse_and_placement_reject_bad_structure(batch):
             G.place_branches(batch.points, args["parent"], args["s"], args["mask"])
     with pytest.raises(ValueError, match=r"s must lie in \[0, 1\]"):
         treegen.TreeBatch.from_tangent(t_u, t_v, parent, s + 5, mask)
+    with pytest.raises(TypeError, match=r"parent must be a torch.Tensor of shape \(\.\.\., N\) = \(\d+, \d+\), got list"):
+        G.place_branches(batch.points, parent.tolist(), s, mask)
     with pytest.raises(ValueError, match=r"must have a branch dimension.*got parent of shape \(\)"):
         treegen.from_tangent(t_u[0, 0], t_v[0, 0], parent[0, 0], s[0, 0])
+    with pytest.raises(ValueError, match=r"t_u and t_v must share a dtype and device, got torch.float32 on cpu and torch.float64 on cpu"):
+        treegen.from_tangent(t_u.float(), t_v.double(), parent, s, mask)
+    with pytest.raises(ValueError, match=r"t_v must have shape \(\.\.\., H, W, 3\) with H >= 2 and W >= 3, got \(\d+, \d+, \d+, 2, 3\)"):
+        treegen.from_tangent(t_u[..., :2, :], t_v[..., :2, :], parent, s, mask)
 
 
 @pytest.mark.parametrize("fn", [G.srnf, G.tangent])

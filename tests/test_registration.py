@@ -136,6 +136,48 @@ def test_exhaustive_matching_is_never_worse_than_pruned():
         assert e_ex <= e_pr + 1e-9
 
 
+@pytest.mark.parametrize("upright", [False, True])
+def test_weighted_procrustes_minimises_the_weighted_energy(upright):
+    from treegen.registration.rotation import procrustes
+
+    g = torch.Generator().manual_seed(7)
+    q1 = torch.randn(6, 4, 5, 3, generator=g, dtype=torch.float64)
+    q2 = torch.randn(6, 4, 5, 3, generator=g, dtype=torch.float64)
+    w = torch.tensor([1.0, 1.0, 0.1, 0.1, 0.01, 0.01], dtype=torch.float64)  # lambda_s^depth, lambda_s = 0.1
+    shift = torch.zeros(6, dtype=torch.int64)
+
+    def energy(O):
+        return float((w[:, None, None, None] * (q1 - q2 @ O.T).square()).sum())
+
+    O = procrustes(q1, q2, shift, upright=upright, weights=w)
+    plain = procrustes(q1, q2, shift, upright=upright)
+    assert energy(O) < energy(plain) - 1e-6  # the weights matter here
+    torch.testing.assert_close(procrustes(q1, q2, shift, upright=upright, weights=torch.ones(6, dtype=torch.float64)), plain)
+    for _ in range(200):  # no nearby rotation (about z when upright) does better
+        if upright:
+            t = float(torch.randn((), generator=g)) * 0.05
+            R = torch.tensor([[math.cos(t), -math.sin(t), 0], [math.sin(t), math.cos(t), 0], [0, 0, 1]], dtype=torch.float64)
+        else:
+            R = _small_rotation(g)
+        assert energy(R @ O) >= energy(O) - 1e-9
+
+
+def test_rotation_refinement_with_lambda_s_lowers_the_weighted_distance():
+    # the refinement re-fits the rotation to the reparameterised branches: weighted by
+    # lambda_s^depth as in the energy, it lowers the distance (unweighted, it raised it here)
+    A = treegen.example_tree(depth=3, children=3, grid=(9, 7), seed=10, dtype=torch.float64)
+    B = treegen.example_tree(depth=3, children=2, grid=(9, 7), seed=20, dtype=torch.float64)
+    one = register(A, B, lambda_s=0.1, refine_rounds=1).distance
+    two = register(A, B, lambda_s=0.1, refine_rounds=2).distance
+    assert two < one
+
+
+def _small_rotation(g):
+    a = 0.05 * torch.randn(3, generator=g, dtype=torch.float64)
+    K = torch.tensor([[0, -a[2], a[1]], [a[2], 0, -a[0]], [-a[1], a[0], 0]], dtype=torch.float64)
+    return torch.linalg.matrix_exp(K)
+
+
 def test_upright_registration_rotates_about_z_only():
     tree = treegen.example_tree(depth=2, grid=(16, 16), dtype=torch.float64)
     c, s = math.cos(1.1), math.sin(1.1)
@@ -165,3 +207,12 @@ def test_bad_input_is_rejected():
     for name, value in (("lambda_m", -1.0), ("lambda_p", float("nan")), ("lambda_s", "1")):
         with pytest.raises(ValueError, match=rf"{name} must be a finite number >= 0, got {value!r}"):
             register(tree, tree, **{name: value})
+    for name, value, low in (("reparam_iterations", -3, 0), ("reparam_iterations", 2.5, 0), ("rotation_iterations", 0, 1),
+                             ("refine_rounds", 0, 1)):
+        with pytest.raises(ValueError, match=rf"{name} must be an integer >= {low}.*, got {value!r}"):
+            register(tree, tree, **{name: value})
+    with pytest.raises(ValueError, match=r"basis must be a ReparamBasis or a pair \(u_modes, v_harmonics\), got 'big'"):
+        register(tree, tree, basis="big")
+    as_pair = register(tree, tree.with_points(tree.points * 1.1), basis=(3, 2), reparam_iterations=3)
+    as_basis = register(tree, tree.with_points(tree.points * 1.1), basis=ReparamBasis(3, 2), reparam_iterations=3)
+    assert as_pair.distance == as_basis.distance

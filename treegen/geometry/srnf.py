@@ -61,6 +61,7 @@ def normals(points: torch.Tensor) -> torch.Tensor:
         product of the cell diagonals (the cell's vector area over ``du dv``).
         Points outward when the surface follows the project's orientation.
     """
+    check_grids(points)
     return blockwise(_normals, points)[0]
 
 

@@ -135,13 +135,14 @@ def surface_from_derivatives(f_u: torch.Tensor, f_v: torch.Tensor) -> torch.Tens
 
 
 def _check_pair(f_u: torch.Tensor, f_v: torch.Tensor) -> None:
+    check_grids(f_v, "t_v")
     H, W = f_v.shape[-3], f_v.shape[-2]
-    if f_v.dim() < 3 or f_v.shape[-1] != 3 or H < 2:
-        raise ValueError(f"t_v must have shape (..., H, W, 3) with H >= 2, got {tuple(f_v.shape)}")
-    if f_u.shape[-3:] != (H - 1, W, 3) or f_u.shape[:-3] != f_v.shape[:-3]:
+    if not isinstance(f_u, torch.Tensor) or f_u.shape[-3:] != (H - 1, W, 3) or f_u.shape[:-3] != f_v.shape[:-3]:
+        got = tuple(f_u.shape) if isinstance(f_u, torch.Tensor) else type(f_u).__name__
+        raise ValueError(f"t_u must have shape (..., H-1, W, 3) = {(*f_v.shape[:-3], H - 1, W, 3)} to match t_v, got {got}")
+    if f_u.dtype != f_v.dtype or f_u.device != f_v.device:
         raise ValueError(
-            f"t_u must have shape (..., H-1, W, 3) = {(*f_v.shape[:-3], H - 1, W, 3)} to match t_v, "
-            f"got {tuple(f_u.shape)}"
+            f"t_u and t_v must share a dtype and device, got {f_u.dtype} on {f_u.device} and {f_v.dtype} on {f_v.device}"
         )
 
 
@@ -207,10 +208,20 @@ def _check_structure(lead: tuple, parent: torch.Tensor, s: torch.Tensor, mask: t
     for name, value, dtype in (("parent", parent, torch.int64), ("s", s, None), ("mask", mask, torch.bool)):
         if value is None:
             continue
+        if not isinstance(value, torch.Tensor):
+            raise TypeError(f"{name} must be a torch.Tensor of shape (..., N) = {tuple(lead)}, got {type(value).__name__}")
         if tuple(value.shape) != tuple(lead):
             raise ValueError(f"{name} must have the branches' leading shape (..., N) = {tuple(lead)}, got {tuple(value.shape)}")
         if dtype is not None and value.dtype != dtype:
             raise ValueError(f"{name} must have dtype {dtype}, got {value.dtype}")
+    if not s.is_floating_point():
+        raise ValueError(f"s must be a floating-point tensor, got dtype {s.dtype}")
+    outside = ~((s >= 0) & (s <= 1)) & (parent >= 0)  # NaN too; a root's s is not used
+    if mask is not None:
+        outside &= mask
+    if bool(outside.any()):
+        where = torch.nonzero(outside)[0].tolist()
+        raise ValueError(f"s must lie in [0, 1] (the bifurcation point along the parent), got s{where} = {float(s[tuple(where)])}")
     slot = torch.arange(lead[-1], device=parent.device)
     bad = (parent < -1) | (parent >= slot)
     if bool(bad.any()):

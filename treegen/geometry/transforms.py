@@ -59,9 +59,12 @@ def rotate(points: torch.Tensor, rotation: torch.Tensor) -> torch.Tensor:
 
 
 def random_rotation(n: int | None = None, generator: torch.Generator | None = None, dtype=torch.float32, device="cpu") -> torch.Tensor:
-    """Uniform random rotations in SO(3): ``(n, 3, 3)``, or ``(3, 3)`` when ``n`` is None."""
+    """Uniform random rotations in SO(3): ``(n, 3, 3)``, or ``(3, 3)`` when ``n`` is None.
+
+    Drawn on the ``generator``'s device (a CUDA generator draws on the GPU), then moved to ``device``.
+    """
     m = 1 if n is None else n
-    a = torch.randn(m, 3, 3, generator=generator, dtype=torch.float64)
+    a = torch.randn(m, 3, 3, generator=generator, dtype=torch.float64, device=None if generator is None else generator.device)
     q, r = torch.linalg.qr(a)
     q = q * torch.sign(torch.diagonal(r, dim1=-2, dim2=-1))[:, None, :]
     flip = torch.det(q) < 0

@@ -160,6 +160,13 @@ def _depth_weights(depth: np.ndarray, lambda_s: float, device, dtype) -> torch.T
     return torch.as_tensor(float(lambda_s) ** depth.astype(np.float64), dtype=dtype, device=device)
 
 
+def _pair_weights(t1: Tree, m: Matching, w: Weights) -> torch.Tensor | None:
+    """``lambda_s^depth`` of each matched pair, the weight of its shape term (``None`` when all are 1)."""
+    if float(w.lambda_s) == 1.0:
+        return None
+    return _depth_weights(t1.depth[m.pairs[:, 0]], w.lambda_s, t1.q.device, t1.q.dtype)
+
+
 def matching_energy(t1: Tree, t2: Tree, pairs: np.ndarray, branch_cost: torch.Tensor, w: Weights, max_depth=None) -> torch.Tensor:
     """Energy of a matching with per-pair branch costs (shift-optimal, no local reparameterisation)."""
     dev, dt = t1.q.device, t1.q.dtype
@@ -212,7 +219,7 @@ def _search_rotation(t1: Tree, t2: Tree, w: Weights, rotation: str, iterations: 
             m = match_pruned(t1, t2, O, w, max_depth=max_depth)
             a = torch.as_tensor(m.pairs[:, 0], device=t1.q.device)
             b = torch.as_tensor(m.pairs[:, 1], device=t1.q.device)
-            O_new = procrustes(t1.q[a], t2.q[b], m.shift, upright=rotation == "upright")
+            O_new = procrustes(t1.q[a], t2.q[b], m.shift, upright=rotation == "upright", weights=_pair_weights(t1, m, w))
             converged = bool((O_new - O).abs().max() < 1e-7)
             O = O_new
             if converged:
@@ -377,6 +384,7 @@ def register_pairs(
     if len(targets) != len(sources):
         raise ValueError(f"targets and sources must have the same length, got {len(targets)} and {len(sources)}")
     w = Weights(lambda_m, lambda_p, lambda_s)
+    basis = _check_counts(basis, reparam_iterations, rotation_iterations, refine_rounds)
     with torch_threads(1):  # many small tensors: see treegen.runtime.torch_threads
         stages = [
             _prepare(t, s, w, rotation, strategy, scale, rotation_iterations, max_exhaustive_pairs, rotation_depth)
@@ -384,12 +392,33 @@ def register_pairs(
         ]
     n_pairs = sum(len(st.matching.pairs) for st in stages)
     with torch_threads(None if n_pairs >= LARGE_BATCH else 1):
-        coefs = _reparameterise(stages, basis, reparam, reparam_iterations, refine_rounds, rotation)
+        coefs = _reparameterise(stages, basis, reparam, reparam_iterations, refine_rounds, rotation, w)
     with torch_threads(1):
         return [_finish(st, c, basis, w) for st, c in zip(stages, coefs)]
 
 
-def _reparameterise(stages, basis, reparam, reparam_iterations, refine_rounds, rotation):
+def _check_counts(basis, reparam_iterations, rotation_iterations, refine_rounds) -> ReparamBasis:
+    """The basis (a ``ReparamBasis`` or a pair ``(u_modes, v_harmonics)``), after checking the iteration counts."""
+    def count(name, value, low, allow_none=False):
+        if value is None and allow_none:
+            return
+        if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < low:
+            none = " or None" if allow_none else ""
+            raise ValueError(f"{name} must be an integer >= {low}{none}, got {value!r}")
+
+    count("reparam_iterations", reparam_iterations, 0)
+    count("rotation_iterations", rotation_iterations, 1)
+    count("refine_rounds", refine_rounds, 1, allow_none=True)
+    if isinstance(basis, (tuple, list)) and len(basis) == 2:
+        basis = ReparamBasis(*basis)
+    if not isinstance(basis, ReparamBasis):
+        raise ValueError(f"basis must be a ReparamBasis or a pair (u_modes, v_harmonics), got {basis!r}")
+    count("basis.u_modes", basis.u_modes, 0)
+    count("basis.v_harmonics", basis.v_harmonics, 0)
+    return basis
+
+
+def _reparameterise(stages, basis, reparam, reparam_iterations, refine_rounds, rotation, w: Weights):
     """Local reparameterisations of every matched pair of every stage, in one batch; refines rotations.
 
     For trees with ``LARGE_TREE`` or more matched pairs, one refinement round and
@@ -417,7 +446,8 @@ def _reparameterise(stages, basis, reparam, reparam_iterations, refine_rounds, r
                 raw = st.t2.q[torch.as_tensor(st.matching.pairs[:, 1])]
                 warped = warp_srnf(raw, c, st.matching.shift, basis)
                 q1 = st.t1.q[torch.as_tensor(st.matching.pairs[:, 0])]
-                st.O = procrustes(q1, warped, torch.zeros_like(st.matching.shift), upright=rotation == "upright")
+                st.O = procrustes(q1, warped, torch.zeros_like(st.matching.shift), upright=rotation == "upright",
+                                  weights=_pair_weights(st.t1, st.matching, w))
                 qs.append(_rotate_q(raw, st.O))
             qs_all = torch.cat(qs)
         coefs = torch.split(coef_all, sizes)
@@ -453,7 +483,8 @@ def register(target: TreeBatch, source: TreeBatch, **options) -> RegistrationRes
             ``"pruned"`` (top-down, children of matched pairs only: near-linear
             cost, for large trees) or ``"auto"`` (exhaustive below ``max_exhaustive_pairs``).
         reparam: optimise local reparameterisations of matched branches.
-        basis, reparam_iterations: size of the reparameterisation basis and the number of steps.
+        basis, reparam_iterations: size of the reparameterisation basis (a ``ReparamBasis`` or a
+            pair ``(u_modes, v_harmonics)``) and the number of steps.
         refine_rounds: rounds of (reparameterisation, then Procrustes through the
             reparameterised branches); default 2, or 1 for trees of more than
             ``LARGE_TREE`` matched branches.

@@ -18,14 +18,21 @@ def _rolled(q: torch.Tensor, shift: torch.Tensor) -> torch.Tensor:
     return torch.gather(q, 2, idx[:, None, :, None].expand(-1, q.shape[1], -1, 3))
 
 
-def procrustes(q1: torch.Tensor, q2: torch.Tensor, shift: torch.Tensor, upright: bool = False) -> torch.Tensor:
-    """Rotation ``O`` maximising ``sum <q1, O q2>`` over matched pairs ``(P, R, W, 3)``.
+def procrustes(
+    q1: torch.Tensor, q2: torch.Tensor, shift: torch.Tensor, upright: bool = False, weights: torch.Tensor | None = None
+) -> torch.Tensor:
+    """Rotation ``O`` maximising ``sum_p w_p <q1_p, O q2_p>`` over matched pairs ``(P, R, W, 3)``.
 
-    The SVD of the cross-covariance, with the sign of the last singular
-    vector fixed so that ``det O = +1``. With ``upright``, only rotations
-    about ``z`` (the 2-D problem in the ``xy`` plane).
+    ``weights (P,)`` (default 1) are the pairs' weights in the energy, the
+    ``lambda_s^depth`` of the tree metric. The SVD of the cross-covariance,
+    with the sign of the last singular vector fixed so that ``det O = +1``.
+    With ``upright``, only rotations about ``z`` (the 2-D problem in the
+    ``xy`` plane).
     """
-    M = torch.einsum("prwi,prwj->ij", q1, _rolled(q2, shift))
+    if weights is None:
+        M = torch.einsum("prwi,prwj->ij", q1, _rolled(q2, shift))
+    else:
+        M = torch.einsum("p,prwi,prwj->ij", weights.to(q1), q1, _rolled(q2, shift))
     if upright:
         a = M[0, 0] + M[1, 1]
         b = M[1, 0] - M[0, 1]
