@@ -1,6 +1,8 @@
 import json
+import signal
 import subprocess
 import sys
+import time
 
 import pytest
 import trimesh
@@ -54,6 +56,10 @@ def test_register_and_geodesic_commands(tmp_path, capsys):
     geo = json.loads(capsys.readouterr().out)
     assert geo["length"] == pytest.approx(geo["tangent_distance"], rel=1e-6)
     assert treegen.load(tmp_path / "geo" / "geodesic.npz").batch_size == 3
+    assert geo["files"] == [str(tmp_path / "geo" / n) for n in ("geodesic.npz", "step_00.npz", "step_01.npz", "step_02.npz")]
+    assert main(["geodesic", str(path), str(path), "--b-index", "1", "--steps", "2", "--rotation", "upright",
+                 "--out", str(tmp_path / "geo"), "--no-render"]) == 0
+    assert sorted(p.name for p in (tmp_path / "geo").iterdir()) == ["geodesic.npz", "step_00.npz", "step_01.npz"]
 
 
 @pytest.mark.parametrize(
@@ -63,6 +69,11 @@ def test_register_and_geodesic_commands(tmp_path, capsys):
         (["register", "A", "B", "--lambda-p", "nan"], "argument --lambda-p: expected a finite number >= 0, got 'nan'"),
         (["register", "A", "B", "--out", "x.txt"], "argument --out: expected a tree file name ending in .npz, got 'x.txt'"),
         (["convert", "A.swc", "--out", "x.npz", "--smooth", "-1"], "argument --smooth: expected a finite number >= 0"),
+        (["sample", "--model", "R", "--out", "S", "--seed", "-1"], "argument --seed: expected an integer seed in [0, 2**63 - 1], got '-1'"),
+        (["sample", "--model", "R", "--out", "S", "--seed", "99999999999999999999"], "argument --seed: expected an integer seed"),
+        (["sample", "--model", "R", "--out", "S", "-n", "0"], "argument -n: expected an integer >= 1, got '0'"),
+        (["generate", "--species", "herb", "--seed", "x"], "argument --seed: expected an integer seed in [0, 2**63 - 1], got 'x'"),
+        (["demo", "--seed", "-5"], "argument --seed: expected an integer seed"),
     ],
 )
 def test_bad_flags_are_refused_by_name(argv, message, capsys):
@@ -82,3 +93,22 @@ def test_module_entry_point_prints_help():
     res = subprocess.run([sys.executable, "-m", "treegen", "--help"], capture_output=True, text=True, check=True)
     for command in ("demo", "info", "export", "render"):
         assert command in res.stdout
+
+
+@pytest.mark.skipif(not hasattr(signal, "SIGTERM") or sys.platform == "win32", reason="POSIX signals")
+@pytest.mark.parametrize("sig, code", [(signal.SIGTERM, 143), (signal.SIGINT, 130)])
+def test_a_terminated_command_exits_cleanly_and_leaves_no_temporary_files(tmp_path, sig, code):
+    out = tmp_path / "trees"
+    proc = subprocess.Popen([sys.executable, "-m", "treegen", "generate", "--species", "conifer", "-n", "500",
+                             "--grid", "8", "8", "--out", str(out)], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    deadline = time.monotonic() + 120
+    while not (out.exists() and any(p.suffix == ".npz" for p in out.iterdir())):  # stop it in the middle of its work
+        assert proc.poll() is None and time.monotonic() < deadline, proc.communicate()
+        time.sleep(0.05)
+    proc.send_signal(sig)
+    _, err = proc.communicate(timeout=60)
+    assert proc.returncode == code, err
+    assert "interrupted (files are written atomically" in err and "Traceback" not in err
+    assert not [p.name for p in out.iterdir() if p.name.startswith(".")]
+    for path in out.iterdir():
+        treegen.load(path)  # every file there is whole

@@ -150,6 +150,7 @@ def test_generate_list_and_errors(tmp_path, capsys):
     assert "unknown species 'oak'; valid names: conifer, broadleaf, shrub, weeping, herb, benchmark" in err
     assert main(["generate", "--species", "herb"]) == 2
     assert "--out is required" in capsys.readouterr().err
-    assert main(["generate", "--species", "herb", "-n", "0", "--out", str(tmp_path)]) == 2
-    assert "-n must be >= 1, got 0" in capsys.readouterr().err
+    with pytest.raises(SystemExit, match="2"):
+        main(["generate", "--species", "herb", "-n", "0", "--out", str(tmp_path)])
+    assert "argument -n: expected an integer >= 1, got '0'" in capsys.readouterr().err
     assert not list(tmp_path.iterdir())

@@ -62,6 +62,24 @@ def test_pickled_content_is_refused(tmp_path):
         treegen.load(path)
 
 
+@pytest.mark.parametrize("offset", [100, 1000, -400])
+def test_damaged_files_are_refused_naming_the_file_and_key(tmp_path, offset):
+    from treegen.models import ModelFileError, PCAGaussian
+
+    batch = make_batch(3, dtype=torch.float32)
+    good = treegen.save(tmp_path / "good.npz", batch)
+    copies = treegen.TreeBatch.cat([batch[:1]] * 3)
+    model = PCAGaussian(n_components=1).fit(copies.with_points(copies.points + 0.01 * torch.rand_like(copies.points)))
+    good_model = model.save(tmp_path / "model.npz")
+    for src, error, load in ((good, TreeFileError, treegen.load), (good_model, ModelFileError, PCAGaussian.load)):
+        raw = bytearray(src.read_bytes())
+        raw[offset] ^= 0xFF  # a flipped byte inside one member: its CRC check fails when it is read
+        bad = tmp_path / f"flipped_{src.name}"
+        bad.write_bytes(bytes(raw))
+        with pytest.raises(error, match=rf"flipped_{src.stem}\.npz: (key '\w+' is damaged|not a treegen \.npz)"):
+            load(bad)
+
+
 def test_not_a_tree_file(tmp_path):
     path = tmp_path / "text.npz"
     path.write_text("hello")
@@ -104,3 +122,17 @@ def test_a_failed_save_leaves_nothing_behind(tmp_path, monkeypatch):
         treegen.save(tmp_path / "keep.npz", batch)
     assert sorted(os.listdir(tmp_path)) == ["keep.npz"]
     assert (tmp_path / "keep.npz").read_bytes() == before
+
+
+def test_long_names_and_unwritable_targets(tmp_path):
+    batch = make_batch(1, dtype=torch.float32)
+    long = tmp_path / ("t" * 251 + ".npz")  # 255 bytes, the usual limit of a name
+    treegen.save(long, batch)
+    assert torch.equal(treegen.load(long).points, batch.points)
+    (tmp_path / "folder.npz").mkdir()
+    with pytest.raises(OSError, match=rf"cannot write {tmp_path / 'folder.npz'}: "):
+        treegen.save(tmp_path / "folder.npz", batch)
+    (tmp_path / "file").write_text("x")
+    with pytest.raises(OSError, match=rf"cannot write {tmp_path / 'file' / 'trees.npz'}: "):
+        treegen.save(tmp_path / "file" / "trees.npz", batch)
+    assert sorted(p.name for p in tmp_path.iterdir()) == sorted([long.name, "folder.npz", "file"])

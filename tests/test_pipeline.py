@@ -44,6 +44,11 @@ def test_fit_writes_a_run_and_sample_reads_it(tmp_path, capsys):
     a = treegen.load(tmp_path / "s" / "samples.npz")
     assert main(["sample", "--model", str(run), "-n", "3", "--seed", "1", "--out", str(tmp_path / "t"), "--no-render", "--no-meshes"]) == 0
     assert torch.equal(a.points, treegen.load(tmp_path / "t" / "samples.npz").points)
+    # a smaller re-run into the same folder replaces the whole set; other files stay
+    (tmp_path / "s" / "notes.txt").write_text("mine")
+    assert main(["sample", "--model", str(run), "-n", "1", "--seed", "2", "--out", str(tmp_path / "s"), "--no-render"]) == 0
+    assert sorted(p.name for p in (tmp_path / "s").iterdir()) == [
+        "notes.txt", "sample_0000.glb", "sample_0000.npz", "sample_0000.obj", "samples.npz"]
 
 
 def test_a_failed_refit_leaves_the_last_complete_run(tmp_path, monkeypatch):
@@ -52,7 +57,7 @@ def test_a_failed_refit_leaves_the_last_complete_run(tmp_path, monkeypatch):
     cfg = load_config(_tiny(tmp_path))
     run = tmp_path / "run"
     run_fit(cfg, progress=False)
-    before = {name: (run / name).read_bytes() for name in ("model.npz", "mean.npz", "config.yaml")}
+    before = {name: (run / name).read_bytes() for name in ("model.npz", "mean.npz", "config.yaml", "summary.json")}
     other = dict(cfg, data=dict(cfg["data"], seed=4))
 
     def broken(self, path):
@@ -62,8 +67,8 @@ def test_a_failed_refit_leaves_the_last_complete_run(tmp_path, monkeypatch):
         m.setattr(PCAGaussian, "save", broken)
         with pytest.raises(RuntimeError, match="disk full"):
             run_fit(other, progress=False)
-    assert {name: (run / name).read_bytes() for name in before} == before  # nothing half replaced
-    assert not (run / "summary.json").exists()  # and no summary vouching for the folder
+    # nothing half replaced: the earlier run stands, its summary included
+    assert {name: (run / name).read_bytes() for name in before} == before
     assert not [p for p in run.iterdir() if p.name.startswith(".")]  # no staging left
     summary = run_fit(other, progress=False)
     assert json.loads((run / "summary.json").read_text()) == json.loads(json.dumps(summary))

@@ -91,6 +91,8 @@ def test_depth_colours_have_several_hues(image):
 def test_bad_arguments(tree):
     with pytest.raises(ValueError, match=r"size must be \(width, height\)"):
         render_trees(tree, size=(0, 10))
+    with pytest.raises(ValueError, match=r"size must be \(width, height\) with two ints in \[1, 8192\], got \(100000, 100000\)"):
+        render_trees(tree, size=(100000, 100000))  # refused before any buffer is made
     with pytest.raises(ValueError, match="color_by must be"):
         render_trees(tree, color_by="age")
     with pytest.raises(ValueError, match="path must end in .png"):

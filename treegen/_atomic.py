@@ -4,10 +4,12 @@ from __future__ import annotations
 
 import contextlib
 import os
+import shutil
 import tempfile
 from pathlib import Path
+from typing import Callable
 
-__all__ = ["atomic_write", "exclusive"]
+__all__ = ["atomic_write", "exclusive", "staged_outputs"]
 
 
 def _new_file_mode(path: Path) -> int:
@@ -27,19 +29,66 @@ def atomic_write(path, mode: str = "wb"):
     On any exception the temporary file is removed and ``path`` is untouched.
     """
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        # a short prefix: the temporary name must fit where a 255-byte target name does
+        fd, tmp = tempfile.mkstemp(prefix=f".{path.name[:64]}.", suffix=".tmp", dir=path.parent)
+    except OSError as exc:
+        raise _naming(exc, path) from exc
     try:
         os.fchmod(fd, _new_file_mode(path))  # mkstemp makes 0600 files; give the mode a plain open would
         with os.fdopen(fd, mode) as f:
             yield f
             f.flush()
             os.fsync(f.fileno())
-        os.replace(tmp, path)
+        try:
+            os.replace(tmp, path)
+        except OSError as exc:
+            raise _naming(exc, path) from exc
     except BaseException:
         with contextlib.suppress(FileNotFoundError):
             os.unlink(tmp)
         raise
+
+
+def _naming(exc: OSError, path: Path) -> OSError:
+    """``exc`` as the same kind of error about ``path`` (not the temporary file beside it)."""
+    return type(exc)(exc.errno, f"cannot write {path}: {exc.strerror or exc}")
+
+
+@contextlib.contextmanager
+def staged_outputs(out: Path, owned: Callable[[str], bool]):
+    """Write a run's outputs into a staging folder inside ``out``; on success move them into place.
+
+    Yields the staging folder. Entries of ``out`` that ``owned(name)`` claims
+    (outputs of an earlier run) and that this run did not write are removed,
+    so the folder holds one run's outputs; after a failure ``out`` is as it was.
+    """
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    stage = Path(tempfile.mkdtemp(prefix=".stage-", dir=out))
+    try:
+        yield stage
+        written = {item.name for item in stage.iterdir()}
+        for old in sorted(out.iterdir()):
+            if old != stage and owned(old.name) and old.name not in written:
+                _set_aside(old, stage)
+        for item in sorted(stage.iterdir()):
+            if item.name in written:
+                target = out / item.name
+                if target.is_dir() and not target.is_symlink():
+                    _set_aside(target, stage)
+                os.replace(item, target)
+    finally:
+        shutil.rmtree(stage, ignore_errors=True)
+
+
+def _set_aside(entry: Path, stage: Path) -> None:
+    """Remove ``entry``: a folder is moved into ``stage`` (removed with it), a file unlinked."""
+    if entry.is_dir() and not entry.is_symlink():
+        entry.rename(stage / f".old-{entry.name}")
+    else:
+        entry.unlink()
 
 
 @contextlib.contextmanager

@@ -14,25 +14,24 @@ registered tangent fields and writes a run folder::
     RUN/checkpoint/       the Karcher mean after each iteration: a killed fit resumes from it
 
 Everything but the checkpoints is written into a staging folder inside
-``RUN`` and moved into place at the end; ``summary.json`` goes last and is
-removed when a fit starts, so a folder with a summary always holds the files
-of one completed run, and a failed re-run leaves no mix of old and new.
+``RUN`` and moved into place at the end; ``summary.json`` is removed just
+before the move and written after it, so a folder with a summary always
+holds the files of one completed run, and a failed re-run leaves the
+earlier run as it was.
 """
 
 from __future__ import annotations
 
 import copy
 import json
-import os
-import shutil
-import tempfile
+import re
 import time
 from pathlib import Path
 
 import numpy as np
 import torch
 
-from ._atomic import atomic_write
+from ._atomic import atomic_write, staged_outputs
 from .structures import TreeBatch
 
 __all__ = ["DEFAULT_CONFIG", "load_config", "validate_config", "load_trees", "run_fit", "run_sample"]
@@ -172,45 +171,19 @@ def run_fit(cfg: dict, out: Path | None = None, progress: bool = True) -> dict:
     """Fit a model as a validated config says; returns the summary written to ``summary.json``."""
     cfg = validate_config(cfg)
     out = Path(out if out is not None else cfg["output"])
-    out.mkdir(parents=True, exist_ok=True)
-    (out / "summary.json").unlink(missing_ok=True)  # the mark of a completed run, until this one completes
     if cfg["render"]:
         from .render import check_renderer
 
         check_renderer()  # before the fit, not after it
-    stage = Path(tempfile.mkdtemp(prefix=".fit-", dir=out))
-    try:
+    with staged_outputs(out, lambda name: name in _RUN_OUTPUTS) as stage:
         summary = _fit_into(cfg, out, stage, progress)
-        _publish(stage, out)
-    finally:
-        shutil.rmtree(stage, ignore_errors=True)
+        # the mark of a completed run: gone while the outputs are moved, written after them
+        (out / "summary.json").unlink(missing_ok=True)
     _write_json(out / "summary.json", summary)
     return summary
 
 
 _RUN_OUTPUTS = ("config.yaml", "model.npz", "mean.npz", "registered.npz", "previews", "tensorboard")
-
-
-def _publish(stage: Path, out: Path) -> None:
-    """Move every file and folder of ``stage`` into ``out``, replacing what is there.
-
-    Outputs of an earlier fit that this one did not write (previews, with
-    ``render: false``) are removed, so the folder holds one run's files.
-    """
-    for name in _RUN_OUTPUTS:
-        old = out / name
-        if not (stage / name).exists() and (old.exists() or old.is_symlink()):
-            if old.is_dir() and not old.is_symlink():
-                old.rename(stage / f".old-{name}")  # removed with the stage
-            else:
-                old.unlink()
-    for item in sorted(stage.iterdir()):
-        if item.name.startswith(".old-"):
-            continue
-        target = out / item.name
-        if target.is_dir() and not target.is_symlink():
-            target.rename(stage / f".old-{item.name}")  # removed with the stage
-        os.replace(item, target)
 
 
 def _fit_into(cfg: dict, out: Path, stage: Path, progress: bool) -> dict:
@@ -317,21 +290,32 @@ def run_sample(model_dir, n: int, seed: int, out, truncation: float | None = Non
     model_path = Path(model_dir)
     if model_path.is_dir():
         model_path = model_path / "model.npz"
+    if render and n:
+        from .render import check_renderer
+
+        check_renderer()  # before the work, not after it
     model = TreeGenerator.load(model_path)
     g = torch.Generator().manual_seed(seed)
     kw = {} if truncation is None else {"truncation": truncation}
     trees = model.sample(n, generator=g, **kw)
     out = Path(out)
-    files = [str(save(out / "samples.npz", trees))]
-    for i in range(n):
-        one = trees[i]
-        files.append(str(save(out / f"sample_{i:04d}.npz", one)))
-        if meshes:
-            files.append(str(export_mesh(one, out / f"sample_{i:04d}.obj")))
-            files.append(str(export_mesh(one, out / f"sample_{i:04d}.glb", colors="depth")))
-    payload = {"model": str(model_path), "n": n, "seed": seed, "files": files}
+    names = ["samples.npz"]
+    with staged_outputs(out, _is_sample_output) as stage:
+        save(stage / "samples.npz", trees)
+        for i in range(n):
+            one = trees[i]
+            names.append(save(stage / f"sample_{i:04d}.npz", one).name)
+            if meshes:
+                names.append(export_mesh(one, stage / f"sample_{i:04d}.obj").name)
+                names.append(export_mesh(one, stage / f"sample_{i:04d}.glb", colors="depth").name)
+        if render and n:
+            _render(trees, stage / "samples.png", size=(240, 240), columns=min(4, n))
+    payload = {"model": str(model_path), "n": n, "seed": seed, "files": [str(out / name) for name in names]}
     if render and n:
-        png = out / "samples.png"
-        _render(trees, png, size=(240, 240), columns=min(4, n))
-        payload["preview"] = str(png)
+        payload["preview"] = str(out / "samples.png")
     return payload
+
+
+def _is_sample_output(name: str) -> bool:
+    """Files that :func:`run_sample` writes: a re-run replaces all of them."""
+    return name in ("samples.npz", "samples.png") or re.fullmatch(r"sample_\d{4,}\.(npz|obj|glb)", name) is not None

@@ -82,14 +82,17 @@ def _collect(trees) -> list[tuple[TreeBatch, int]]:
     return items
 
 
+MAX_TILE = 8192  # pixels per side of one tile: within what offscreen GL buffers take
+
+
 def _check_size(size) -> tuple[int, int]:
     ok = (
         isinstance(size, (tuple, list))
         and len(size) == 2
-        and all(isinstance(v, (int, np.integer)) and not isinstance(v, bool) and v > 0 for v in size)
+        and all(isinstance(v, (int, np.integer)) and not isinstance(v, bool) and 0 < v <= MAX_TILE for v in size)
     )
     if not ok:
-        raise ValueError(f"size must be (width, height) with two positive ints, got {size!r}")
+        raise ValueError(f"size must be (width, height) with two ints in [1, {MAX_TILE}], got {size!r}")
     return int(size[0]), int(size[1])
 
 

@@ -38,6 +38,8 @@ def cmd_sample(args) -> int:
 
 
 def add_commands(sub) -> None:
+    from ..cli import count, seed
+
     p = sub.add_parser("fit", help="register a collection to its Karcher mean and fit a PCA-Gaussian (from a YAML config)")
     p.add_argument("--config", type=Path, required=True, help="YAML config (see configs/)")
     p.add_argument("--out", type=Path, default=None, help="run folder (default: the config's output)")
@@ -47,8 +49,8 @@ def add_commands(sub) -> None:
 
     p = sub.add_parser("sample", help="sample trees from a fitted run: tree files, OBJ and GLB meshes, a preview grid")
     p.add_argument("--model", type=Path, required=True, help="run folder (or its model.npz)")
-    p.add_argument("-n", type=int, default=8, help="number of trees")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("-n", type=count, default=8, help="number of trees")
+    p.add_argument("--seed", type=seed, default=0)
     p.add_argument("--out", type=Path, required=True)
     p.add_argument("--truncation", type=float, default=None, help="bound in standard deviations (default: the model's; inf: no bound)")
     p.add_argument("--no-render", action="store_true")

@@ -7,6 +7,8 @@ from pathlib import Path
 
 
 def add_commands(subparsers) -> None:
+    from ..cli import count, seed
+
     p = subparsers.add_parser(
         "generate",
         help="generate random trees of a procedural species, one tree file each",
@@ -14,8 +16,8 @@ def add_commands(subparsers) -> None:
         "so it is the same whatever -n is. --list names the species.",
     )
     p.add_argument("--species", metavar="NAME", help="species preset (see --list)")
-    p.add_argument("-n", type=int, default=1, help="number of trees (default 1)")
-    p.add_argument("--seed", type=int, default=0, help="seed, an integer >= 0 (default 0)")
+    p.add_argument("-n", type=count, default=1, help="number of trees (default 1)")
+    p.add_argument("--seed", type=seed, default=0, help="seed, an integer >= 0 (default 0)")
     p.add_argument("--out", type=Path, metavar="DIR", help="output folder (created if missing)")
     p.add_argument("--grid", type=int, nargs=2, default=(32, 32), metavar=("H", "W"),
                    help="rings along each branch and points around each ring (default 32 32)")
@@ -39,10 +41,6 @@ def cmd_generate(args) -> int:
     params = get_species(args.species)  # unknown names: ValueError listing the valid ones
     if args.out is None:
         raise ValueError("--out is required: the folder for the tree files")
-    if args.n < 1:
-        raise ValueError(f"-n must be >= 1, got {args.n}")
-    if args.seed < 0:
-        raise ValueError(f"--seed must be >= 0, got {args.seed}")
     if args.max_branches is not None and args.max_branches < 1:
         raise ValueError(f"--max-branches must be >= 1, got {args.max_branches}")
     grid = tuple(args.grid)

@@ -2,8 +2,11 @@
 
 from __future__ import annotations
 
+import re
 import time
 from pathlib import Path
+
+from .._atomic import staged_outputs
 
 
 def cmd_geodesic(args) -> int:
@@ -26,9 +29,16 @@ def cmd_geodesic(args) -> int:
                     lambda_m=args.lambda_m, lambda_p=args.lambda_p, lambda_s=args.lambda_s)
     seconds = time.perf_counter() - t0
     out = Path(args.out)
-    files = [str(save(out / "geodesic.npz", path.trees))]
-    for k in range(len(path.trees)):
-        files.append(str(save(out / f"step_{k:02d}.npz", path.trees[k])))
+    png = out / "geodesic.png"
+    with staged_outputs(out, _is_geodesic_output) as stage:  # a re-run replaces every file of the last one
+        save(stage / "geodesic.npz", path.trees)
+        for k in range(len(path.trees)):
+            save(stage / f"step_{k:02d}.npz", path.trees[k])
+        if not args.no_render:
+            from ..render import render_trees
+
+            render_trees(path.trees, path=stage / png.name, size=tuple(args.size), layout="strip")
+    files = [str(out / "geodesic.npz")] + [str(out / f"step_{k:02d}.npz") for k in range(len(path.trees))]
     payload = {
         "length": path.length,
         "distance_before": path.registration.distance_before,
@@ -42,14 +52,14 @@ def cmd_geodesic(args) -> int:
              f"registered elastic distance {path.registration.distance:.6g}, {seconds:.2f} s",
              f"wrote {out / 'geodesic.npz'} and {args.steps} step files"]
     if not args.no_render:
-        from ..render import render_trees
-
-        png = out / "geodesic.png"
-        render_trees(path.trees, path=png, size=tuple(args.size), layout="strip")
         payload["preview"] = str(png)
         lines.append(f"wrote {png}")
     emit(args, payload, lines)
     return 0
+
+
+def _is_geodesic_output(name: str) -> bool:
+    return name in ("geodesic.npz", "geodesic.png") or re.fullmatch(r"step_\d{2,}\.npz", name) is not None
 
 
 def add_commands(sub) -> None:

@@ -7,6 +7,7 @@ Keys: ``points (B,N,H,W,3) float32``, ``parent (B,N) int64``, ``s (B,N) float32`
 from __future__ import annotations
 
 import zipfile
+import zlib
 from pathlib import Path
 
 import numpy as np
@@ -52,6 +53,25 @@ def save(path, trees: TreeBatch) -> Path:
     return path
 
 
+def read_arrays(archive, path, error: type[Exception]) -> dict[str, np.ndarray]:
+    """Every array of an open ``.npz`` archive; ``error`` names the file and key of a pickled or damaged one.
+
+    numpy unpacks (and checks) each member only when it is read, so a
+    corrupted file fails here, not when it is opened.
+    """
+    data = {}
+    for key in sorted(archive.files):
+        try:
+            data[key] = archive[key]
+        except ValueError as exc:
+            if "pickle" in str(exc):  # object arrays
+                raise error(f"{path}: key {key!r} holds pickled objects, which are refused ({exc})") from exc
+            raise error(f"{path}: key {key!r} is damaged ({exc}); the file is corrupt") from exc
+        except (zipfile.BadZipFile, zlib.error, EOFError, OSError) as exc:
+            raise error(f"{path}: key {key!r} is damaged ({type(exc).__name__}: {exc}); the file is corrupt") from exc
+    return data
+
+
 def load(path, device=None, dtype: torch.dtype = torch.float32) -> TreeBatch:
     """Read a tree file written by :func:`save`; checks everything and names the file on error."""
     path = Path(path)
@@ -69,12 +89,7 @@ def load(path, device=None, dtype: torch.dtype = torch.float32) -> TreeBatch:
         for key in ("format", "version", *_KEYS):
             if key not in keys:
                 raise TreeFileError(f"{path}: missing key {key!r} (has {sorted(keys)})")
-        data = {}
-        for key in keys:
-            try:
-                data[key] = archive[key]
-            except ValueError as exc:  # object arrays need pickle
-                raise TreeFileError(f"{path}: key {key!r} holds pickled objects, which are refused ({exc})") from exc
+        data = read_arrays(archive, path, TreeFileError)
     fmt = data["format"]
     if fmt.dtype.kind != "U" or fmt.shape != () or str(fmt) != FORMAT:
         raise TreeFileError(f"{path}: format must be {FORMAT!r}, got {fmt!r}")

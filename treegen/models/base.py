@@ -56,6 +56,7 @@ import numpy as np
 import torch
 
 from .._atomic import atomic_write
+from ..io.trees import read_arrays
 from ..stats.features import as_tree_batch
 from ..structures import TreeBatch
 
@@ -232,18 +233,11 @@ class TreeGenerator(torch.nn.Module):
             raise ModelFileError(f"{path}: not a treegen .npz model file (not a NumPy .npz archive)") from exc
         if not isinstance(archive, np.lib.npyio.NpzFile):
             raise ModelFileError(f"{path}: not a treegen .npz model file (a single .npy array)")
-        data = {}
         with archive:
             keys = set(archive.files)
             if "format" not in keys:
                 raise ModelFileError(f"{path}: not a treegen model file (no 'format' key; has {sorted(keys)})")
-            for key in sorted(keys):
-                try:
-                    data[key] = archive[key]
-                except ValueError as exc:  # object arrays need pickle, which is refused
-                    raise ModelFileError(
-                        f"{path}: key {key!r} holds pickled objects, which are refused ({exc})"
-                    ) from exc
+            data = read_arrays(archive, path, ModelFileError)
         fmt = data["format"]
         if fmt.dtype.kind != "U" or fmt.shape != () or str(fmt) != FORMAT:
             raise ModelFileError(f"{path}: format must be {FORMAT!r}, got {fmt!r}")
