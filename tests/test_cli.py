@@ -74,6 +74,11 @@ def test_register_and_geodesic_commands(tmp_path, capsys):
         (["sample", "--model", "R", "--out", "S", "-n", "0"], "argument -n: expected an integer >= 1, got '0'"),
         (["generate", "--species", "herb", "--seed", "x"], "argument --seed: expected an integer seed in [0, 2**63 - 1], got 'x'"),
         (["demo", "--seed", "-5"], "argument --seed: expected an integer seed"),
+        (["geodesic", "A", "B", "--out", "G", "--steps", "1"], "argument --steps: expected an integer >= 2, got '1'"),
+        (["render", "T", "--out", "r.jpg"], "argument --out: expected an image file name ending in .png, got 'r.jpg'"),
+        (["render", "T", "--out", "r.png", "--size", "0", "32"], "argument --size: expected an integer in [1, 8192], got '0'"),
+        (["render", "T", "--out", "r.png", "--columns", "0"], "argument --columns: expected an integer >= 1, got '0'"),
+        (["sample", "--model", "R", "--out", "S", "--truncation", "0"], "argument --truncation: expected a number > 0 (or inf), got '0'"),
     ],
 )
 def test_bad_flags_are_refused_by_name(argv, message, capsys):
@@ -82,11 +87,13 @@ def test_bad_flags_are_refused_by_name(argv, message, capsys):
     assert message in capsys.readouterr().err
 
 
-def test_geodesic_checks_the_preview_size_before_the_work(tmp_path, capsys):
-    path = treegen.save(tmp_path / "t.npz", treegen.example_tree(depth=2, grid=(8, 8)))
-    assert main(["geodesic", str(path), str(path), "--out", str(tmp_path / "geo"), "--size", "0", "10"]) == 2
-    assert "size must be (width, height)" in capsys.readouterr().err
-    assert not (tmp_path / "geo").exists()
+def test_the_tile_limit_of_the_command_line_is_the_renderer_s():
+    from treegen.cli import tile_size
+    from treegen.render import MAX_TILE
+
+    assert tile_size(str(MAX_TILE)) == MAX_TILE
+    with pytest.raises(Exception, match=rf"expected an integer in \[1, {MAX_TILE}\]"):
+        tile_size(str(MAX_TILE + 1))
 
 
 def test_module_entry_point_prints_help():

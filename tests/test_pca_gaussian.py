@@ -59,6 +59,8 @@ def test_fit_rejects_trees_not_in_a_common_layout():
 def test_fit_rejects_components_without_variance(trees):
     with pytest.raises(ValueError, match=r"n_components=8 keeps 1 component\(s\) with no variance.*n_components <= 7"):
         PCAGaussian(n_components=8).fit(trees[:8])
+    with pytest.raises(ValueError, match=r"the 3 training trees are identical \(in tangent space\): no direction has variance"):
+        PCAGaussian(n_components=1).fit(TreeBatch.cat([trees[:1]] * 3))
 
 
 def test_fit_accepts_a_dataset(trees, model):

@@ -99,6 +99,20 @@ def test_a_refit_on_a_changed_folder_starts_afresh(tmp_path):
     assert again["karcher_energies"] == second["karcher_energies"]
 
 
+def test_folder_data_is_checked_before_the_fit_naming_the_file(tmp_path):
+    from treegen.data.species import generate_tree
+    from treegen.pipeline import load_trees
+
+    folder = tmp_path / "trees"
+    treegen.save(folder / "a.npz", generate_tree("herb", 0, grid=(12, 12), max_branches=5))
+    cfg = validate_config({"data": {"species": None, "folder": str(folder)}, "grid": [12, 12]})
+    with pytest.raises(ValueError, match=r"data.folder .*trees holds 1 tree\(s\); a fit needs at least 2"):
+        load_trees(cfg)
+    treegen.save(folder / "b.npz", generate_tree("herb", 1, grid=(10, 12), max_branches=5))
+    with pytest.raises(ValueError, match=r"b\.npz: tree 0 has grid \[10, 12\], but the config's grid is \[12, 12\]"):
+        load_trees(cfg)
+
+
 @pytest.mark.parametrize(
     "text, message",
     [
@@ -114,6 +128,9 @@ def test_a_refit_on_a_changed_folder_starts_afresh(tmp_path):
         ("data: {max_branches: 0}\n", r"data.max_branches must be an integer >= 1 or null"),
         ("weights: {lambda_m: .nan}\n", r"weights.lambda_m must be a finite number >= 0"),
         ("model: {n_components: 0}\n", r"model.n_components=0 must be >= 1"),
+        ("backend: {name: inprocess, workers: 4}\n", r"backend.workers must be null or 1 for the inprocess backend, got 4"),
+        ("backend: {name: threads}\n", r"backend.name must be one of \('inprocess', 'processes', 'dask'\), got 'threads'"),
+        ("backend: {name: processes, workers: 0}\n", r"backend.workers must be an integer >= 1 or null, got 0"),
         ("model: {truncation: -1}\n", r"model.truncation must be"),
         ("render: maybe\n", r"render must be true or false, got 'maybe'"),
     ],

@@ -62,22 +62,50 @@ def seed(text: str) -> int:
     return value
 
 
-def count(text: str) -> int:
-    """argparse type of tree counts: an integer >= 1."""
+def at_least(low: int, high: int | None = None):
+    """argparse type of an integer in ``[low, high]`` (counts, steps, pixel sizes)."""
+
+    def integer(text: str) -> int:
+        try:
+            value = int(text)
+        except ValueError:
+            value = None
+        if value is None or value < low or (high is not None and value > high):
+            span = f">= {low}" if high is None else f"in [{low}, {high}]"
+            raise argparse.ArgumentTypeError(f"expected an integer {span}, got {text!r}")
+        return value
+
+    return integer
+
+
+count = at_least(1)
+
+
+def positive(text: str) -> float:
+    """argparse type of bounds: a number > 0 (``inf`` allowed)."""
     try:
-        value = int(text)
+        value = float(text)
     except ValueError:
-        value = 0
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"expected an integer >= 1, got {text!r}")
+        value = math.nan
+    if not value > 0:
+        raise argparse.ArgumentTypeError(f"expected a number > 0 (or inf), got {text!r}")
     return value
 
 
-def npz_path(text: str) -> Path:
-    """argparse type of a tree file to write: a path ending in .npz."""
-    if not text.endswith(".npz"):
-        raise argparse.ArgumentTypeError(f"expected a tree file name ending in .npz, got {text!r}")
-    return Path(text)
+def _file_with_suffix(suffix: str, what: str):
+    def path(text: str) -> Path:
+        if not text.endswith(suffix):
+            raise argparse.ArgumentTypeError(f"expected {what} ending in {suffix}, got {text!r}")
+        return Path(text)
+
+    return path
+
+
+npz_path = _file_with_suffix(".npz", "a tree file name")  # a tree file to write
+png_path = _file_with_suffix(".png", "an image file name")
+
+
+tile_size = at_least(1, 8192)  # render.MAX_TILE, without importing the renderer to build the parser
 
 
 def cmd_info(args) -> int:
@@ -196,11 +224,11 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("render", help="render trees offscreen to a PNG")
     p.add_argument("tree", type=Path)
-    p.add_argument("--out", type=Path, required=True, help="PNG file")
+    p.add_argument("--out", type=png_path, required=True, help="PNG file")
     p.add_argument("--index", type=int, default=None, help="render only this tree (default: all, one tile each)")
-    p.add_argument("--size", type=int, nargs=2, default=(640, 480), metavar=("WIDTH", "HEIGHT"), help="tile size")
+    p.add_argument("--size", type=tile_size, nargs=2, default=(640, 480), metavar=("WIDTH", "HEIGHT"), help="tile size")
     p.add_argument("--layout", choices=["grid", "strip"], default="grid")
-    p.add_argument("--columns", type=int, default=None)
+    p.add_argument("--columns", type=count, default=None)
     p.add_argument("--color-by", choices=["depth", "branch", "none"], default="depth")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_render)

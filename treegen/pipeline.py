@@ -116,6 +116,16 @@ def validate_config(cfg: dict, source: str = "config") -> dict:
     for key, value in (("registration.reparam", reg["reparam"]), ("render", cfg["render"])):
         if not isinstance(value, bool):
             raise ValueError(f"{source}: {key} must be true or false, got {value!r}")
+    backend = cfg["backend"]
+    from .parallel.backends import BACKENDS
+
+    if backend.get("name") not in BACKENDS:
+        raise ValueError(f"{source}: backend.name must be one of {BACKENDS}, got {backend.get('name')!r}")
+    workers = backend.get("workers")
+    if workers is not None and (isinstance(workers, bool) or not isinstance(workers, int) or workers < 1):
+        raise ValueError(f"{source}: backend.workers must be an integer >= 1 or null, got {workers!r}")
+    if backend["name"] == "inprocess" and workers not in (None, 1):
+        raise ValueError(f"{source}: backend.workers must be null or 1 for the inprocess backend, got {workers!r}")
     return cfg
 
 
@@ -150,9 +160,14 @@ def load_trees(cfg: dict) -> TreeBatch:
     from .datasets import TreeFolderDataset
 
     ds = TreeFolderDataset(data["folder"])
-    items = [ds[i] for i in range(min(len(ds), data["n"]) if data["n"] else len(ds))]
-    if items[0].grid_size != grid:
-        raise ValueError(f"trees in {data['folder']} have grid {items[0].grid_size}, but the config's grid is {list(grid)}")
+    count = min(len(ds), data["n"]) if data["n"] else len(ds)
+    if count < 2:  # before the Karcher mean, not after it
+        raise ValueError(f"data.folder {data['folder']} holds {len(ds)} tree(s); a fit needs at least 2")
+    items = [ds[i] for i in range(count)]
+    for i, item in enumerate(items):
+        if item.grid_size != grid:
+            file, j = ds.locate(i)
+            raise ValueError(f"{file}: tree {j} has grid {list(item.grid_size)}, but the config's grid is {list(grid)}")
     return TreeBatch.cat(items)
 
 

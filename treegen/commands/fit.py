@@ -38,7 +38,7 @@ def cmd_sample(args) -> int:
 
 
 def add_commands(sub) -> None:
-    from ..cli import count, seed
+    from ..cli import count, positive, seed
 
     p = sub.add_parser("fit", help="register a collection to its Karcher mean and fit a PCA-Gaussian (from a YAML config)")
     p.add_argument("--config", type=Path, required=True, help="YAML config (see configs/)")
@@ -52,7 +52,7 @@ def add_commands(sub) -> None:
     p.add_argument("-n", type=count, default=8, help="number of trees")
     p.add_argument("--seed", type=seed, default=0)
     p.add_argument("--out", type=Path, required=True)
-    p.add_argument("--truncation", type=float, default=None, help="bound in standard deviations (default: the model's; inf: no bound)")
+    p.add_argument("--truncation", type=positive, default=None, help="bound in standard deviations (default: the model's; inf: no bound)")
     p.add_argument("--no-render", action="store_true")
     p.add_argument("--no-meshes", action="store_true")
     p.add_argument("--json", action="store_true")

@@ -17,9 +17,8 @@ def cmd_geodesic(args) -> int:
     from ..io.trees import load, save
 
     if not args.no_render:  # before the work, not after it
-        from ..render import _check_size, check_renderer
+        from ..render import check_renderer
 
-        _check_size(tuple(args.size))
         check_renderer()
     dtype = torch.float64 if args.float64 else torch.float32
     a, b = load(args.a, dtype=dtype), load(args.b, dtype=dtype)
@@ -63,12 +62,12 @@ def _is_geodesic_output(name: str) -> bool:
 
 
 def add_commands(sub) -> None:
-    from ..cli import nonnegative
+    from ..cli import at_least, nonnegative, tile_size
 
     p = sub.add_parser("geodesic", help="trees along the geodesic from A to B, and a preview strip")
     p.add_argument("a", type=Path, help="tree file of the start")
     p.add_argument("b", type=Path, help="tree file of the end")
-    p.add_argument("--steps", type=int, default=7, help="trees along the path, both ends included (default 7)")
+    p.add_argument("--steps", type=at_least(2), default=7, help="trees along the path, both ends included (default 7)")
     p.add_argument("--out", type=Path, required=True, help="output folder")
     p.add_argument("--a-index", type=int, default=0)
     p.add_argument("--b-index", type=int, default=0)
@@ -76,7 +75,7 @@ def add_commands(sub) -> None:
     p.add_argument("--lambda-m", type=nonnegative, default=1.0)
     p.add_argument("--lambda-p", type=nonnegative, default=1.0)
     p.add_argument("--lambda-s", type=nonnegative, default=1.0)
-    p.add_argument("--size", type=int, nargs=2, default=(240, 320), metavar=("WIDTH", "HEIGHT"), help="tile size")
+    p.add_argument("--size", type=tile_size, nargs=2, default=(240, 320), metavar=("WIDTH", "HEIGHT"), help="tile size")
     p.add_argument("--no-render", action="store_true")
     p.add_argument("--float64", action="store_true")
     p.add_argument("--json", action="store_true")

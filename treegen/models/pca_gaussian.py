@@ -164,7 +164,14 @@ class PCAGaussian(TreeGenerator):
         x = tree_features(trees, self.lambda_p)
         pca = TangentPCA(self.n_components, self.lambda_p)._fit_features(x, layout_of(trees))
         ev = pca.explained_variance_
-        zero = ev <= 0 if pca.total_variance_ == 0 else ev <= 1e-12 * pca.total_variance_
+        # variance at the level of rounding the features: identical trees
+        rounding = 100 * torch.finfo(x.dtype).eps ** 2 * float(pca.mean_.square().sum())
+        if float(pca.total_variance_) <= rounding:
+            raise ValueError(
+                f"the {trees.batch_size} training trees are identical (in tangent space): no direction has "
+                "variance, so there is no Gaussian to fit"
+            )
+        zero = ev <= 1e-12 * pca.total_variance_
         if bool(zero.any()):
             r = int((~zero).sum())
             raise ValueError(
