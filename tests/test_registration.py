@@ -64,6 +64,11 @@ def test_distance_does_not_depend_on_where_rings_start_or_on_translation():
     assert r.distance == pytest.approx(ref.distance, rel=1e-9)
     assert r.tangent_distance == pytest.approx(ref.tangent_distance, rel=1e-9)
     assert sorted(map(tuple, r.pairs)) == sorted(map(tuple, ref.pairs))
+    # the same for the target: its rings turn the local warps' v harmonics into each other
+    start = torch.randint(0, 16, (a.num_slots,), generator=g)
+    cols = torch.remainder(torch.arange(16)[None, :] + start[:, None], 16)
+    a_rolled = a.with_points(torch.gather(a.points[0], 2, cols[:, None, :, None].expand(-1, 16, -1, 3))[None])
+    assert register(a_rolled, b).distance == pytest.approx(ref.distance, rel=1e-9)
 
 
 def test_distance_is_nearly_symmetric():

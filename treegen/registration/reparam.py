@@ -51,6 +51,19 @@ class ReparamBasis:
         return (2 * self.u_modes + 1) * self.n_v
 
 
+def _share_harmonic_pairs(x: torch.Tensor, basis: ReparamBasis) -> torch.Tensor:
+    """``x (P, C)`` with the ``cos k v`` and ``sin k v`` entries of each mode replaced by their mean.
+
+    Turning ``v`` rotates each such pair of coefficients into each other, so
+    a per-coefficient scale built this way does not depend on the ``v`` origin.
+    """
+    y = x.reshape(x.shape[0], -1, basis.n_v).clone()
+    pair = 0.5 * (y[..., 1::2] + y[..., 2::2])
+    y[..., 1::2] = pair
+    y[..., 2::2] = pair
+    return y.reshape(x.shape)
+
+
 def basis_at(basis: ReparamBasis, u: torch.Tensor, v: torch.Tensor) -> dict[str, torch.Tensor]:
     """Basis values and derivatives at per-point ``(u, v)`` ``(P,)``: each ``(P, C_part)``."""
     M, K = basis.u_modes, basis.v_harmonics
@@ -279,8 +292,9 @@ def _optimize_block(
         e0 = e.detach()
         e_cur, g_cur = e0.clone(), g
         # per-coefficient RMS of past gradients: weakly determined modes (sliding
-        # along a near-cylinder) get steps as long as the strongly determined ones
-        rms = g.square()
+        # along a near-cylinder) get steps as long as the strongly determined ones;
+        # one value per cos/sin pair, so that where the rings start changes nothing
+        rms = _share_harmonic_pairs(g.square(), basis)
         lr = torch.full((P,), step, dtype=dtype, device=device)
         done = torch.zeros(P, dtype=torch.bool, device=device)
         for _ in range(iterations):
@@ -297,7 +311,7 @@ def _optimize_block(
             coef = torch.where(accept[:, None], trial, coef)
             e_cur = torch.where(accept, e, e_cur)
             g_cur = torch.where(accept[:, None], g, g_cur)
-            rms = torch.where(accept[:, None], 0.9 * rms + 0.1 * g.square(), rms)
+            rms = torch.where(accept[:, None], 0.9 * rms + 0.1 * _share_harmonic_pairs(g.square(), basis), rms)
             lr = torch.where(accept, lr * 1.3, lr * 0.5)
             # a pair that stopped improving and whose step has shrunk is frozen, so
             # each pair's result does not depend on the others in the batch
