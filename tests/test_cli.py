@@ -60,6 +60,9 @@ def test_register_and_geodesic_commands(tmp_path, capsys):
     assert main(["geodesic", str(path), str(path), "--b-index", "1", "--steps", "2", "--rotation", "upright",
                  "--out", str(tmp_path / "geo"), "--no-render"]) == 0
     assert sorted(p.name for p in (tmp_path / "geo").iterdir()) == ["geodesic.npz", "step_00.npz", "step_01.npz"]
+    other = treegen.save(tmp_path / "o.npz", treegen.example_tree(depth=2, children=2, grid=(9, 8)))
+    assert main(["geodesic", str(path), str(other), "--out", str(tmp_path / "geo2"), "--no-render"]) == 2
+    assert "A (" in (err := capsys.readouterr().err) and "must share a grid (H, W), got (8, 8) and (9, 8)" in err
 
 
 @pytest.mark.parametrize(

@@ -143,6 +143,13 @@ def test_bad_configs_name_the_key(tmp_path, text, message):
     assert "bad.yaml" in str(info.value)
 
 
+def test_a_config_that_is_not_utf8_is_named(tmp_path):
+    path = tmp_path / "latin1.yaml"
+    path.write_bytes("data: {species: herb}  # r\xe9sum\xe9\n".encode("latin-1"))
+    with pytest.raises(ValueError, match=r"latin1\.yaml: not a UTF-8 text file"):
+        load_config(path)
+
+
 def test_every_shipped_config_is_valid():
     from pathlib import Path
 

@@ -21,7 +21,7 @@ _FAULTS = textwrap.dedent(
         del x
         return resource.getrusage(resource.RUSAGE_SELF).ru_minflt - before
     faults_of_a_fresh_block()
-    print(faults_of_a_fresh_block())
+    print(sum(faults_of_a_fresh_block() for _ in range(5)))
     """
 )
 
@@ -33,5 +33,8 @@ def test_tuned_allocator_reuses_a_freed_600_mib_block_without_page_faults():
         return int(res.stdout.strip())
 
     pages = (600 << 20) // 4096
-    assert faults("default") > pages // 2  # glibc maps and unmaps such a block every time
-    assert faults("tuned") < pages // 20
+    default, tuned = faults("default"), faults("tuned")
+    # five more blocks: glibc maps and unmaps each one afresh by default; tuned, they reuse
+    # the freed heap (a small allocation landing in it can push one block to fresh pages)
+    assert default > 4 * pages, (default, tuned)
+    assert tuned < 2 * pages, (default, tuned)

@@ -229,6 +229,21 @@ def test_skeleton_to_tree_is_valid_outward_and_attached_exactly():
     assert bool(((n * out).sum(-1) > 0).all())
 
 
+def test_a_branch_of_zero_radius_is_converted_with_a_warning_naming_its_line(tmp_path):
+    # the side branch is a cone from its junction (radius 1) to a radius-0 tip: it has area, no warning
+    text = "1 1 0 0 0 1.0 -1\n2 3 0 0 1 1.0 1\n3 3 0 0 2 1.0 2\n4 3 1 0 1 0 2\n5 3 2 0 1 0 4\n"
+    import warnings
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        skeleton_to_tree(write(tmp_path, text), grid=(6, 6), soma=False)
+    # an SWC written without radii (all 0): every tube is flat
+    flat = write(tmp_path, re.sub(r" 1\.0 ", " 0 ", text), name="flat.swc")
+    with pytest.warns(UserWarning, match=r"(\d+) of \1 branches have radius 0 at every node \(the first from .*flat\.swc:2\)"):
+        tree = skeleton_to_tree(flat, grid=(6, 6), soma=False)
+    assert float(tree.srnf().abs().max()) == 0.0
+
+
 def test_batched_frames_and_tubes_match_the_per_branch_functions():
     tree = treegen.example_tree(grid=(14, 9), dtype=torch.float64)
     axis = tree.medial_axis()[0].numpy()

@@ -23,6 +23,8 @@ def cmd_geodesic(args) -> int:
     dtype = torch.float64 if args.float64 else torch.float32
     a, b = load(args.a, dtype=dtype), load(args.b, dtype=dtype)
     a, b = a[_tree_index(a, args.a_index, "--a-index")], b[_tree_index(b, args.b_index, "--b-index")]
+    if a.grid_size != b.grid_size:
+        raise ValueError(f"A ({args.a}) and B ({args.b}) must share a grid (H, W), got {a.grid_size} and {b.grid_size}")
     t0 = time.perf_counter()
     path = geodesic(a, b, steps=args.steps, rotation=args.rotation,
                     lambda_m=args.lambda_m, lambda_p=args.lambda_p, lambda_s=args.lambda_s)

@@ -19,6 +19,7 @@ uses the same decomposition with surfaces cast from a mesh instead.
 from __future__ import annotations
 
 import math
+import warnings
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 
@@ -814,6 +815,14 @@ def skeleton_to_tree(
     H, W = _check_grid(grid)
     paths = as_paths(skel, hierarchy=hierarchy, min_branch_nodes=min_branch_nodes, soma=soma, forest=forest)
     axis, radius, s = resample_branches(paths, H, smooth=smooth)
+    flat = np.nonzero(radius.max(1) <= 0)[0]
+    if len(flat):  # a tube of radius 0 has no area: the SRNF, and so every distance, sees nothing of it
+        first = paths.nodes[int(flat[0])]
+        warnings.warn(
+            f"{len(flat)} of {len(radius)} branches have radius 0 at every node (the first from "
+            f"{paths.skeleton.where(int(first[min(1, len(first) - 1)]))}): they become tubes without area",
+            stacklevel=2,
+        )
     _, N1, N2 = batched_frames(axis)
     pts = axis[:, :, None, :] + radius[:, :, None, None] * ring_directions(N1, N2, W)
     pts = place_children(pts, paths.parent, s)
