@@ -30,13 +30,11 @@ def test_info_export_and_errors(tmp_path, capsys):
     assert main(["export", str(path), "--out", str(tmp_path / "t.ply"), "--index", "1", "--json"]) == 0
     assert json.loads(capsys.readouterr().out)["tree"] == 1
     assert (tmp_path / "t.ply").is_file()
-    assert main(["export", str(path), "--out", str(tmp_path / "t.xyz")]) == 2
-    assert "path must end in one of" in capsys.readouterr().err
     assert main(["export", str(path), "--out", str(tmp_path / "u.ply"), "--index", "5"]) == 2
     assert "treegen export: error: --index must be in [-2, 1] for a file of 2 trees, got 5" in capsys.readouterr().err
     (tmp_path / "dir.obj").mkdir()
     assert main(["export", str(path), "--out", str(tmp_path / "dir.obj")]) == 2  # an OSError: one line, no traceback
-    assert capsys.readouterr().err.startswith("treegen export: error:")
+    assert capsys.readouterr().err.startswith(f"treegen export: error: cannot write {tmp_path / 'dir.obj'}: ")
     (tmp_path / "bad.npz").write_text("nope")
     assert main(["info", str(tmp_path / "bad.npz")]) == 2
     assert "bad.npz: not a treegen .npz tree file" in capsys.readouterr().err
@@ -82,12 +80,25 @@ def test_register_and_geodesic_commands(tmp_path, capsys):
         (["render", "T", "--out", "r.png", "--size", "0", "32"], "argument --size: expected an integer in [1, 8192], got '0'"),
         (["render", "T", "--out", "r.png", "--columns", "0"], "argument --columns: expected an integer >= 1, got '0'"),
         (["sample", "--model", "R", "--out", "S", "--truncation", "0"], "argument --truncation: expected a number > 0 (or inf), got '0'"),
+        (["export", "T", "--out", "t.xyz"], "argument --out: expected a mesh file name ending in .obj or .ply or .glb or .stl or .off"),
+        (["convert", "A.swc", "--out", "x.npz", "--grid", "2", "2"], "argument --grid: expected an integer >= 3, got '2'"),
+        (["convert", "A.swc", "--out", "x.npz", "--min-branch-nodes", "0"], "argument --min-branch-nodes: expected an integer >= 1"),
     ],
 )
 def test_bad_flags_are_refused_by_name(argv, message, capsys):
     with pytest.raises(SystemExit):
         main(argv)
     assert message in capsys.readouterr().err
+
+
+def test_the_mesh_suffixes_of_the_command_line_are_the_exporter_s():
+    from treegen.cli import mesh_path
+    from treegen.io.mesh import MESH_FORMATS
+
+    for suffix in MESH_FORMATS:
+        assert mesh_path(f"tree{suffix}").suffix == suffix
+    with pytest.raises(Exception, match=" or ".join(MESH_FORMATS)):
+        mesh_path("tree.xyz")
 
 
 def test_the_tile_limit_of_the_command_line_is_the_renderer_s():

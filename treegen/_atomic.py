@@ -52,8 +52,10 @@ def atomic_write(path, mode: str = "wb"):
 
 
 def _naming(exc: OSError, path: Path) -> OSError:
-    """``exc`` as the same kind of error about ``path`` (not the temporary file beside it)."""
-    return type(exc)(exc.errno, f"cannot write {path}: {exc.strerror or exc}")
+    """``exc`` as the same kind of error about ``path`` (not the temporary file beside it), its errno kept."""
+    named = type(exc)(f"cannot write {path}: {exc.strerror or exc}")
+    named.errno = exc.errno  # (a strerror or filename set here would replace the message in str())
+    return named
 
 
 @contextlib.contextmanager

@@ -92,17 +92,19 @@ def positive(text: str) -> float:
     return value
 
 
-def _file_with_suffix(suffix: str, what: str):
+def _file_with_suffix(what: str, *suffixes: str):
     def path(text: str) -> Path:
-        if not text.endswith(suffix):
-            raise argparse.ArgumentTypeError(f"expected {what} ending in {suffix}, got {text!r}")
+        if not text.lower().endswith(suffixes):
+            raise argparse.ArgumentTypeError(f"expected {what} ending in {' or '.join(suffixes)}, got {text!r}")
         return Path(text)
 
     return path
 
 
-npz_path = _file_with_suffix(".npz", "a tree file name")  # a tree file to write
-png_path = _file_with_suffix(".png", "an image file name")
+npz_path = _file_with_suffix("a tree file name", ".npz")  # a tree file to write
+png_path = _file_with_suffix("an image file name", ".png")
+# io.mesh.MESH_FORMATS, without importing trimesh to build the parser
+mesh_path = _file_with_suffix("a mesh file name", ".obj", ".ply", ".glb", ".stl", ".off")
 
 
 tile_size = at_least(1, 8192)  # render.MAX_TILE, without importing the renderer to build the parser
@@ -216,7 +218,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("export", help="export one tree of a file as a mesh (OBJ, PLY, GLB, STL, OFF)")
     p.add_argument("tree", type=Path)
-    p.add_argument("--out", type=Path, required=True, help="mesh file; the suffix picks the format")
+    p.add_argument("--out", type=mesh_path, required=True, help="mesh file; the suffix picks the format")
     p.add_argument("--index", type=int, default=0, help="which tree of the file (default 0)")
     p.add_argument("--color-by", choices=["depth", "branch"], default=None, help="vertex colours")
     p.add_argument("--json", action="store_true")

@@ -10,7 +10,7 @@ SKELETON_SUFFIXES = (".swc",)
 
 
 def add_commands(subparsers) -> None:
-    from ..cli import nonnegative, npz_path
+    from ..cli import at_least, nonnegative, npz_path
 
     p = subparsers.add_parser(
         "convert",
@@ -25,7 +25,7 @@ def add_commands(subparsers) -> None:
     p.add_argument("--out", type=npz_path, required=True, help="tree file to write (.npz)")
     p.add_argument("--skeleton", type=Path, default=None, help="SWC skeleton of the mesh, in the mesh's coordinates")
     p.add_argument("--parts", action="store_true", help="the mesh's separate parts are its branches (no skeleton)")
-    p.add_argument("--grid", type=int, nargs=2, default=(32, 32), metavar=("H", "W"), help="rings per branch and points per ring (default 32 32)")
+    p.add_argument("--grid", type=at_least(3), nargs=2, default=(32, 32), metavar=("H", "W"), help="rings per branch and points per ring (default 32 32)")
     p.add_argument("--hierarchy", choices=["longest", "thickest"], default="longest", help="how the main branch is chosen at every fork")
     p.add_argument(
         "--representation",
@@ -34,7 +34,7 @@ def add_commands(subparsers) -> None:
         help="surface: grids cast from the mesh (default with a mesh); skeleton: circular tubes from the SWC radii (default for an SWC input)",
     )
     p.add_argument("--smooth", type=nonnegative, default=1.0, help="axis smoothing, in branch radii (default 1; 0 = none)")
-    p.add_argument("--min-branch-nodes", type=int, default=2, help="drop side branches with fewer skeleton nodes (default 2)")
+    p.add_argument("--min-branch-nodes", type=at_least(1), default=2, help="drop side branches with fewer skeleton nodes (default 2)")
     p.add_argument("--forest", choices=["error", "largest", "join"], default="error", help="several roots in the SWC file")
     p.add_argument("--root", choices=["thickest", "lowest"], default="thickest", help="root part with --parts")
     p.add_argument("--error", action="store_true", help="also measure the representation error against the mesh")

@@ -316,7 +316,8 @@ def _check_structure(skel: Skeleton, forest: str) -> Skeleton:
         what = "lines" if skel.path else "nodes"
         raise SWCError(
             f"{head}: {len(roots)} root nodes (parent -1) at {what} {where}{more}; one tree needs one root: "
-            "pass forest='largest' to keep the largest component or forest='join' to join them"
+            "pass forest='largest' (treegen convert --forest largest) to keep the largest component "
+            "or forest='join' (--forest join) to join them"
         )
     comp = _component_of(parent, order)
     sizes = np.bincount(comp, minlength=len(parent))[roots]
