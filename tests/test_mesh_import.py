@@ -229,6 +229,22 @@ def _scene_file(truth, tmp_path):
     return path
 
 
+@pytest.mark.filterwarnings("ignore::UserWarning")
+@pytest.mark.parametrize("species, seed", [("conifer", 0), ("conifer", 1), ("shrub", 0)])
+@pytest.mark.parametrize("root", ["thickest", "lowest"])
+def test_parts_put_the_trunk_base_at_its_foot(species, seed, root):
+    # a conifer's bare leader is farther from the other parts than its foot: the taper decides
+    from treegen.data import generate_trees
+
+    tree = generate_trees(species, n=1, seed=seed, max_branches=16, grid=(8, 8))
+    back, _ = parts_to_tree(tree_to_mesh(tree), grid=(8, 8), root=root)
+    true_z = tree.points[0, 0, [0, -1], :, 2].mean(1)
+    got_z = back.points[0, 0, [0, -1], :, 2].mean(1)
+    assert float(got_z[1] - got_z[0]) > 0
+    if species == "conifer":  # (a shrub's root is a short stub whose fitted axis is coarse)
+        assert float(got_z[0]) == pytest.approx(float(true_z[0]), abs=0.1 * float(true_z[1] - true_z[0]))
+
+
 def test_a_glb_written_y_up_is_read_back_z_up(tmp_path):
     from treegen.io.mesh import export_mesh
     from treegen.io.mesh_import import load_mesh
@@ -239,11 +255,30 @@ def test_a_glb_written_y_up_is_read_back_z_up(tmp_path):
     assert np.allclose(np.sort(back.vertices, axis=0), np.sort(mesh.vertices, axis=0), atol=1e-5)
 
 
+@pytest.mark.filterwarnings("ignore::UserWarning")
+def test_siblings_leaving_at_one_point_import_alike_from_every_format(tmp_path):
+    # OBJ loaders merge coincident vertices: the sibling caps' shared centre must not join their parts
+    from treegen.data import generate_trees
+    from treegen.io.mesh import export_mesh
+
+    tree = generate_trees("conifer", n=1, seed=0, max_branches=6, grid=(12, 12), dtype=torch.float64)
+    index = TriangleIndex(tree_to_mesh(tree).vertices, tree_to_mesh(tree).faces)
+    off = {}
+    for suffix in (".obj", ".glb"):
+        back, report = mesh_to_tree(export_mesh(tree, tmp_path / f"t{suffix}"), tree_paths(tree), grid=(12, 12),
+                                    dtype=torch.float64)
+        off[suffix] = float(index.closest(back.points[0].reshape(-1, 3).numpy())[0].max())
+    assert off[".obj"] < 0.005 and off[".obj"] == pytest.approx(off[".glb"], rel=1e-3), off
+
+
 def test_load_parts_errors(tmp_path):
     with pytest.raises(FileNotFoundError, match="missing.glb: no such mesh file"):
         load_parts(tmp_path / "missing.glb")
     with pytest.raises(MeshImportError, match="no part with at least 50 triangles"):
         load_parts(trimesh.creation.box(), min_faces=50)
+    (tmp_path / "empty.off").write_text("OFF\n0 0 0\n")
+    with pytest.raises(MeshImportError, match=r"empty\.off: the mesh has no triangles"):
+        load_parts(tmp_path / "empty.off")
 
 
 def test_real_neuron_converts_and_beats_the_baseline():

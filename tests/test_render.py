@@ -56,6 +56,14 @@ def test_not_blank(image):
     assert 0.01 <= frac <= 0.80, f"branch pixels: {frac:.1%}"
 
 
+@pytest.mark.parametrize("scale, offset", [(1e-9, 0.0), (1.0, 1e6), (1e4, -3e5)])
+def test_a_tree_draws_the_same_at_any_size_and_place(image, tree, scale, offset):
+    moved = tree.with_points(tree.points.double() * scale + offset)
+    img = render_trees(moved, size=TILE)
+    same = (img != WHITE).any(-1) == (image[0] != WHITE).any(-1)
+    assert float(same.mean()) > 0.99  # the silhouette of the unmoved tree, to a few edge pixels
+
+
 def test_background_colour(image, tree):
     bg = (20, 40, 60)
     img = render_trees(tree, size=TILE, background=bg)

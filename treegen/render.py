@@ -127,7 +127,7 @@ def _bounding_sphere(vertices: Sequence[np.ndarray]) -> tuple[np.ndarray, float]
     hi = np.max([v.max(0) for v in vertices], 0)
     centre = 0.5 * (lo + hi)
     radius = max(float(np.linalg.norm(v - centre, axis=1).max()) for v in vertices)
-    return centre, max(radius, 1e-6)
+    return centre, radius if radius > 0 else 1.0
 
 
 def _direction(elevation_deg: float, azimuth_deg: float) -> np.ndarray:
@@ -217,6 +217,11 @@ def render_trees(
     spheres = [_bounding_sphere([m.vertices]) for m in meshes]
     if shared_scale:
         spheres = [_bounding_sphere([m.vertices for m in meshes])] * len(meshes)
+    # into the unit sphere in float64 before pyrender's float32: trees far from the
+    # origin or of any size draw the same
+    for m, (centre, radius) in zip(meshes, spheres):
+        m.vertices = (m.vertices - centre) / radius
+    spheres = [(np.zeros(3), 1.0)] * len(meshes)
 
     pyrender = _import_pyrender()
     try:

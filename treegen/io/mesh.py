@@ -226,7 +226,7 @@ def export_mesh(trees: TreeBatch, path, index: int = 0, colors=None, file_type: 
         path: target file; its suffix (``.obj``, ``.ply``, ``.glb``, ``.stl``,
             ``.off``) picks the format unless ``file_type`` is given.
         index: which tree of the batch.
-        colors: as in :func:`tree_to_mesh` (STL cannot store colours).
+        colors: as in :func:`tree_to_mesh` (STL and OFF files keep no colours).
         file_type: ``"obj"``, ``"ply"``, ``"glb"``, ``"stl"`` or ``"off"``
             to override the suffix.
 

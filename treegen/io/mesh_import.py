@@ -217,9 +217,13 @@ def load_parts(mesh_or_scene, min_faces: int = 8) -> list:
         if len(parts) == 1:
             parts = list(parts[0].split(only_watertight=False))
     elif isinstance(obj, trimesh.Trimesh):
-        parts = list(obj.split(only_watertight=False))
+        parts = list(obj.split(only_watertight=False)) if len(obj.faces) else []
     else:
         raise MeshImportError(f"{name}: expected a mesh or scene, got {type(obj).__name__}")
+    if not parts:
+        raise MeshImportError(f"{name}: the mesh has no triangles")
+    if not all(np.isfinite(p.vertices).all() for p in parts):
+        raise MeshImportError(f"{name}: the mesh has non-finite vertex coordinates")
     parts = [p for p in parts if len(p.faces) >= int(min_faces)]
     if not parts:
         raise MeshImportError(f"{name}: no part with at least {min_faces} triangles")
@@ -713,18 +717,20 @@ def _check_units(d_near: np.ndarray, r_skel: np.ndarray, mesh_name: str, skeleto
 
 
 def _face_parts(mesh) -> np.ndarray:
-    """Connected part of each face (faces sharing a vertex index): ``(F,) int64``."""
+    """Connected part of each face (faces sharing an edge): ``(F,) int64``.
+
+    Not faces sharing a vertex: loaders merge coincident vertices, and the
+    end caps of sibling tubes that leave their parent at one point share
+    their centre vertex, which would join the siblings into one part.
+    """
     from scipy.sparse import coo_matrix
     from scipy.sparse.csgraph import connected_components
 
     F = len(mesh.faces)
-    V = len(mesh.vertices)
-    # faces and vertices as one bipartite graph: parts are its components
-    rows = np.repeat(np.arange(F), 3)
-    cols = F + np.asarray(mesh.faces, np.int64).ravel()
-    graph = coo_matrix((np.ones(3 * F, np.int8), (rows, cols)), shape=(F + V, F + V))
+    pairs = np.asarray(mesh.face_adjacency, np.int64).reshape(-1, 2)
+    graph = coo_matrix((np.ones(len(pairs), np.int8), (pairs[:, 0], pairs[:, 1])), shape=(F, F))
     _, label = connected_components(graph, directed=False)
-    return label[:F].astype(np.int64)
+    return label.astype(np.int64)
 
 
 def _branch_parts(branch: np.ndarray, part: np.ndarray, R: int) -> np.ndarray:
@@ -949,7 +955,9 @@ def _part_hierarchy(axes: np.ndarray, radii: np.ndarray, root: str):
     """Parent of every part, which end is its base, and where on the parent it starts.
 
     The root is the thickest part (largest median radius) or the lowest
-    (smallest z); its base is the end farther from the other parts. Other
+    (smallest z). Its base is its lower end with ``"lowest"``; with
+    ``"thickest"`` its thicker end where it tapers (by more than 10%), else the
+    end farther from the other parts. Other
     parts are attached one at a time, nearest first (Prim's algorithm on the
     distance from a part's end to an attached part's tube, ties broken by
     the distance to that part's axis), the attaching end being the base.
@@ -974,8 +982,14 @@ def _part_hierarchy(axes: np.ndarray, radii: np.ndarray, root: str):
     parent = np.full(P, -1, np.int64)
     base = np.zeros(P, np.int64)
     at = np.zeros(P)
-    if P > 1:
-        free = score[r0].min(1)  # the root's base is its end farther from the rest
+    k = max(1, K // 5)
+    r_first, r_last = float(np.median(radii[r0, :k])), float(np.median(radii[r0, -k:]))
+    if root == "lowest":
+        base[r0] = int(axes[r0, -1, 2] < axes[r0, 0, 2])
+    elif max(r_first, r_last) > 1.1 * min(r_first, r_last):  # trunks taper towards their tip
+        base[r0] = int(r_last > r_first)
+    elif P > 1:
+        free = score[r0].min(1)  # else the end farther from the rest (branches crowd the crown)
         base[r0] = int(np.argmax(free)) if free[0] != free[1] else int(axes[r0, -1, 2] < axes[r0, 0, 2])
     attached = np.zeros(P, bool)
     attached[r0] = True
