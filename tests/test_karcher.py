@@ -43,6 +43,33 @@ def test_the_mean_does_not_depend_on_the_order(copies, result):
     assert one_pass > 100 * max(treegen.distance(result.mean, reversed_mean), 1e-9)
 
 
+def test_the_float32_mean_does_not_depend_on_the_order_either():
+    from treegen.data import generate_trees
+
+    trees = generate_trees("shrub", n=5, seed=0, max_branches=5, grid=(8, 8), dtype=torch.float32)
+    a = karcher_mean(trees, iterations=3, progress=False, reparam_iterations=5)
+    b = karcher_mean(trees[[3, 1, 4, 0, 2]], iterations=3, progress=False, reparam_iterations=5)
+    assert a.energies == b.energies
+    assert torch.equal(a.mean.points, b.mean.points)
+
+
+@pytest.mark.parametrize(
+    "kwargs, error, message",
+    [
+        (dict(iterations=-1), ValueError, r"iterations must be an integer >= 1, got -1"),
+        (dict(iterations=2.5), ValueError, r"iterations must be an integer >= 1, got 2.5"),
+        (dict(max_halvings=-1), ValueError, r"max_halvings must be an integer >= 0, got -1"),
+        (dict(tol="x"), ValueError, r"tol must be a finite number >= 0, got 'x'"),
+        (dict(backend=5), TypeError, r"backend must be None, a backend name or config, or a Backend, got int"),
+        (dict(checkpoint=5), TypeError, r"checkpoint must be None, a folder or a Checkpoint, got int"),
+    ],
+)
+def test_bad_arguments_are_named_before_any_work(copies, kwargs, error, message):
+    _, items = copies
+    with pytest.raises(error, match=message):
+        karcher_mean(items, progress=False, **kwargs)
+
+
 def test_registered_trees_share_the_mean_layout(copies, result):
     _, items = copies
     reg = result.registered
@@ -70,7 +97,7 @@ def test_an_interrupted_mean_resumes_with_the_same_result(copies, tmp_path):
         karcher_mean(items[:3], iterations=3, tol=0.0, progress=False, checkpoint=ck)
     with pytest.raises(ValueError, match=r"another run \(tol differs"):
         karcher_mean(items, iterations=3, tol=1e-3, progress=False, checkpoint=ck)
-    with pytest.raises(ValueError, match=r"another run \(options differs"):
+    with pytest.raises(ValueError, match=r"another run \(options differs: lambda_p saved 1.0, now 2.0\)"):
         karcher_mean(items, iterations=3, tol=0.0, progress=False, checkpoint=ck, lambda_p=2.0)
     # the same run spelled otherwise (a default given, an int for a float): resumed, nothing run again
     same = karcher_mean(items, iterations=3, tol=0.0, progress=False, checkpoint=ck, lambda_m=1, rotation="so3")

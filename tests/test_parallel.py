@@ -71,7 +71,12 @@ def test_matrix_equals_pair_loop(folder, tmp_path):
         for i in range(n):
             for j in range(i + 1, n):
                 loop[i, j] = loop[j, i] = treegen.distance(items[i], items[j])
-    D = distance_matrix(items, tmp_path / "d.npy", block=4, pairs_per_batch=1, progress=False)
+    old = os.umask(0o022)
+    try:
+        D = distance_matrix(items, tmp_path / "d.npy", block=4, pairs_per_batch=1, progress=False)
+    finally:
+        os.umask(old)
+    assert (tmp_path / "d.npy").stat().st_mode & 0o777 == 0o644  # as a plain open makes it, not 0600
     assert isinstance(D, np.memmap) and D.shape == (n, n) and D.dtype == np.float64
     np.testing.assert_allclose(np.asarray(D), loop, rtol=0, atol=1e-12)
     assert np.array_equal(D, D.T) and not np.diag(D).any()
@@ -164,6 +169,48 @@ def test_map_errors_and_configs():
         get_backend("processes", workers=1, context="fork")
     with pytest.raises(TypeError, match="unknown option for the processes backend"):
         get_backend("processes", workers=1, colour="red")
+
+
+_ORPHANS = textwrap.dedent(
+    """
+    import os, sys, time
+    from treegen.parallel import get_backend
+
+    def pid_then_wait(i):
+        print(os.getpid(), flush=True)
+        time.sleep(60 if i < 2 else 0)
+        return i
+
+    if __name__ == "__main__":
+        with get_backend("processes", workers=2) as be:
+            be.map(pid_then_wait, range(2), progress=None)
+    """
+)
+
+
+@pytest.mark.skipif(sys.platform == "win32", reason="POSIX signals")
+def test_workers_exit_when_their_parent_is_killed(tmp_path):
+    script = tmp_path / "orphans.py"  # a file: spawned workers re-import the main module
+    script.write_text(_ORPHANS)
+    proc = subprocess.Popen([sys.executable, str(script)], stdout=subprocess.PIPE, text=True)
+    pids = [int(proc.stdout.readline()) for _ in range(2)]  # both workers are busy
+    os.kill(proc.pid, signal.SIGKILL)
+    proc.wait()
+
+    def alive(pid):
+        try:
+            os.kill(pid, 0)
+        except ProcessLookupError:
+            return False
+        return True
+
+    deadline = time.monotonic() + 30
+    while any(alive(p) for p in pids) and time.monotonic() < deadline:
+        time.sleep(0.1)
+    left = [p for p in pids if alive(p)]
+    for p in left:
+        os.kill(p, signal.SIGKILL)
+    assert not left, f"workers {left} outlived their killed parent"
 
 
 # ------------------------------------------------------- resumable matrices
@@ -264,6 +311,9 @@ def test_resume_refuses_another_computation_and_damaged_files(tmp_path):
     full = np.array(distance_matrix(trees, out, block=2, progress=False))
     with pytest.raises(ValueError, match=r"records another computation \(options"):
         distance_matrix(trees, out, block=2, progress=False, rotation="none")
+    # the same computation spelled otherwise (a default given, an int for a float): returned, not refused
+    same = np.array(distance_matrix(trees, out, block=2, progress=False, rotation="so3", lambda_m=1))
+    np.testing.assert_array_equal(same, full)
     with pytest.raises(ValueError, match=r"records another computation \(block"):
         distance_matrix(trees, out, block=1, progress=False)
     with pytest.raises(TypeError, match=r"unknown registration options \['lambda_q'\]"):

@@ -13,6 +13,8 @@ from __future__ import annotations
 
 import hashlib
 import json
+import math
+import numbers
 import time
 from dataclasses import dataclass, field
 
@@ -91,10 +93,17 @@ def common_layout(mean: TreeBatch, results) -> TreeBatch:
 
 
 def _mean_of(layout: TreeBatch, weights: torch.Tensor | None = None) -> TreeBatch:
-    """Tangent-space average of a common layout: ``(n, N, ...)`` -> ``B = 1``."""
-    t_u, t_v = layout.tangent()
+    """Tangent-space average of a common layout: ``(n, N, ...)`` -> ``B = 1``.
+
+    The trees are summed in an order given by their content, not their
+    position: in float32 the order of a sum moves it by rounding, and the
+    registrations that follow magnify that (means 5e-3 apart were seen).
+    """
     n = layout.batch_size
-    w = torch.full((n,), 1.0 / n, dtype=layout.dtype, device=layout.device) if weights is None else weights
+    order = torch.tensor(sorted(range(n), key=lambda i: layout[i].fingerprint()), device=layout.device)
+    layout = layout[order]
+    t_u, t_v = layout.tangent()
+    w = torch.full((n,), 1.0 / n, dtype=layout.dtype, device=layout.device) if weights is None else weights[order]
     f_u = torch.einsum("i,i...->...", w, t_u)[None]
     f_v = torch.einsum("i,i...->...", w, t_v)[None]
     s = torch.einsum("i,in->n", w, layout.s)[None].clamp(0, 1)
@@ -163,6 +172,7 @@ def karcher_mean(
     Returns:
         a :class:`KarcherResult`. The result does not depend on the order of the trees.
     """
+    _check_arguments(iterations, tol, max_halvings, backend, checkpoint)
     if isinstance(backend, (str, dict)):  # a name or config: made, and closed, here
         from .parallel import using_backend
 
@@ -181,6 +191,20 @@ def karcher_mean(
 
     with exclusive(checkpoint.folder / "lock", "this Karcher checkpoint"):
         return _karcher(items, iterations, tol, max_halvings, backend, checkpoint, progress, options, t0)
+
+
+def _check_arguments(iterations, tol, max_halvings, backend, checkpoint) -> None:
+    for name, value, low in (("iterations", iterations, 1), ("max_halvings", max_halvings, 0)):
+        if isinstance(value, bool) or not isinstance(value, numbers.Integral) or value < low:
+            raise ValueError(f"{name} must be an integer >= {low}, got {value!r}")
+    if isinstance(tol, bool) or not isinstance(tol, numbers.Real) or not 0 <= float(tol) < math.inf:
+        raise ValueError(f"tol must be a finite number >= 0, got {tol!r}")
+    from .parallel import Backend, Checkpoint
+
+    if backend is not None and not isinstance(backend, (str, dict, Backend)):
+        raise TypeError(f"backend must be None, a backend name or config, or a Backend, got {type(backend).__name__}")
+    if checkpoint is not None and not isinstance(checkpoint, (str, bytes, Checkpoint)) and not hasattr(checkpoint, "__fspath__"):
+        raise TypeError(f"checkpoint must be None, a folder or a Checkpoint, got {type(checkpoint).__name__}")
 
 
 def _karcher(items, iterations, tol, max_halvings, backend, checkpoint, progress, options, t0) -> KarcherResult:
@@ -251,28 +275,31 @@ def _karcher(items, iterations, tol, max_halvings, backend, checkpoint, progress
 
 def _run_key(items: list[TreeBatch], tol: float, max_halvings: int, options: dict) -> dict:
     """What a checkpointed run depends on: the trees (in any order), the stopping rule and the registration options."""
-    import inspect
-
-    from .registration import register_pairs
+    from .registration.register import settled_options
 
     # the same run however it is spelled: padded or compact trees, defaults given or not, 1 or 1.0
     trees = hashlib.sha256("".join(sorted(_compact(t).fingerprint() for t in items)).encode()).hexdigest()
-    bound = inspect.signature(register_pairs).bind([], [], **options)
-    bound.apply_defaults()
-    settled = {k: float(v) if isinstance(v, (int, float)) and not isinstance(v, bool) else v
-               for k, v in bound.arguments.items() if k not in ("targets", "sources")}
     return {"key_trees": trees, "key_tol": float(tol), "key_max_halvings": int(max_halvings),
-            "key_options": json.dumps(settled, sort_keys=True, default=repr)}
+            "key_options": json.dumps(settled_options(options), sort_keys=True, default=repr)}
 
 
 def _check_run_key(checkpoint, saved: dict, key: dict) -> None:
     for name, value in key.items():
         if saved.get(name) != value:
             what = name.removeprefix("key_")
-            was = "not recorded (an older treegen)" if name not in saved else f"saved {saved[name]!r:.80}"
+            if name not in saved:
+                was = "not recorded (an older treegen)"
+            elif name == "key_options":  # name the options that differ, not two long strings
+                old, new = json.loads(saved[name]), json.loads(value)
+                diff = sorted(k for k in old.keys() | new.keys() if old.get(k) != new.get(k))
+                was = "; ".join(f"{k} saved {old.get(k)!r}, now {new.get(k)!r}" for k in diff)
+                value = None
+            else:
+                was = f"saved {saved[name]!r:.80}"
+            now = "" if value is None else f", now {value!r:.80}"
             raise CheckpointMismatch(
-                f"{checkpoint.folder}: holds the Karcher mean of another run ({what} differs: {was}, "
-                f"now {value!r:.80}); remove that folder (or call clear()) to start afresh"
+                f"{checkpoint.folder}: holds the Karcher mean of another run ({what} differs: {was}{now}); "
+                "remove that folder (or call clear()) to start afresh"
             )
 
 

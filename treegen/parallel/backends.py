@@ -76,11 +76,28 @@ def single_threaded():
 
 
 def _init_worker() -> None:
-    """Initializer of every worker process: one torch thread; freed memory kept for reuse."""
+    """Initializer of every worker process: one torch thread; freed memory kept for reuse; gone with its parent."""
     torch.set_num_threads(1)
     from ..runtime import tune_allocator
 
     tune_allocator(256 << 20)  # per worker: N workers keep at most N x 256 MiB
+    _exit_with_parent()
+
+
+def _exit_with_parent() -> None:
+    """End this worker when the process that started it dies (``kill -9`` leaves no orphans behind)."""
+    import multiprocessing
+    import threading
+
+    parent = multiprocessing.parent_process()
+    if parent is None:
+        return
+
+    def watch():
+        parent.join()  # returns when the parent's sentinel closes, i.e. when it has exited
+        os._exit(1)
+
+    threading.Thread(target=watch, name="treegen-parent-watch", daemon=True).start()
 
 
 _WORKER_READY = False

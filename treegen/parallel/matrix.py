@@ -35,8 +35,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from .._atomic import atomic_write, exclusive
-from ..registration.register import register_pairs
+from .._atomic import _new_file_mode, atomic_write, exclusive
+from ..registration.register import register_pairs, settled_options
 from ..structures import TreeBatch
 from .backends import split_trees, using_backend
 
@@ -245,7 +245,8 @@ def matrix_progress(out) -> dict | None:
 def _create_matrix(out: Path, n: int) -> None:
     """Write an ``(n, n)`` float64 ``.npy`` of NaN beside ``out``, then rename it onto ``out``."""
     out.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{out.name}.", suffix=".tmp", dir=out.parent)
+    fd, tmp = tempfile.mkstemp(prefix=f".{out.name[:64]}.", suffix=".tmp", dir=out.parent)
+    os.fchmod(fd, _new_file_mode(out))  # mkstemp makes 0600 files: others on a shared disk could not read it
     os.close(fd)
     try:
         mm = np.lib.format.open_memmap(tmp, mode="w+", dtype=np.float64, shape=(n, n))
@@ -363,9 +364,9 @@ def _fill_matrix(source, out: Path, block, resume, backend, progress, pairs_per_
         "blocks": len(blocks),
         "source": source.fingerprint,
         "pairs_per_batch": pairs_per_batch,
-        "options": {k: repr(v) for k, v in sorted(register_options.items())},
+        "options": {k: repr(v) for k, v in sorted(settled_options(register_options).items())},  # one spelling per run
     }
-    for stale in (*out.parent.glob(f".{out.name}.*.tmp"), *out.parent.glob(f".{side.name}.*.tmp")):
+    for stale in (*out.parent.glob(f".{out.name[:64]}.*.tmp"), *out.parent.glob(f".{side.name[:64]}.*.tmp")):
         stale.unlink(missing_ok=True)  # left by a run killed while writing (one run per matrix at a time)
     mm = None
     done = np.zeros(len(blocks), dtype=bool)

@@ -397,6 +397,20 @@ def register_pairs(
         return [_finish(st, c, basis, w) for st, c in zip(stages, coefs)]
 
 
+def settled_options(options: dict) -> dict:
+    """Options of :func:`register_pairs` with the defaults filled in and numbers as floats.
+
+    One spelling per computation (``5`` or ``5.0``, a default given or not),
+    for records that a resumed run must match.
+    """
+    import inspect
+
+    bound = inspect.signature(register_pairs).bind([], [], **options)
+    bound.apply_defaults()
+    return {k: float(v) if isinstance(v, (int, float)) and not isinstance(v, bool) else v
+            for k, v in bound.arguments.items() if k not in ("targets", "sources")}
+
+
 def _check_counts(basis, reparam_iterations, rotation_iterations, refine_rounds) -> ReparamBasis:
     """The basis (a ``ReparamBasis`` or a pair ``(u_modes, v_harmonics)``), after checking the iteration counts."""
     def count(name, value, low, allow_none=False):
