@@ -334,6 +334,31 @@ def test_resume_refuses_another_computation_and_damaged_files(tmp_path):
     assert matrix_progress(out)["complete"] and again.shape == (3, 3)
 
 
+def test_a_complete_read_only_matrix_is_returned_not_recomputed(tmp_path, monkeypatch):
+    trees = small_trees(3, seed=2)
+    out = tmp_path / "d.npy"
+    full = np.array(distance_matrix(trees, out, block=2, progress=False))
+    before = out.read_bytes()
+    real_open = np.lib.format.open_memmap
+
+    def read_only(path, mode="r+", **kw):  # what chmod 444 does for a user who is not root
+        if mode != "r":
+            raise PermissionError(13, "Permission denied", str(path))
+        return real_open(path, mode=mode, **kw)
+
+    def no_lock(lock, what):
+        raise PermissionError(13, "Permission denied", str(lock))  # a read-only folder
+
+    monkeypatch.setattr(np.lib.format, "open_memmap", read_only)
+    monkeypatch.setattr(matrix_module, "_block_task", lambda task: pytest.fail("recomputed a block"))
+    np.testing.assert_array_equal(np.array(distance_matrix(trees, out, block=2, progress=False)), full)
+    monkeypatch.setattr(matrix_module, "exclusive", no_lock)
+    np.testing.assert_array_equal(np.array(distance_matrix(trees, out, block=2, progress=False)), full)
+    assert out.read_bytes() == before
+    with pytest.raises(PermissionError):  # nothing to read back from another computation's folder
+        distance_matrix(trees, tmp_path / "other.npy", block=2, progress=False)
+
+
 def test_resume_refuses_other_trees_of_the_same_count(tmp_path):
     from treegen.datasets import SpeciesDataset
 

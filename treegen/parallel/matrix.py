@@ -263,9 +263,12 @@ def _create_matrix(out: Path, n: int) -> None:
 
 
 def _open_existing(out: Path, n: int):
-    """The matrix file ``out`` opened ``r+``, or ``None`` if it is missing or not an ``(n, n)`` float64 ``.npy``."""
+    """The matrix file ``out`` opened ``r+`` (``r`` when it is read-only), or ``None`` if it is missing or not an ``(n, n)`` float64 ``.npy``."""
     try:
-        mm = np.lib.format.open_memmap(out, mode="r+")
+        try:
+            mm = np.lib.format.open_memmap(out, mode="r+")
+        except PermissionError:  # a protected result is not a damaged one
+            mm = np.lib.format.open_memmap(out, mode="r")
     except (OSError, ValueError):
         return None
     if mm.shape != (n, n) or mm.dtype != np.float64:
@@ -347,7 +350,12 @@ def distance_matrix(
     _check_options(register_options, pairs_per_batch)
     source = _Source(trees)
     out = Path(out)
-    with exclusive(out.with_name(out.name + ".lock"), "this distance matrix"):
+    with contextlib.ExitStack() as stack:
+        try:
+            stack.enter_context(exclusive(out.with_name(out.name + ".lock"), "this distance matrix"))
+        except PermissionError:  # a read-only folder: a complete matrix can still be read
+            if not (resume and (matrix_progress(out) or {}).get("complete")):
+                raise
         return _fill_matrix(source, out, block, resume, backend, progress, pairs_per_batch, register_options)
 
 
@@ -393,6 +401,8 @@ def _fill_matrix(source, out: Path, block, resume, backend, progress, pairs_per_
         _write_sidecar(side, meta, done)
 
     todo = [k for k in range(len(blocks)) if not done[k]]
+    if todo and not mm.flags.writeable:
+        raise PermissionError(f"{out}: {len(todo)} of {len(blocks)} blocks are still to compute, but the file is read-only")
     if todo:
 
         def tasks():
