@@ -173,6 +173,12 @@ def test_recentering_moves_a_grazing_skeleton_inside():
     assert moved.missed.sum() < 0.25 * plain.missed.sum()
     assert moved.extra["recentered_rings"] > 0
     assert outward(tree) > 0.95
+    with pytest.warns(UserWarning, match=r"\d+ of 16 rings \([\d.]+%\) lay outside the mesh and were moved into it"):
+        mesh_to_tree(mesh, off, grid=(16, 16), recenter=True)
+    # most of a skeleton outside its mesh does not fit it, even where every ring could be moved back in
+    beside = Skeleton.from_arrays(skel.xyz + (1.2 * skel.radius)[:, None] * np.array([0.0, 1.0, 0.0]), skel.radius, skel.parent)
+    with pytest.raises(MeshImportError, match=r"the skeleton leaves the mesh: \d+ of 16 rings .* had to be moved into it"):
+        mesh_to_tree(mesh, beside, grid=(16, 16), recenter=True)
 
 
 def split_tree_mesh(truth):

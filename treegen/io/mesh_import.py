@@ -692,7 +692,15 @@ def mesh_to_tree(
     finally:
         if bar is not None:
             bar.close()
-    extra = {"recentered_rings": int(moved.sum())}
+    n_moved = int(moved.sum())
+    share = f"{n_moved} of {moved.size} rings ({100.0 * n_moved / moved.size:.1f}%) lay outside the mesh"
+    if n_moved > MAX_MISSED * moved.size:  # rings moved back inside do not miss, but the skeleton does not fit
+        raise MeshImportError(f"{' and '.join(names)}: the skeleton leaves the mesh: {share} and had to be moved "
+                              "into it; check that they share coordinates and units")
+    if n_moved:
+        warnings.warn(f"{share} and were moved into it (recenter=True); where the tree looks wrong, check the skeleton",
+                      stacklevel=2)
+    extra = {"recentered_rings": n_moved}
     return _finish(r, status, origin, frames, r_skel, paths.parent, s, (H, W), dtype, t0, paths.dropped, "mesh+skeleton",
                    attach=attach, extra=extra, names=" and ".join(names))
 
