@@ -147,6 +147,28 @@ def test_export_round_trip(tree, tmp_path, suffix):
     assert [p.name for p in tmp_path.iterdir()] == [path.name]  # no temp file left
 
 
+@pytest.mark.parametrize("suffix", [".obj", ".off"])
+def test_text_formats_keep_a_tiny_tree(tmp_path, suffix):
+    tiny = treegen.example_tree(depth=2, grid=(8, 8), dtype=torch.float64)
+    tiny = tiny.with_points(tiny.points * 1e-6)
+    want = tree_to_mesh(tiny).vertices
+    back = trimesh.load(export_mesh(tiny, tmp_path / f"t{suffix}"), force="mesh", process=False).vertices
+    size = np.ptp(want, axis=0).max()
+    assert np.abs(np.sort(back, 0) - np.sort(want, 0)).max() < 1e-6 * size  # 8 fixed decimals erred by 0.5% of it
+
+
+def test_float32_formats_warn_of_a_tree_far_from_the_origin(tmp_path):
+    far = treegen.example_tree(depth=2, grid=(8, 8), dtype=torch.float64)
+    far = far.with_points(far.points + 1e6)
+    with pytest.warns(UserWarning, match=r"PLY stores float32 coordinates, which round this tree .* move it near the origin"):
+        export_mesh(far, tmp_path / "far.ply")
+    import warnings
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        export_mesh(far, tmp_path / "far.obj")  # text keeps the digits
+
+
 def test_export_file_type_overrides_suffix(tree, tmp_path):
     path = export_mesh(tree, tmp_path / "tree.bin", file_type="ply")
     assert path.read_bytes().startswith(b"ply")

@@ -17,6 +17,8 @@ Vertex layout of branch ``r`` (the ``r``-th real branch in slot order)::
 from __future__ import annotations
 
 import colorsys
+import math
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -241,7 +243,21 @@ def export_mesh(trees: TreeBatch, path, index: int = 0, colors=None, file_type: 
     mesh = tree_to_mesh(trees, index=index, colors=colors)
     if kind == "glb":
         mesh.apply_transform(Z_UP_TO_Y_UP)
-    data = mesh.export(file_type=kind)
+    extent = float(np.ptp(mesh.vertices, axis=0).max()) if len(mesh.vertices) else 0.0
+    kw = {}
+    if kind in ("obj", "off") and extent > 0:
+        # fixed decimals: enough for 8 significant digits of the tree's size, however small it is
+        kw["digits"] = max(8, 8 - math.floor(math.log10(extent)))
+    elif kind in ("ply", "glb", "stl") and extent > 0:
+        lost = float(np.abs(mesh.vertices).max()) * np.finfo(np.float32).eps / extent
+        if lost > 1e-4:  # these formats store float32 coordinates
+            warnings.warn(
+                f"{path}: {kind.upper()} stores float32 coordinates, which round this tree (extent {extent:.3g}, "
+                f"coordinates up to {float(np.abs(mesh.vertices).max()):.3g}) by {lost:.1e} of its size; "
+                "move it near the origin first, or write OBJ",
+                stacklevel=2,
+            )
+    data = mesh.export(file_type=kind, **kw)
     if isinstance(data, str):  # text formats come back as str
         data = data.encode("utf-8")
     with atomic_write(path, "wb") as f:
