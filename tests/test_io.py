@@ -126,8 +126,13 @@ def test_a_failed_save_leaves_nothing_behind(tmp_path, monkeypatch):
 
 def test_long_names_and_unwritable_targets(tmp_path):
     batch = make_batch(1, dtype=torch.float32)
+    from treegen._atomic import temp_prefix
+
     long = tmp_path / ("t" * 251 + ".npz")  # 255 bytes, the usual limit of a name
     treegen.save(long, batch)
+    # two long names with one start get temporary names that no cleanup of the other matches
+    a, b = temp_prefix("m" * 100 + "1.npy"), temp_prefix("m" * 100 + "2.npy")
+    assert not a.startswith(b) and not b.startswith(a) and len(a) < 100
     assert torch.equal(treegen.load(long).points, batch.points)
     (tmp_path / "folder.npz").mkdir()
     with pytest.raises(OSError, match=rf"cannot write {tmp_path / 'folder.npz'}: "):

@@ -213,6 +213,42 @@ def test_workers_exit_when_their_parent_is_killed(tmp_path):
     assert not left, f"workers {left} outlived their killed parent"
 
 
+_INTERRUPTED = textwrap.dedent(
+    """
+    import os, signal, sys, time
+    from treegen.parallel import get_backend
+
+    def stop(signum, frame):
+        raise KeyboardInterrupt  # as the treegen command line does with SIGTERM
+
+    def pid_then_wait(i):
+        print(os.getpid(), flush=True)
+        time.sleep(60)
+        return i
+
+    if __name__ == "__main__":
+        signal.signal(signal.SIGTERM, stop)
+        with get_backend("processes", workers=1) as be:
+            be.map(pid_then_wait, range(3), progress=None)
+    """
+)
+
+
+@pytest.mark.skipif(sys.platform == "win32", reason="POSIX signals")
+def test_an_interrupted_map_stops_its_workers_at_once(tmp_path):
+    script = tmp_path / "interrupted.py"
+    script.write_text(_INTERRUPTED)
+    proc = subprocess.Popen([sys.executable, str(script)], stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
+    worker = int(proc.stdout.readline())  # the first task runs
+    t0 = time.monotonic()
+    proc.send_signal(signal.SIGTERM)  # the parent only, as kill and timeout send it
+    proc.wait(timeout=60)
+    assert time.monotonic() - t0 < 20  # not after the running and the queued tasks
+    time.sleep(0.5)
+    with pytest.raises(ProcessLookupError):
+        os.kill(worker, 0)
+
+
 # ------------------------------------------------------- resumable matrices
 _KILLED_RUN = textwrap.dedent(
     """
@@ -334,20 +370,21 @@ def test_resume_refuses_another_computation_and_damaged_files(tmp_path):
     assert matrix_progress(out)["complete"] and again.shape == (3, 3)
 
 
-def test_a_complete_read_only_matrix_is_returned_not_recomputed(tmp_path, monkeypatch):
+@pytest.mark.parametrize("denied", [PermissionError(13, "Permission denied"), OSError(30, "Read-only file system")])
+def test_a_complete_read_only_matrix_is_returned_not_recomputed(tmp_path, monkeypatch, denied):
     trees = small_trees(3, seed=2)
     out = tmp_path / "d.npy"
     full = np.array(distance_matrix(trees, out, block=2, progress=False))
     before = out.read_bytes()
     real_open = np.lib.format.open_memmap
 
-    def read_only(path, mode="r+", **kw):  # what chmod 444 does for a user who is not root
+    def read_only(path, mode="r+", **kw):  # what chmod 444 (for a user who is not root) or a read-only mount does
         if mode != "r":
-            raise PermissionError(13, "Permission denied", str(path))
+            raise denied
         return real_open(path, mode=mode, **kw)
 
     def no_lock(lock, what):
-        raise PermissionError(13, "Permission denied", str(lock))  # a read-only folder
+        raise denied  # a read-only folder
 
     monkeypatch.setattr(np.lib.format, "open_memmap", read_only)
     monkeypatch.setattr(matrix_module, "_block_task", lambda task: pytest.fail("recomputed a block"))
@@ -355,7 +392,7 @@ def test_a_complete_read_only_matrix_is_returned_not_recomputed(tmp_path, monkey
     monkeypatch.setattr(matrix_module, "exclusive", no_lock)
     np.testing.assert_array_equal(np.array(distance_matrix(trees, out, block=2, progress=False)), full)
     assert out.read_bytes() == before
-    with pytest.raises(PermissionError):  # nothing to read back from another computation's folder
+    with pytest.raises(OSError):  # nothing to read back from another computation's folder
         distance_matrix(trees, tmp_path / "other.npy", block=2, progress=False)
 
 

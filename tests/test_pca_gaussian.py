@@ -364,13 +364,21 @@ def test_state_dict_loads_into_a_fresh_or_differently_fitted_model(model, trees)
     assert torch.equal(copy["gen"].mean_, model.mean_)
 
 
-def test_state_dict_with_a_bad_state_is_refused_and_changes_nothing(model):
+def test_state_dict_with_a_bad_state_is_refused_and_changes_nothing(model, trees):
     state = dict(model.state_dict())
     state["components_"] = 2 * state["components_"]
     target = PCAGaussian(n_components=0.95)
     with pytest.raises(RuntimeError, match=r"PCAGaussian state: .*orthonormal"):
         target.load_state_dict(state)
     assert not target.is_fitted
+    # part of another model's state: refused, and the fitted model keeps its own
+    fitted = PCAGaussian(n_components=2).fit(trees)
+    before = {k: v.clone() for k, v in fitted.state_dict().items()}
+    part = dict(model.state_dict())
+    del part["n_samples_"]
+    with pytest.raises(RuntimeError, match=r"only part of a learned state, missing \['n_samples_'\]"):
+        fitted.load_state_dict(part)
+    assert all(torch.equal(fitted.state_dict()[k], v) for k, v in before.items())
 
 
 def test_empty_batches_encode_to_empty_coordinates(model):

@@ -221,3 +221,10 @@ def test_bad_input_is_rejected():
     as_pair = register(tree, tree.with_points(tree.points * 1.1), basis=(3, 2), reparam_iterations=3)
     as_basis = register(tree, tree.with_points(tree.points * 1.1), basis=ReparamBasis(3, 2), reparam_iterations=3)
     assert as_pair.distance == as_basis.distance
+
+
+def test_one_computation_has_one_record_however_its_options_are_spelled():
+    from treegen.registration.register import settled_options
+
+    assert settled_options({"basis": (4, 2), "lambda_m": 1, "rotation": "so3"}) == settled_options({})
+    assert settled_options({"basis": (3, 2)}) != settled_options({})

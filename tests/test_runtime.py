@@ -2,9 +2,11 @@
 
 from __future__ import annotations
 
+import os
 import subprocess
 import sys
 import textwrap
+from pathlib import Path
 
 import pytest
 
@@ -12,8 +14,9 @@ _FAULTS = textwrap.dedent(
     """
     import resource, sys, torch
     from treegen.runtime import tune_allocator
-    if sys.argv[1] == "tuned":
-        assert tune_allocator()
+    if sys.argv[1] == "tuned" and not tune_allocator():
+        print("unsupported")  # not glibc
+        sys.exit()
     def faults_of_a_fresh_block():
         before = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
         x = torch.empty(600 << 18)  # 600 MiB, above the 512 MiB the allocator kept before
@@ -26,10 +29,22 @@ _FAULTS = textwrap.dedent(
 )
 
 
+def _huge_pages_always() -> bool:
+    """Transparent huge pages on every allocation: faults come per 2 MiB, not per page."""
+    try:
+        mode = Path("/sys/kernel/mm/transparent_hugepage/enabled").read_text()
+    except OSError:
+        return False
+    return "[always]" in mode or os.environ.get("THP_MEM_ALLOC_ENABLE") == "1"
+
+
 @pytest.mark.skipif(not sys.platform.startswith("linux"), reason="glibc malloc")
+@pytest.mark.skipif(_huge_pages_always(), reason="page faults are counted per huge page here")
 def test_tuned_allocator_reuses_a_freed_600_mib_block_without_page_faults():
     def faults(mode):
         res = subprocess.run([sys.executable, "-c", _FAULTS, mode], capture_output=True, text=True, check=True)
+        if res.stdout.strip() == "unsupported":
+            pytest.skip("the C library is not glibc")
         return int(res.stdout.strip())
 
     pages = (600 << 20) // 4096

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import contextlib
+import hashlib
 import os
 import shutil
 import tempfile
@@ -22,6 +23,17 @@ def _new_file_mode(path: Path) -> int:
         return 0o666 & ~umask
 
 
+def temp_prefix(name: str) -> str:
+    """Prefix of the temporary files of target ``name``: the whole name where it is short, else its start and a hash.
+
+    Short enough that the temporary name fits where a 255-byte target name
+    does, and never shared by two targets (a cleanup may glob for it).
+    """
+    if len(name) <= 64:
+        return f".{name}."
+    return f".{name[:40]}-{hashlib.sha256(name.encode()).hexdigest()[:16]}."
+
+
 @contextlib.contextmanager
 def atomic_write(path, mode: str = "wb"):
     """Open a temporary file next to ``path``; on success rename it onto ``path``.
@@ -31,12 +43,12 @@ def atomic_write(path, mode: str = "wb"):
     path = Path(path)
     try:
         path.parent.mkdir(parents=True, exist_ok=True)
-        # a short prefix: the temporary name must fit where a 255-byte target name does
-        fd, tmp = tempfile.mkstemp(prefix=f".{path.name[:64]}.", suffix=".tmp", dir=path.parent)
+        fd, tmp = tempfile.mkstemp(prefix=temp_prefix(path.name), suffix=".tmp", dir=path.parent)
     except OSError as exc:
         raise _naming(exc, path) from exc
     try:
-        os.fchmod(fd, _new_file_mode(path))  # mkstemp makes 0600 files; give the mode a plain open would
+        if hasattr(os, "fchmod"):  # (not on Windows before Python 3.13)
+            os.fchmod(fd, _new_file_mode(path))  # mkstemp makes 0600 files; give the mode a plain open would
         with os.fdopen(fd, mode) as f:
             yield f
             f.flush()
@@ -64,7 +76,9 @@ def staged_outputs(out: Path, owned: Callable[[str], bool]):
 
     Yields the staging folder. Entries of ``out`` that ``owned(name)`` claims
     (outputs of an earlier run) and that this run did not write are removed,
-    so the folder holds one run's outputs; after a failure ``out`` is as it was.
+    so the folder holds one run's outputs. A failure while the outputs are
+    written leaves ``out`` as it was; the move itself goes entry by entry
+    (each one atomic), so a kill during it can leave a mix.
     """
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)

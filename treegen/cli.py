@@ -261,8 +261,10 @@ def main(argv: list[str] | None = None) -> int:
 
     tune_allocator()
     args = build_parser().parse_args(argv)
-    on_main_thread = threading.current_thread() is threading.main_thread()
-    previous = signal.signal(signal.SIGTERM, _terminate) if on_main_thread else None
+    # SIGTERM as Ctrl-C, where nobody else handles it (not off the main thread, not over an inherited SIG_IGN)
+    ours = threading.current_thread() is threading.main_thread() and signal.getsignal(signal.SIGTERM) is signal.SIG_DFL
+    if ours:
+        signal.signal(signal.SIGTERM, _terminate)
     try:
         return args.func(args)
     except (ValueError, OSError, RuntimeError) as exc:
@@ -272,8 +274,8 @@ def main(argv: list[str] | None = None) -> int:
         print(f"treegen {args.command}: interrupted (files are written atomically: none is half-written)", file=sys.stderr)
         return 143 if isinstance(exc, _Terminated) else 130
     finally:
-        if on_main_thread:
-            signal.signal(signal.SIGTERM, previous)
+        if ours:
+            signal.signal(signal.SIGTERM, signal.SIG_DFL)
 
 
 if __name__ == "__main__":

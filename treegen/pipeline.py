@@ -239,9 +239,12 @@ def _fit_into(cfg: dict, out: Path, stage: Path, progress: bool) -> dict:
 
             Checkpoint(folder).clear()
             km = karcher_mean(trees, checkpoint=folder, **run, **reg)
-    finally:
+    except BaseException:
         if backend is not None:
-            backend.close()
+            backend.close(abort=True)  # Ctrl-C or SIGTERM: the workers stop now
+        raise
+    if backend is not None:
+        backend.close()
     t_mean = time.perf_counter() - t0 - t_data
     m = cfg["model"]
     n_comp = m["n_components"]

@@ -247,7 +247,8 @@ def export_mesh(trees: TreeBatch, path, index: int = 0, colors=None, file_type: 
     kw = {}
     if kind in ("obj", "off") and extent > 0:
         # fixed decimals: enough for 8 significant digits of the tree's size, however small it is
-        kw["digits"] = max(8, 8 - math.floor(math.log10(extent)))
+        # (and never fewer than trimesh's own defaults, 8 for OBJ and 10 for OFF)
+        kw["digits"] = max(8 if kind == "obj" else 10, 8 - math.floor(math.log10(extent)))
     elif kind in ("ply", "glb", "stl") and extent > 0:
         lost = float(np.abs(mesh.vertices).max()) * np.finfo(np.float32).eps / extent
         if lost > 1e-4:  # these formats store float32 coordinates

@@ -154,7 +154,11 @@ class TreeGenerator(torch.nn.Module):
         # (a fitted model keeps its own dtype and device, as any module does). A whole learned
         # state is checked as a model file is, before anything is overwritten.
         incoming = {n: state_dict[prefix + n] for n in self._buffer_names if isinstance(state_dict.get(prefix + n), torch.Tensor)}
-        if len(incoming) == len(self._buffer_names):
+        if 0 < len(incoming) < len(self._buffer_names):  # a learned state is whole or absent
+            missing = [prefix + n for n in self._buffer_names if n not in incoming]
+            error_msgs.append(f"{type(self).__name__} state: only part of a learned state, missing {missing}")
+            return
+        if incoming:
             try:
                 self._check_state({n: v.detach().cpu().numpy() for n, v in incoming.items()}, self.get_params())
             except ValueError as exc:

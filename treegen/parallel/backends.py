@@ -257,15 +257,15 @@ class Backend:
         raise NotImplementedError
 
     # -- life cycle -------------------------------------------------------------
-    def close(self) -> None:
-        """Stop the workers (idempotent)."""
+    def close(self, abort: bool = False) -> None:
+        """Stop the workers (idempotent); ``abort`` stops them at once, without finishing running tasks."""
         self._closed = True
 
     def __enter__(self) -> "Backend":
         return self
 
-    def __exit__(self, *exc) -> None:
-        self.close()
+    def __exit__(self, exc_type, *exc) -> None:
+        self.close(abort=exc_type is not None)
 
     def __repr__(self) -> str:
         return f"{type(self).__name__}(workers={self.workers})"
@@ -340,10 +340,13 @@ class ProcessBackend(Backend):
             for future in pending:
                 future.cancel()
 
-    def close(self) -> None:
+    def close(self, abort: bool = False) -> None:
         if not self._closed:
-            self._pool.shutdown(wait=True, cancel_futures=True)
-        super().close()
+            if abort:  # an error or a signal (Ctrl-C, SIGTERM) on its way: do not wait for running tasks
+                for process in list(getattr(self._pool, "_processes", {}).values()):
+                    process.terminate()
+            self._pool.shutdown(wait=not abort, cancel_futures=True)
+        super().close(abort)
 
     def describe(self) -> dict:
         return {**super().describe(), "context": self.context}
@@ -444,12 +447,12 @@ class DaskBackend(Backend):
                 self._client.cancel([f for f, _ in pending.values()])
             fn_future.release()
 
-    def close(self) -> None:
+    def close(self, abort: bool = False) -> None:
         if not self._closed:
             self._client.close()
             if self._cluster is not None:
                 self._cluster.close()
-        super().close()
+        super().close(abort)
 
     def describe(self) -> dict:
         return {**super().describe(), "address": self.address or self._client.scheduler.address}
@@ -512,6 +515,9 @@ def using_backend(backend: "str | dict | Backend | None" = None):
     b = get_backend(backend)
     try:
         yield b
-    finally:
+    except BaseException:
         if owned:
-            b.close()
+            b.close(abort=True)
+        raise
+    if owned:
+        b.close()

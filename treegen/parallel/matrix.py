@@ -23,6 +23,8 @@ from __future__ import annotations
 
 import base64
 import contextlib
+import errno
+import glob
 import hashlib
 import inspect
 import json
@@ -35,7 +37,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from .._atomic import _new_file_mode, atomic_write, exclusive
+from .._atomic import _new_file_mode, atomic_write, exclusive, temp_prefix
 from ..registration.register import register_pairs, settled_options
 from ..structures import TreeBatch
 from .backends import split_trees, using_backend
@@ -245,8 +247,9 @@ def matrix_progress(out) -> dict | None:
 def _create_matrix(out: Path, n: int) -> None:
     """Write an ``(n, n)`` float64 ``.npy`` of NaN beside ``out``, then rename it onto ``out``."""
     out.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{out.name[:64]}.", suffix=".tmp", dir=out.parent)
-    os.fchmod(fd, _new_file_mode(out))  # mkstemp makes 0600 files: others on a shared disk could not read it
+    fd, tmp = tempfile.mkstemp(prefix=temp_prefix(out.name), suffix=".tmp", dir=out.parent)
+    if hasattr(os, "fchmod"):  # (not on Windows before Python 3.13)
+        os.fchmod(fd, _new_file_mode(out))  # mkstemp makes 0600 files: others on a shared disk could not read it
     os.close(fd)
     try:
         mm = np.lib.format.open_memmap(tmp, mode="w+", dtype=np.float64, shape=(n, n))
@@ -262,12 +265,19 @@ def _create_matrix(out: Path, n: int) -> None:
         raise
 
 
+def _denied(exc: OSError) -> bool:
+    """``exc`` says the file may not be written (permissions or a read-only file system)."""
+    return isinstance(exc, PermissionError) or exc.errno in (errno.EACCES, errno.EPERM, errno.EROFS)
+
+
 def _open_existing(out: Path, n: int):
     """The matrix file ``out`` opened ``r+`` (``r`` when it is read-only), or ``None`` if it is missing or not an ``(n, n)`` float64 ``.npy``."""
     try:
         try:
             mm = np.lib.format.open_memmap(out, mode="r+")
-        except PermissionError:  # a protected result is not a damaged one
+        except OSError as exc:  # a protected result (or one on a read-only disk) is not a damaged one
+            if not _denied(exc):
+                raise
             mm = np.lib.format.open_memmap(out, mode="r")
     except (OSError, ValueError):
         return None
@@ -353,8 +363,8 @@ def distance_matrix(
     with contextlib.ExitStack() as stack:
         try:
             stack.enter_context(exclusive(out.with_name(out.name + ".lock"), "this distance matrix"))
-        except PermissionError:  # a read-only folder: a complete matrix can still be read
-            if not (resume and (matrix_progress(out) or {}).get("complete")):
+        except OSError as exc:  # a read-only folder or disk: a complete matrix can still be read
+            if not (_denied(exc) and resume and (matrix_progress(out) or {}).get("complete")):
                 raise
         return _fill_matrix(source, out, block, resume, backend, progress, pairs_per_batch, register_options)
 
@@ -374,7 +384,8 @@ def _fill_matrix(source, out: Path, block, resume, backend, progress, pairs_per_
         "pairs_per_batch": pairs_per_batch,
         "options": {k: repr(v) for k, v in sorted(settled_options(register_options).items())},  # one spelling per run
     }
-    for stale in (*out.parent.glob(f".{out.name[:64]}.*.tmp"), *out.parent.glob(f".{side.name[:64]}.*.tmp")):
+    for stale in (*out.parent.glob(glob.escape(temp_prefix(out.name)) + "*.tmp"),
+                  *out.parent.glob(glob.escape(temp_prefix(side.name)) + "*.tmp")):
         stale.unlink(missing_ok=True)  # left by a run killed while writing (one run per matrix at a time)
     mm = None
     done = np.zeros(len(blocks), dtype=bool)

@@ -407,6 +407,8 @@ def settled_options(options: dict) -> dict:
 
     bound = inspect.signature(register_pairs).bind([], [], **options)
     bound.apply_defaults()
+    if isinstance(bound.arguments["basis"], (tuple, list)):  # the pair spelling of a basis
+        bound.arguments["basis"] = ReparamBasis(*bound.arguments["basis"])
     return {k: float(v) if isinstance(v, (int, float)) and not isinstance(v, bool) else v
             for k, v in bound.arguments.items() if k not in ("targets", "sources")}
 
