@@ -167,14 +167,32 @@ def test_weighted_procrustes_minimises_the_weighted_energy(upright):
         assert energy(R @ O) >= energy(O) - 1e-9
 
 
-def test_rotation_refinement_with_lambda_s_lowers_the_weighted_distance():
-    # the refinement re-fits the rotation to the reparameterised branches: weighted by
-    # lambda_s^depth as in the energy, it lowers the distance (unweighted, it raised it here)
+def test_every_rotation_fit_weights_its_pairs_by_lambda_s_to_their_depth(monkeypatch):
+    # the energy weights each matched pair by lambda_s^depth: so must every Procrustes step
+    import importlib
+
+    R = importlib.import_module("treegen.registration.register")  # (the package exports a function of this name)
+
+    calls = []
+    real = R.procrustes
+
+    def recording(q1, q2, shift, upright=False, weights=None):
+        calls.append((q1.shape[0], weights))
+        return real(q1, q2, shift, upright=upright, weights=weights)
+
+    monkeypatch.setattr(R, "procrustes", recording)
     A = treegen.example_tree(depth=3, children=3, grid=(9, 7), seed=10, dtype=torch.float64)
     B = treegen.example_tree(depth=3, children=2, grid=(9, 7), seed=20, dtype=torch.float64)
-    one = register(A, B, lambda_s=0.1, refine_rounds=1).distance
-    two = register(A, B, lambda_s=0.1, refine_rounds=2).distance
-    assert two < one
+    register(A, B, lambda_s=0.1, refine_rounds=2)
+    assert len(calls) > 1
+    allowed = torch.tensor([0.1**d for d in range(4)], dtype=torch.float64)
+    for pairs, w in calls:
+        assert w is not None and w.shape == (pairs,)
+        assert bool(torch.isclose(w[:, None], allowed[None]).any(1).all())
+        assert len(torch.unique(w)) >= 2  # pairs of several depths, weighted apart
+    calls.clear()
+    register(A, B, lambda_s=1.0)
+    assert calls and all(w is None for _, w in calls)  # all weights 1: the plain fit
 
 
 def _small_rotation(g):

@@ -10,7 +10,7 @@ import tempfile
 from pathlib import Path
 from typing import Callable
 
-__all__ = ["atomic_write", "exclusive", "staged_outputs"]
+__all__ = ["atomic_path", "atomic_write", "exclusive", "staged_outputs"]
 
 
 def _new_file_mode(path: Path) -> int:
@@ -35,10 +35,12 @@ def temp_prefix(name: str) -> str:
 
 
 @contextlib.contextmanager
-def atomic_write(path, mode: str = "wb"):
-    """Open a temporary file next to ``path``; on success rename it onto ``path``.
+def atomic_path(path):
+    """The path of a temporary file next to ``path``; on success it is renamed onto ``path``.
 
-    On any exception the temporary file is removed and ``path`` is untouched.
+    The file gets the mode a plain open would give. On any exception it is
+    removed and ``path`` is untouched. For writers that need a path (memory
+    maps); :func:`atomic_write` gives an open file.
     """
     path = Path(path)
     try:
@@ -49,10 +51,8 @@ def atomic_write(path, mode: str = "wb"):
     try:
         if hasattr(os, "fchmod"):  # (not on Windows before Python 3.13)
             os.fchmod(fd, _new_file_mode(path))  # mkstemp makes 0600 files; give the mode a plain open would
-        with os.fdopen(fd, mode) as f:
-            yield f
-            f.flush()
-            os.fsync(f.fileno())
+        os.close(fd)
+        yield Path(tmp)
         try:
             os.replace(tmp, path)
         except OSError as exc:
@@ -61,6 +61,18 @@ def atomic_write(path, mode: str = "wb"):
         with contextlib.suppress(FileNotFoundError):
             os.unlink(tmp)
         raise
+
+
+@contextlib.contextmanager
+def atomic_write(path, mode: str = "wb"):
+    """Open a temporary file next to ``path``; on success rename it onto ``path``.
+
+    On any exception the temporary file is removed and ``path`` is untouched.
+    """
+    with atomic_path(path) as tmp, open(tmp, mode) as f:
+        yield f
+        f.flush()
+        os.fsync(f.fileno())
 
 
 def _naming(exc: OSError, path: Path) -> OSError:

@@ -21,6 +21,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import torch
 
+from ._checks import check_int
 from .geometry import from_tangent, tangent_inner
 from .structures import TreeBatch, tree_items
 
@@ -194,9 +195,8 @@ def karcher_mean(
 
 
 def _check_arguments(iterations, tol, max_halvings, backend, checkpoint) -> None:
-    for name, value, low in (("iterations", iterations, 1), ("max_halvings", max_halvings, 0)):
-        if isinstance(value, bool) or not isinstance(value, numbers.Integral) or value < low:
-            raise ValueError(f"{name} must be an integer >= {low}, got {value!r}")
+    check_int("iterations", iterations, 1)
+    check_int("max_halvings", max_halvings, 0)
     if isinstance(tol, bool) or not isinstance(tol, numbers.Real) or not 0 <= float(tol) < math.inf:
         raise ValueError(f"tol must be a finite number >= 0, got {tol!r}")
     from .parallel import Backend, Checkpoint

@@ -29,15 +29,13 @@ import hashlib
 import inspect
 import json
 import math
-import os
-import tempfile
 import warnings
 from pathlib import Path
 
 import numpy as np
 import torch
 
-from .._atomic import _new_file_mode, atomic_write, exclusive, temp_prefix
+from .._atomic import atomic_path, atomic_write, exclusive, temp_prefix
 from ..registration.register import register_pairs, settled_options
 from ..structures import TreeBatch
 from .backends import split_trees, using_backend
@@ -246,23 +244,13 @@ def matrix_progress(out) -> dict | None:
 # ------------------------------------------------------------- the matrix file
 def _create_matrix(out: Path, n: int) -> None:
     """Write an ``(n, n)`` float64 ``.npy`` of NaN beside ``out``, then rename it onto ``out``."""
-    out.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=temp_prefix(out.name), suffix=".tmp", dir=out.parent)
-    if hasattr(os, "fchmod"):  # (not on Windows before Python 3.13)
-        os.fchmod(fd, _new_file_mode(out))  # mkstemp makes 0600 files: others on a shared disk could not read it
-    os.close(fd)
-    try:
+    with atomic_path(out) as tmp:
         mm = np.lib.format.open_memmap(tmp, mode="w+", dtype=np.float64, shape=(n, n))
         rows = max(1, _STRIPE_BYTES // (8 * n))
         for r in range(0, n, rows):
             mm[r : r + rows] = np.nan  # NaN marks what no block has written yet
         mm.flush()
         del mm
-        os.replace(tmp, out)
-    except BaseException:
-        with contextlib.suppress(FileNotFoundError):
-            os.unlink(tmp)
-        raise
 
 
 def _denied(exc: OSError) -> bool:

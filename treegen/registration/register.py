@@ -35,6 +35,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import torch
 
+from .._checks import check_int
 from ..geometry import place_branches, srnf
 from ..metrics.registration import layout_tangent_distance
 from ..runtime import torch_threads
@@ -415,22 +416,15 @@ def settled_options(options: dict) -> dict:
 
 def _check_counts(basis, reparam_iterations, rotation_iterations, refine_rounds) -> ReparamBasis:
     """The basis (a ``ReparamBasis`` or a pair ``(u_modes, v_harmonics)``), after checking the iteration counts."""
-    def count(name, value, low, allow_none=False):
-        if value is None and allow_none:
-            return
-        if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < low:
-            none = " or None" if allow_none else ""
-            raise ValueError(f"{name} must be an integer >= {low}{none}, got {value!r}")
-
-    count("reparam_iterations", reparam_iterations, 0)
-    count("rotation_iterations", rotation_iterations, 1)
-    count("refine_rounds", refine_rounds, 1, allow_none=True)
+    check_int("reparam_iterations", reparam_iterations, 0)
+    check_int("rotation_iterations", rotation_iterations, 1)
+    check_int("refine_rounds", refine_rounds, 1, allow_none=True)
     if isinstance(basis, (tuple, list)) and len(basis) == 2:
         basis = ReparamBasis(*basis)
     if not isinstance(basis, ReparamBasis):
         raise ValueError(f"basis must be a ReparamBasis or a pair (u_modes, v_harmonics), got {basis!r}")
-    count("basis.u_modes", basis.u_modes, 0)
-    count("basis.v_harmonics", basis.v_harmonics, 0)
+    check_int("basis.u_modes", basis.u_modes, 0)
+    check_int("basis.v_harmonics", basis.v_harmonics, 0)
     return basis
 
 
