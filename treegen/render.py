@@ -221,7 +221,6 @@ def render_trees(
     # origin or of any size draw the same
     for m, (centre, radius) in zip(meshes, spheres):
         m.vertices = (m.vertices - centre) / radius
-    spheres = [(np.zeros(3), 1.0)] * len(meshes)
 
     pyrender = _import_pyrender()
     try:
@@ -244,16 +243,17 @@ def render_trees(
             roughnessFactor=0.8,
             alphaMode="OPAQUE",
         )
+    origin = np.zeros(3)  # every tile's sphere (its own or the shared one) is now the unit sphere: one camera for all
+    dist = _camera_distance(1.0, width / height)
+    near = max(dist - 1.5, 1e-3 * dist)
     try:
-        for k, (mesh, (centre, radius)) in enumerate(zip(meshes, spheres)):
+        for k, mesh in enumerate(meshes):
             scene = pyrender.Scene(bg_color=np.append(bg / 255.0, 1.0), ambient_light=np.full(3, 0.3))
             scene.add(pyrender.Mesh.from_trimesh(mesh, material=plain, smooth=True))
-            dist = _camera_distance(radius, width / height)
-            near = max(dist - 1.5 * radius, 1e-3 * dist)
-            camera = pyrender.PerspectiveCamera(yfov=_YFOV, aspectRatio=width / height, znear=near, zfar=dist + 1.5 * radius)
-            scene.add(camera, pose=_look_at(centre + dist * view, centre))
-            scene.add(pyrender.DirectionalLight(intensity=3.0), pose=_look_at(centre + key_dir, centre))
-            scene.add(pyrender.DirectionalLight(intensity=1.2), pose=_look_at(centre + fill_dir, centre))
+            camera = pyrender.PerspectiveCamera(yfov=_YFOV, aspectRatio=width / height, znear=near, zfar=dist + 1.5)
+            scene.add(camera, pose=_look_at(dist * view, origin))
+            scene.add(pyrender.DirectionalLight(intensity=3.0), pose=_look_at(key_dir, origin))
+            scene.add(pyrender.DirectionalLight(intensity=1.2), pose=_look_at(fill_dir, origin))
             color, _ = renderer.render(scene)
             r, c = divmod(k, cols)
             image[r * height : (r + 1) * height, c * width : (c + 1) * width] = color[..., :3]
