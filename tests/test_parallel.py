@@ -350,6 +350,14 @@ def test_resume_refuses_another_computation_and_damaged_files(tmp_path):
     # the same computation spelled otherwise (a default given, an int for a float): returned, not refused
     same = np.array(distance_matrix(trees, out, block=2, progress=False, rotation="so3", lambda_m=1))
     np.testing.assert_array_equal(same, full)
+    # a sidecar of an older treegen, options recorded as given: resumed too
+    side = sidecar_path(out)
+    record = json.loads(side.read_text())
+    record["options"] = {}
+    side.write_text(json.dumps(record))
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(matrix_module, "_block_task", lambda task: pytest.fail("recomputed a block"))
+        np.testing.assert_array_equal(np.array(distance_matrix(trees, out, block=2, progress=False)), full)
     with pytest.raises(ValueError, match=r"records another computation \(block"):
         distance_matrix(trees, out, block=1, progress=False)
     with pytest.raises(TypeError, match=r"unknown registration options \['lambda_q'\]"):

@@ -379,8 +379,10 @@ def _fill_matrix(source, out: Path, block, resume, backend, progress, pairs_per_
     done = np.zeros(len(blocks), dtype=bool)
     if resume and side.is_file():
         record = _read_sidecar(side)
+        # sidecars of older treegen recorded the options as given, without the defaults
+        given = {k: repr(v) for k, v in sorted(register_options.items())}
         for key in ("n", "block", "source", "pairs_per_batch", "options"):
-            if record.get(key) != meta[key]:
+            if record.get(key) != meta[key] and not (key == "options" and record.get(key) == given):
                 raise ValueError(
                     f"{side}: records another computation ({key} was {record.get(key)!r}, now {meta[key]!r}); "
                     "pass resume=False to overwrite it, or choose another out"
