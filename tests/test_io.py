@@ -124,6 +124,32 @@ def test_a_failed_save_leaves_nothing_behind(tmp_path, monkeypatch):
     assert (tmp_path / "keep.npz").read_bytes() == before
 
 
+@pytest.mark.parametrize("made_by", ["open", "mkdir"])
+def test_an_interrupt_right_after_a_temporary_is_made_leaves_nothing(tmp_path, monkeypatch, made_by):
+    # Ctrl-C lands just after the temporary file (or staging folder) exists, before the writer holds its name
+    from treegen._atomic import atomic_write, staged_outputs
+
+    real = getattr(os, made_by)
+
+    def make_then_interrupt(*args, **kwargs):
+        made = real(*args, **kwargs)
+        if made_by == "open":
+            os.close(made)
+        raise KeyboardInterrupt
+
+    (tmp_path / "keep").write_text("x")
+    monkeypatch.setattr(os, made_by, make_then_interrupt)
+    with pytest.raises(KeyboardInterrupt):
+        if made_by == "open":
+            with atomic_write(tmp_path / "new.npz") as f:
+                f.write(b"data")
+        else:
+            with staged_outputs(tmp_path, lambda name: False) as stage:
+                (stage / "a.txt").write_text("a")
+    monkeypatch.undo()
+    assert sorted(os.listdir(tmp_path)) == ["keep"]
+
+
 def test_long_names_and_unwritable_targets(tmp_path):
     batch = make_batch(1, dtype=torch.float32)
     from treegen._atomic import temp_prefix

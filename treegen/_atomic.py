@@ -5,12 +5,12 @@ from __future__ import annotations
 import contextlib
 import hashlib
 import os
+import secrets
 import shutil
-import tempfile
 from pathlib import Path
 from typing import Callable
 
-__all__ = ["atomic_path", "atomic_write", "exclusive", "staged_outputs"]
+__all__ = ["atomic_path", "atomic_write", "exclusive", "staged_outputs", "temp_name"]
 
 
 def _new_file_mode(path: Path) -> int:
@@ -34,6 +34,15 @@ def temp_prefix(name: str) -> str:
     return f".{name[:40]}-{hashlib.sha256(name.encode()).hexdigest()[:16]}."
 
 
+def temp_name(folder: Path, prefix: str, suffix: str = "") -> Path:
+    """A fresh temporary name in ``folder``, not yet made.
+
+    The caller makes it (``O_EXCL`` open, ``mkdir``) inside the ``try`` that
+    removes it, so that no interrupt falls between making it and knowing it.
+    """
+    return Path(folder) / f"{prefix}{secrets.token_hex(8)}{suffix}"
+
+
 @contextlib.contextmanager
 def atomic_path(path):
     """The path of a temporary file next to ``path``; on success it is renamed onto ``path``.
@@ -43,23 +52,30 @@ def atomic_path(path):
     maps); :func:`atomic_write` gives an open file.
     """
     path = Path(path)
+    # The name is drawn before the file is made, so an interrupt at any point after (even inside the open) can
+    # still remove it; mkstemp only returns the name after some Python code, where Ctrl-C leaves the file behind.
+    tmp = temp_name(path.parent, temp_prefix(path.name), ".tmp")
     try:
-        path.parent.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(prefix=temp_prefix(path.name), suffix=".tmp", dir=path.parent)
-    except OSError as exc:
-        raise _naming(exc, path) from exc
-    try:
+        try:
+            path.parent.mkdir(parents=True, exist_ok=True)
+            fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL | getattr(os, "O_BINARY", 0), 0o600)
+        except FileExistsError as exc:  # another writer's file (64 random bits): not ours to remove
+            tmp = None
+            raise _naming(exc, path) from exc
+        except OSError as exc:
+            raise _naming(exc, path) from exc
         if hasattr(os, "fchmod"):  # (not on Windows before Python 3.13)
-            os.fchmod(fd, _new_file_mode(path))  # mkstemp makes 0600 files; give the mode a plain open would
+            os.fchmod(fd, _new_file_mode(path))  # made 0600; give the mode a plain open would
         os.close(fd)
-        yield Path(tmp)
+        yield tmp
         try:
             os.replace(tmp, path)
         except OSError as exc:
             raise _naming(exc, path) from exc
     except BaseException:
-        with contextlib.suppress(FileNotFoundError):
-            os.unlink(tmp)
+        if tmp is not None:
+            with contextlib.suppress(OSError):  # (never made, or its folder is not there: the first error is raised)
+                os.unlink(tmp)
         raise
 
 
@@ -94,8 +110,9 @@ def staged_outputs(out: Path, owned: Callable[[str], bool]):
     """
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    stage = Path(tempfile.mkdtemp(prefix=".stage-", dir=out))
+    stage = temp_name(out, ".stage-")
     try:
+        stage.mkdir()
         yield stage
         written = {item.name for item in stage.iterdir()}
         for old in sorted(out.iterdir()):

@@ -24,7 +24,6 @@ import json
 import os
 import re
 import shutil
-import tempfile
 import warnings
 import zipfile
 from pathlib import Path
@@ -32,7 +31,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from .._atomic import atomic_write
+from .._atomic import atomic_write, temp_name
 from ..structures import TreeBatch
 
 __all__ = ["Checkpoint", "CheckpointError"]
@@ -157,12 +156,10 @@ class Checkpoint:
         self.folder.mkdir(parents=True, exist_ok=True)
         self._remove_temporaries()
         name = f"step-{step:012d}"
-        tmp = Path(tempfile.mkdtemp(prefix=f".tmp-{name}-", dir=self.folder))
-        umask = os.umask(0)
-        os.umask(umask)
-        tmp.chmod(0o777 & ~umask)  # mkdtemp makes 0700 folders; a step folder gets a plain mkdir's mode
+        tmp = temp_name(self.folder, f".tmp-{name}-")
         final, old = self.folder / name, None
         try:
+            tmp.mkdir()  # (inside the try: an interrupt right after still removes it)
             with atomic_write(tmp / "arrays.npz") as f:
                 np.savez(f, allow_pickle=False, **arrays)
             if trees:
@@ -174,7 +171,8 @@ class Checkpoint:
                 json.dump(record, f, indent=1, sort_keys=True)
             _fsync_dir(tmp)
             if final.exists():  # the same step saved again: move the old copy aside first
-                old = Path(tempfile.mkdtemp(prefix=f".old-{name}-", dir=self.folder))
+                old = temp_name(self.folder, f".old-{name}-")
+                old.mkdir()
                 os.replace(final, old / name)
             os.replace(tmp, final)
             _fsync_dir(self.folder)
