@@ -171,6 +171,36 @@ def test_map_errors_and_configs():
         get_backend("processes", workers=1, colour="red")
 
 
+def _square_or_die(item):
+    """``i * i``, but first kill this worker ``deaths`` times for item ``i`` (counted in files of ``folder``)."""
+    folder, i, deaths = item
+    seen = len([p for p in os.listdir(folder) if p.startswith(f"{i}-")])
+    if seen < deaths:
+        open(os.path.join(folder, f"{i}-{seen}"), "w").close()
+        os.kill(os.getpid(), signal.SIGKILL)
+    return i * i
+
+
+def _pid(item):
+    return os.getpid()
+
+
+@pytest.mark.skipif(sys.platform == "win32", reason="POSIX signals")
+def test_a_dead_worker_is_replaced_and_its_tasks_are_sent_again(tmp_path):
+    folder = str(tmp_path)
+    with get_backend("processes", workers=2, retries=1) as be:
+        assert be.describe()["retries"] == 1
+        assert be.map(_square_or_die, [(folder, i, 1 if i == 3 else 0) for i in range(6)]) == [i * i for i in range(6)]
+        with pytest.raises(RuntimeError, match=r"died \(killed, or out of memory\) 2 times while items [-\d, ]*\b4\b"):
+            be.map(_square_or_die, [(folder, i, 99 if i == 4 else 0) for i in range(6)])
+        for pid in set(be.map(_pid, range(4))):  # workers killed while the pool is idle
+            os.kill(pid, signal.SIGKILL)
+        time.sleep(0.5)
+        assert be.map(_square_or_die, [(folder, i, 0) for i in range(3)]) == [0, 1, 4]
+    with pytest.raises(ValueError, match="retries must be an integer >= 0, got -1"):
+        get_backend("processes", workers=1, retries=-1)
+
+
 _ORPHANS = textwrap.dedent(
     """
     import os, sys, time

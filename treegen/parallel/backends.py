@@ -19,7 +19,8 @@ Backends (:func:`get_backend`):
 * ``"inprocess"``: a plain loop in the calling process (no pickling).
 * ``"processes"``: :class:`concurrent.futures.ProcessPoolExecutor` with the
   ``spawn`` (default) or ``forkserver`` start method: torch's thread pools
-  do not survive ``fork``.
+  do not survive ``fork``. A task is sent again (twice by default) when a
+  worker dies while it runs, on a pool started afresh.
 * ``"dask"``: :mod:`dask.distributed`; a ``LocalCluster`` of single-threaded
   worker processes started here, or an existing scheduler
   (``address="tcp://host:8786"``) for a real cluster. A task is retried
@@ -299,46 +300,100 @@ class InProcessBackend(Backend):
 class ProcessBackend(Backend):
     """A pool of ``workers`` local processes, each with one torch thread.
 
+    A worker that dies (killed, or by the out-of-memory killer) breaks a
+    ``ProcessPoolExecutor`` for good; here the pool is started again and the
+    tasks it lost are sent again, each at most ``retries`` times, so one
+    death neither ends the map nor leaves the backend unusable. An exception
+    raised by ``fn`` is not retried (it would recur).
+
     Args:
         workers: number of processes (default: the cores available).
         context: multiprocessing start method, ``"spawn"`` (default, every
             platform) or ``"forkserver"`` (POSIX; faster to start workers).
             ``fork`` is refused: a forked torch thread pool can deadlock.
+        retries: times a task is sent again after a worker died while it
+            was in flight (default 2); then ``map`` raises a ``RuntimeError``
+            naming its items.
     """
 
     name = "processes"
 
-    def __init__(self, workers: int | None = None, context: str = "spawn"):
-        import multiprocessing
-        from concurrent.futures import ProcessPoolExecutor
-
+    def __init__(self, workers: int | None = None, context: str = "spawn", retries: int = 2):
         _check_positive("workers", workers, allow_none=True)
         if context not in ("spawn", "forkserver"):
             raise ValueError(f"context must be 'spawn' or 'forkserver' (torch and fork do not mix), got {context!r}")
+        _check_retries(retries)
         super().__init__(workers or available_cpus())
         self.context = context
-        self._pool = ProcessPoolExecutor(
-            max_workers=self.workers, mp_context=multiprocessing.get_context(context), initializer=_init_worker
+        self.retries = retries
+        self._pool = self._start_pool()
+
+    def _start_pool(self):
+        import multiprocessing
+        from concurrent.futures import ProcessPoolExecutor
+
+        return ProcessPoolExecutor(
+            max_workers=self.workers, mp_context=multiprocessing.get_context(self.context), initializer=_init_worker
         )
+
+    def _restart_pool(self) -> None:
+        """A fresh pool in place of a broken one; every future of the old one is finished when this returns."""
+        self._pool.shutdown(wait=True, cancel_futures=True)
+        self._pool = self._start_pool()
 
     def _submit_chunks(self, fn, chunks, window):
         from concurrent.futures import FIRST_COMPLETED, wait
+        from concurrent.futures.process import BrokenProcessPool
 
-        pending: dict = {}
+        pending: dict = {}  # future -> (index of its first item, number of items, payload, deaths so far)
+
+        def submit(start, size, payload, deaths):
+            try:
+                future = self._pool.submit(_run_pickled, payload)
+            except BrokenProcessPool:  # a worker died while the pool was idle
+                self._restart_pool()
+                future = self._pool.submit(_run_pickled, payload)
+            pending[future] = (start, size, payload, deaths)
+
+        def died(future):
+            return future.cancelled() or isinstance(future.exception(), BrokenProcessPool)
+
         try:
             while True:
                 for start, chunk in itertools.islice(chunks, window - len(pending)):
-                    payload = pickle.dumps((fn, chunk, start), protocol=pickle.HIGHEST_PROTOCOL)
-                    pending[self._pool.submit(_run_pickled, payload)] = start
+                    submit(start, len(chunk), pickle.dumps((fn, chunk, start), protocol=pickle.HIGHEST_PROTOCOL), 0)
                 if not pending:
                     return
                 done, _ = wait(pending, return_when=FIRST_COMPLETED)
-                for future in sorted(done, key=pending.get):
-                    start = pending.pop(future)
+                if any(died(f) for f in done):
+                    done = self._resend_lost(pending, submit, died)
+                for future in sorted(done, key=lambda f: pending[f][0]):
+                    start = pending.pop(future)[0]
                     yield start, pickle.loads(future.result())
         finally:  # an error, or the consumer stopped early: drop what has not started
             for future in pending:
                 future.cancel()
+
+    def _resend_lost(self, pending: dict, submit, died) -> list:
+        """After a worker died: restart the pool, send its lost tasks again; returns the finished futures."""
+        self._restart_pool()
+        finished, lost = [], []
+        for future, (start, size, payload, deaths) in list(pending.items()):
+            if died(future):
+                del pending[future]
+                lost.append((start, size, payload, deaths + 1))
+            else:
+                finished.append(future)
+        over = [(start, size) for start, size, _, deaths in lost if deaths > self.retries]
+        if over:
+            items = ", ".join(f"{a}" if n == 1 else f"{a}-{a + n - 1}" for a, n in sorted(over))
+            raise RuntimeError(
+                f"a worker process died (killed, or out of memory) {self.retries + 1} times while items {items} "
+                f"of the map were running (retries={self.retries}); the backend's pool has been started again"
+            )
+        for task in lost:
+            submit(*task)
+        return finished
 
     def close(self, abort: bool = False) -> None:
         if not self._closed:
@@ -349,7 +404,12 @@ class ProcessBackend(Backend):
         super().close(abort)
 
     def describe(self) -> dict:
-        return {**super().describe(), "context": self.context}
+        return {**super().describe(), "context": self.context, "retries": self.retries}
+
+
+def _check_retries(retries) -> None:
+    if not isinstance(retries, int) or isinstance(retries, bool) or retries < 0:
+        raise ValueError(f"retries must be an integer >= 0, got {retries!r}")
 
 
 class DaskBackend(Backend):
@@ -384,8 +444,7 @@ class DaskBackend(Backend):
                 "the dask backend needs dask and distributed: pip install 'treegen[scale]'"
             ) from exc
         _check_positive("workers", workers, allow_none=True)
-        if not isinstance(retries, int) or isinstance(retries, bool) or retries < 0:
-            raise ValueError(f"retries must be an integer >= 0, got {retries!r}")
+        _check_retries(retries)
         self.retries = retries
         self.address = address
         self._cluster = None
@@ -468,7 +527,7 @@ def get_backend(name: "str | dict | Backend | None" = "inprocess", workers: int 
             ``None`` (in-process).
         workers: number of workers (``processes``/``dask``; default: the
             cores available; ``inprocess`` accepts only ``None`` or 1).
-        **kw: options of the backend's class: ``context`` (processes);
+        **kw: options of the backend's class: ``context``, ``retries`` (processes);
             ``address``, ``retries``, ``memory_limit``, ``dashboard`` (dask).
 
     Returns:
