@@ -113,6 +113,21 @@ def test_a_converged_checkpoint_returns_at_once(copies, tmp_path):
     assert again.energies == done.energies and torch.equal(again.mean.points, done.mean.points)
 
 
+def test_a_run_stopped_by_failed_halvings_is_stalled_not_converged(tmp_path):
+    from treegen.data import generate_trees
+
+    trees = generate_trees("shrub", n=7, seed=3, max_branches=6, grid=(8, 8), dtype=torch.float64)
+    run = dict(iterations=8, tol=1e-3, progress=False, reparam_iterations=5, max_halvings=3)
+    r = karcher_mean(trees, checkpoint=tmp_path / "ck", **run)
+    last = r.history[-1]
+    assert r.stalled and not r.converged and last["step"] == 0.0  # every halved step raised the energy
+    assert last["full_movement"] > run["tol"]  # the mean has not settled
+    again = karcher_mean(trees, checkpoint=tmp_path / "ck", **run)
+    assert again.stalled and again.iterations == r.iterations and again.energies == r.energies  # none run again
+    more = karcher_mean(trees, **{**run, "max_halvings": 6})  # a smaller step lowers the energy further
+    assert more.energies[-1] < r.energies[-1]
+
+
 def test_trees_of_different_sizes_in_one_padded_batch():
     from treegen.data import generate_trees
 

@@ -40,7 +40,14 @@ class KarcherResult:
         mean: the mean tree (``B = 1``).
         registered: every input tree registered onto the mean, ``(n, N, H, W, 3)`` in one common layout with it.
         energies: ``sum_i d(mean, tree_i)^2`` at the start of each iteration (never rising).
-        iterations: iterations run, those resumed from a checkpoint included; converged: whether the mean stopped moving.
+        iterations: iterations run, those resumed from a checkpoint included.
+        converged: whether the mean stopped moving: the full step of the last
+            iteration (to the mean of the registered trees) was below ``tol``.
+        stalled: whether the iterations stopped before that because no step,
+            halved up to ``max_halvings`` times, lowered the energy (running
+            again would do the same; more halvings may get further).
+        history: per iteration, its energy, the step taken (0 when none was),
+            the movement of the last step tried and of the full step.
     """
 
     mean: TreeBatch
@@ -50,6 +57,7 @@ class KarcherResult:
     converged: bool
     seconds: float = 0.0
     history: list[dict] = field(default_factory=list)
+    stalled: bool = False
 
 
 def common_layout(mean: TreeBatch, results) -> TreeBatch:
@@ -162,11 +170,12 @@ def karcher_mean(
     Args:
         iterations: most iterations; tol: stop when the mean moves less than
             ``tol`` times the mean's norm (tangent space).
-        max_halvings: how often a step that would raise the energy is halved before stopping.
+        max_halvings: how often a step that would raise the energy is halved before
+            stopping (``stalled`` in the result, not ``converged``).
         backend: a :mod:`treegen.parallel` backend, or its name or config, to register the trees with
             (default: in-process, batched).
         checkpoint: a :class:`treegen.parallel.Checkpoint` (or folder): state saved after
-            every iteration and resumed from when present (a converged run returns at once);
+            every iteration and resumed from when present (a converged or stalled run returns at once);
             a checkpoint of other trees, ``tol``, ``max_halvings`` or options is refused.
         options: passed on to :func:`treegen.register` (weights, rotation, ...).
 
@@ -212,7 +221,7 @@ def _karcher(items, iterations, tol, max_halvings, backend, checkpoint, progress
     mean = _compact(items[initial_mean(items)])  # without its padding: registration layouts drop null slots
     energies: list[float] = []
     start = 0
-    converged = False
+    converged = stalled = False
     history: list[dict] = []
     run_key = _run_key(items, tol, max_halvings, options) if checkpoint is not None else None
     if checkpoint is not None:
@@ -222,6 +231,7 @@ def _karcher(items, iterations, tol, max_halvings, backend, checkpoint, progress
             _check_run_key(checkpoint, saved, run_key)
             mean = _unpack_mean(saved, like=items[0])
             energies, history, converged = list(saved["energies"]), list(saved["history"]), bool(saved["converged"])
+            stalled = bool(saved.get("stalled", False))  # (not recorded by older versions)
     bar = None
     if progress:
         from tqdm.auto import tqdm
@@ -232,7 +242,7 @@ def _karcher(items, iterations, tol, max_halvings, backend, checkpoint, progress
     if not energies:
         energies.append(energy)
     ran = 0  # iterations run by this call (after ``start`` resumed ones)
-    for it in range(start, start if converged else iterations):
+    for it in range(start, start if converged or stalled else iterations):
         ran += 1
         layout = common_layout(mean, results)
         target = _mean_of(layout)
@@ -251,26 +261,28 @@ def _karcher(items, iterations, tol, max_halvings, backend, checkpoint, progress
                 break
             step *= 0.5
         movement = _movement(current, candidate)
-        history.append({"iteration": it, "energy": energy, "step": step if accepted else 0.0, "movement": movement})
-        if not accepted:
-            converged = True  # no step lowers the energy: a (local) minimum
-        else:
+        full = movement if step == 1.0 else _movement(current, target)
+        history.append({"iteration": it, "energy": energy, "step": step if accepted else 0.0, "movement": movement,
+                        "full_movement": full})
+        if accepted:
             mean, results, energy = _compact(candidate), cand_results, cand_energy
             energies.append(energy)
-            converged = movement < tol
+        # judged on the full step: a halved step moves little although the mean has not settled
+        converged = full < tol
+        stalled = not accepted and not converged
         if checkpoint is not None:
             checkpoint.save(it + 1, {**_pack_mean(mean), "energies": energies, "history": history,
-                                     "converged": converged, **run_key})
+                                     "converged": converged, "stalled": stalled, **run_key})
         if bar is not None:
             bar.update(1)
             bar.set_postfix(energy=f"{energy:.4g}")
-        if converged:
+        if converged or stalled:
             break
     if bar is not None:
         bar.close()
     registered = common_layout(mean, results)
     return KarcherResult(mean, registered, energies, start + ran, converged,
-                         time.perf_counter() - t0, history)
+                         time.perf_counter() - t0, history, stalled)
 
 
 def _run_key(items: list[TreeBatch], tol: float, max_halvings: int, options: dict) -> dict:

@@ -270,6 +270,7 @@ def _fit_into(cfg: dict, out: Path, stage: Path, progress: bool) -> dict:
         "karcher_energies": km.energies,
         "karcher_iterations": km.iterations,
         "karcher_converged": km.converged,
+        "karcher_stalled": km.stalled,
         "layout_slots": int(km.registered.num_slots),
         "n_components": int(model.n_components_),
         "explained_variance_ratio": ratio.tolist(),
