@@ -67,6 +67,9 @@ def test_a_missing_branch_grows_from_its_bifurcation_point():
 def test_geodesic_of_a_layout_and_bad_steps(path):
     again = geodesic(path.registration.layout, steps=3)
     assert torch.allclose(again.trees.points[1], path.trees.points[3], atol=1e-10)
+    import numpy as np
+
+    assert torch.equal(geodesic(path.registration.layout, steps=np.int64(3)).trees.points, again.trees.points)
     for bad in (1, 2.5, "3"):
         with pytest.raises(ValueError, match="steps must be an int of at least 2"):
             geodesic(path.registration.layout, steps=bad)

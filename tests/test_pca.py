@@ -199,6 +199,22 @@ def test_duplicated_trees_still_give_orthonormal_components(trees):
     assert float((rec.points - dup.points).norm() / dup.points.norm()) < 1e-6
 
 
+def test_float32_trees_close_to_their_mean_span_n_minus_1_directions():
+    # centring float32 features in float32 left rounding of the mean's size in every row: one more direction
+    from treegen.models import PCAGaussian
+
+    train = perturbed_copies(base_tree(torch.float32), 20, seed=5, amount=0.1, null_prob=0.0)
+    test = perturbed_copies(base_tree(torch.float32), 20, seed=99, amount=0.1, null_prob=0.0)
+    assert TangentPCA(1.0).fit(train).n_components_ == 19
+    full = PCAGaussian(n_components=1.0).fit(train)
+    assert full.n_components_ == 19
+    with pytest.raises(ValueError, match="n_components=20 keeps 1 component"):
+        PCAGaussian(n_components=20).fit(train)
+    wide = perturbed_copies(base_tree(torch.float64), 20, seed=5, amount=0.1, null_prob=0.0)
+    ll64 = PCAGaussian(n_components=1.0).fit(wide).log_likelihood(test.to(torch.float64))
+    torch.testing.assert_close(full.log_likelihood(test).double(), ll64, rtol=1e-3, atol=1e-2)
+
+
 def test_transform_batched_equals_per_tree(trees):
     pca = TangentPCA(6).fit(trees)
     z = pca.transform(trees)
@@ -226,6 +242,11 @@ def test_mode_zero_is_mean_and_modes_scale_with_sqrt_eigenvalue(trees):
     assert torch.equal(mean.mask[0], pca.layout_.mask)
     with pytest.raises(ValueError, match=r"i=4 must be a component index in \[0, 4\)"):
         pca.mode(4, [0.0])
+    with pytest.raises(ValueError, match="taus must be a sequence of numbers"):
+        pca.mode(0, "ab")
+    fitted_with = pca.transform(trees[:2])
+    pca.lambda_p = 4.0  # a hyper-parameter for the next fit: the fitted transforms keep theirs
+    torch.testing.assert_close(pca.transform(trees[:2]), fitted_with, rtol=0, atol=0)
     D = pca.mean_.shape[0]
     for bad in (torch.zeros(2, 5, dtype=torch.float64), torch.zeros(D, dtype=torch.float64)):
         with pytest.raises(ValueError, match=rf"feature tensor must have shape \(B, D\) with D = {D}, got"):

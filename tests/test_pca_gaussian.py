@@ -306,6 +306,11 @@ def test_modes_are_mean_plus_tau_sqrt_eigenvalue_times_component(model):
         torch.testing.assert_close(model.mode(i, taus).points, model.decode(z).points, rtol=0, atol=0)
     with pytest.raises(ValueError, match="taus must be a sequence of numbers"):
         model.mode(0, "abc")
+    z = torch.zeros(2, model.n_components_, dtype=torch.float64)
+    z[1, 0] = float("nan")
+    for decode in (model.decode, model.decode_features, model.decode_fields):
+        with pytest.raises(ValueError, match=r"z must be finite, got z\[1, 0\] = nan"):
+            decode(z)
 
 
 def test_encode_checks_the_layout(model, trees):
@@ -379,6 +384,30 @@ def test_state_dict_with_a_bad_state_is_refused_and_changes_nothing(model, trees
     with pytest.raises(RuntimeError, match=r"only part of a learned state, missing \['n_samples_'\]"):
         fitted.load_state_dict(part)
     assert all(torch.equal(fitted.state_dict()[k], v) for k, v in before.items())
+
+
+def test_lambda_p_of_the_fit_is_learned_state(trees, tmp_path):
+    fitted = PCAGaussian(n_components=0.95, lambda_p=2.0).fit(trees)
+    z, mean_s = fitted.encode(trees[:3]), fitted.mean_tree().s
+    fitted.set_params(lambda_p=4.0)  # a hyper-parameter for the next fit, as in scikit-learn
+    torch.testing.assert_close(fitted.encode(trees[:3]), z, rtol=0, atol=0)
+    assert torch.equal(fitted.mean_tree().s, mean_s)
+    saved = fitted.save(tmp_path / "m.npz")
+    loaded = PCAGaussian.load(saved)
+    assert loaded.lambda_p == 4.0 and float(loaded.lambda_p_) == 2.0
+    torch.testing.assert_close(loaded.encode(trees[:3]), z)
+    other = PCAGaussian(lambda_p=1.0)
+    other.load_state_dict(fitted.state_dict())
+    torch.testing.assert_close(other.encode(trees[:3]), z)
+    assert float(PCAGaussian(lambda_p=2.0).fit(trees).lambda_p_) == 2.0
+    # files and state dicts of older versions have no lambda_p_: fitted with the lambda_p they name
+    old = _rewrite(saved, tmp_path / "old.npz", lambda_p_=None,
+                   params=np.array(json.dumps({**fitted.get_params(), "lambda_p": 2.0})))
+    torch.testing.assert_close(PCAGaussian.load(old).encode(trees[:3]), z)
+    state = {k: v for k, v in fitted.state_dict().items() if k != "lambda_p_"}
+    older = PCAGaussian(lambda_p=2.0)
+    assert not older.load_state_dict(state).missing_keys
+    torch.testing.assert_close(older.encode(trees[:3]), z)
 
 
 def test_empty_batches_encode_to_empty_coordinates(model):

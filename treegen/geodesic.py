@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import numbers
 from dataclasses import dataclass
 
 import torch
@@ -80,8 +81,9 @@ def geodesic(t1: TreeBatch, t2: TreeBatch | None = None, steps: int = 7, **optio
             trees already in a common layout (e.g. ``RegistrationResult.layout``).
         steps: number of trees along the path (at least 2).
     """
-    if isinstance(steps, bool) or not isinstance(steps, int) or steps < 2:
+    if isinstance(steps, bool) or not isinstance(steps, numbers.Integral) or steps < 2:
         raise ValueError(f"steps must be an int of at least 2 (both ends), got {steps!r}")
+    steps = int(steps)
     registration = None
     if t2 is None:
         if not isinstance(t1, TreeBatch) or t1.batch_size != 2 or not torch.equal(t1.parent[0], t1.parent[1]):

@@ -154,6 +154,11 @@ class TreeGenerator(torch.nn.Module):
         # (a fitted model keeps its own dtype and device, as any module does). A whole learned
         # state is checked as a model file is, before anything is overwritten.
         incoming = {n: state_dict[prefix + n] for n in self._buffer_names if isinstance(state_dict.get(prefix + n), torch.Tensor)}
+        if incoming:  # a state of an older version: what it lacks, as this model's hyper-parameters say
+            arrays = dict(incoming)
+            self._complete_state(arrays, self.get_params())
+            for n in sorted(set(arrays) - set(incoming)):
+                state_dict[prefix + n] = incoming[n] = torch.as_tensor(arrays[n])
         if 0 < len(incoming) < len(self._buffer_names):  # a learned state is whole or absent
             missing = [prefix + n for n in self._buffer_names if n not in incoming]
             error_msgs.append(f"{type(self).__name__} state: only part of a learned state, missing {missing}")
@@ -272,6 +277,7 @@ class TreeGenerator(torch.nn.Module):
         except ValueError as exc:
             raise ModelFileError(f"{path}: params must be a JSON object of hyper-parameters ({exc})") from exc
         expected = set(_META_KEYS) | set(klass._buffer_names)
+        klass._complete_state(data, params)
         missing = sorted(set(klass._buffer_names) - set(data))
         if missing:
             raise ModelFileError(f"{path}: missing key(s) {missing} of a {name} model")
@@ -290,6 +296,10 @@ class TreeGenerator(torch.nn.Module):
         for k, a in arrays.items():
             setattr(model, k, torch.from_numpy(np.array(a, order="C", copy=True)).to(device))
         return model
+
+    @classmethod
+    def _complete_state(cls, arrays: dict, params: dict) -> None:
+        """Add, in place, learned buffers that files and state dicts of older versions lack (default: none)."""
 
     @classmethod
     def _check_state(cls, arrays: dict[str, np.ndarray], params: dict) -> None:

@@ -101,7 +101,9 @@ class PCAGaussian(TreeGenerator):
         parent_: ``(N,) int64``; mask_: ``(N,) bool`` (union of the training masks);
         grid_: ``(2,) int64`` ``(H, W)``; slot_energy_: ``(N,) float`` (mean tangent
         norm^2 of each slot over the training trees where it is real, 0 where never real);
-        n_samples_: ``() int64``.
+        n_samples_: ``() int64``; lambda_p_: ``() float64``, the ``lambda_p`` the
+        features were fitted with, which encode and decode use (a ``lambda_p``
+        set with ``set_params`` takes effect at the next ``fit``).
     """
 
     _buffer_names = (
@@ -114,6 +116,7 @@ class PCAGaussian(TreeGenerator):
         "grid_",
         "slot_energy_",
         "n_samples_",
+        "lambda_p_",
     )
 
     def __init__(
@@ -142,6 +145,10 @@ class PCAGaussian(TreeGenerator):
     def n_components_(self) -> int:
         self._check_fitted()
         return int(self.components_.shape[0])
+
+    @property
+    def _fitted_lambda_p(self) -> float:
+        return float(self.lambda_p_)
 
     @property
     def layout_(self) -> Layout:
@@ -193,6 +200,7 @@ class PCAGaussian(TreeGenerator):
         self.grid_ = torch.tensor([H, W], dtype=torch.int64, device=x.device)
         self.slot_energy_ = (energy * real).sum(0) / counts.clamp(min=1)
         self.n_samples_ = torch.tensor(trees.batch_size, dtype=torch.int64, device=x.device)
+        self.lambda_p_ = torch.tensor(float(self.lambda_p), dtype=torch.float64, device=x.device)
         return self
 
     # ------------------------------------------------------------- features
@@ -205,7 +213,7 @@ class PCAGaussian(TreeGenerator):
         """
         self._check_fitted()
         check_common_layout(trees, self.layout_)
-        return tree_features(trees.to(self.mean_.device), self.lambda_p).to(self.mean_.dtype)
+        return tree_features(trees.to(self.mean_.device), self._fitted_lambda_p).to(self.mean_.dtype)
 
     def _as_features(self, trees) -> torch.Tensor:
         if isinstance(trees, torch.Tensor):
@@ -276,13 +284,22 @@ class PCAGaussian(TreeGenerator):
         """
         return self.decode(self.sample_latent(n, generator, truncation))
 
-    def decode_features(self, z: torch.Tensor) -> torch.Tensor:
-        """Feature vectors ``mean_ + z @ components_``: ``(B, k)`` -> ``(B, D)``."""
+    def _latent(self, z) -> torch.Tensor:
+        """``z`` as a finite ``(B, k)`` tensor of the model's dtype and device, or a ValueError."""
         self._check_fitted()
         z = torch.as_tensor(z).to(self.mean_)
         k = self.n_components_
         if z.dim() != 2 or z.shape[1] != k:
             raise ValueError(f"z must have shape (B, k) with k = n_components_ = {k}, got {tuple(z.shape)}")
+        bad = ~torch.isfinite(z)
+        if bool(bad.any()):
+            row, col = torch.nonzero(bad)[0].tolist()
+            raise ValueError(f"z must be finite, got z[{row}, {col}] = {float(z[row, col])}")
+        return z
+
+    def decode_features(self, z: torch.Tensor) -> torch.Tensor:
+        """Feature vectors ``mean_ + z @ components_``: ``(B, k)`` -> ``(B, D)``."""
+        z = self._latent(z)
         return torch.addmm(self.mean_[None], z, self.components_)
 
     def sample_mask(self, x: torch.Tensor) -> torch.Tensor:
@@ -315,7 +332,7 @@ class PCAGaussian(TreeGenerator):
         ``s`` is clamped to ``[0, 1]``; masks come from :meth:`sample_mask`.
         """
         self._check_fitted()
-        return _features_to_trees(x, self.layout_, self.lambda_p, self.sample_mask(x))
+        return _features_to_trees(x, self.layout_, self._fitted_lambda_p, self.sample_mask(x))
 
     def decode_fields(self, z: torch.Tensor):
         """Tangent fields, ``s`` and masks of PCA coordinates ``z (B, k)``, without passes over the features.
@@ -331,11 +348,7 @@ class PCAGaussian(TreeGenerator):
         ``s`` are rescaled. Column blocks of the one product land in
         contiguous tensors that the inversion uses without a copy.
         """
-        self._check_fitted()
-        z = torch.as_tensor(z).to(self.mean_)
-        k = self.n_components_
-        if z.dim() != 2 or z.shape[1] != k:
-            raise ValueError(f"z must have shape (B, k) with k = n_components_ = {k}, got {tuple(z.shape)}")
+        z = self._latent(z)
         N = self.parent_.shape[0]
         H, W = self.layout_.grid
         B = z.shape[0]
@@ -354,7 +367,7 @@ class PCAGaussian(TreeGenerator):
             mask = self.mask_.expand(B, N)
         t_v[:, :, 0].mul_(math.sqrt(2.0))  # end rings: half weight (trapezoid in u)
         t_v[:, :, H - 1].mul_(math.sqrt(2.0))
-        s = s.mul_(1.0 / math.sqrt(float(self.lambda_p))).clamp_(0.0, 1.0).masked_fill_(self.parent_ < 0, 0.0)
+        s = s.mul_(1.0 / math.sqrt(self._fitted_lambda_p)).clamp_(0.0, 1.0).masked_fill_(self.parent_ < 0, 0.0)
         return t_u, t_v, s, mask.contiguous()
 
     def _decode_block(self, z: torch.Tensor) -> TreeBatch:
@@ -371,16 +384,12 @@ class PCAGaussian(TreeGenerator):
         them while they are in cache; with autograd (``z`` or the model requiring gradients) it
         decodes all fields and inverts them in blocks of trees.
         """
-        self._check_fitted()
-        z = torch.as_tensor(z).to(self.mean_)
-        k = self.n_components_
-        if z.dim() != 2 or z.shape[1] != k:
-            raise ValueError(f"z must have shape (B, k) with k = n_components_ = {k}, got {tuple(z.shape)}")
+        z = self._latent(z)
         needs_grad = torch.is_grad_enabled() and any(t.requires_grad for t in (z, self.mean_, self.components_))
         if not needs_grad:
             prune = self._prune if float(self.min_branch_fraction) > 0 else None
             with torch.no_grad():
-                return decode_trees(z, self.mean_, self.components_, self.layout_, self.lambda_p, prune)
+                return decode_trees(z, self.mean_, self.components_, self.layout_, self._fitted_lambda_p, prune)
         B = z.shape[0]
         D = self.mean_.shape[0]
         block = max(1, _DECODE_ELEMENTS // D)
@@ -409,6 +418,12 @@ class PCAGaussian(TreeGenerator):
 
     # --------------------------------------------------------------- files
     @classmethod
+    def _complete_state(cls, arrays: dict, params: dict) -> None:
+        # files and state dicts of versions before lambda_p_ was learned: fitted with the lambda_p they name
+        if "lambda_p_" not in arrays and "lambda_p" in params:
+            arrays["lambda_p_"] = np.array(float(params["lambda_p"]), dtype=np.float64)
+
+    @classmethod
     def _check_state(cls, arrays: dict[str, np.ndarray], params: dict) -> None:
         kinds = {
             "mean_": "f", "components_": "f", "explained_variance_": "f", "explained_variance_ratio_": "f",
@@ -431,6 +446,9 @@ class PCAGaussian(TreeGenerator):
         floats = {key: str(arrays[key].dtype) for key, kind in kinds.items() if kind == "f"}
         if len(set(floats.values())) != 1 or arrays["mean_"].dtype not in (np.float32, np.float64):
             raise ValueError(f"the float buffers must all be float32 or all float64, got {floats}")
+        lp = arrays["lambda_p_"]
+        if lp.dtype.kind != "f" or lp.shape != () or not (np.isfinite(lp) and lp > 0):
+            raise ValueError(f"lambda_p_ must be a floating-point scalar > 0, got {lp!r}")
         if int(arrays["n_samples_"]) < 2:
             raise ValueError(f"n_samples_ must be at least 2 (a fitted model), got {int(arrays['n_samples_'])}")
         if arrays["grid_"].shape != (2,) or (arrays["grid_"] < 3).any():

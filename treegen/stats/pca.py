@@ -85,14 +85,18 @@ def _col_blocks(D: int, n: int):
         yield slice(start, min(D, start + step))
 
 
-def pca_svd(xc: torch.Tensor, k) -> tuple[torch.Tensor, torch.Tensor]:
+def pca_svd(xc: torch.Tensor, k, mean: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
     """Leading right singular vectors of a centred data matrix.
 
     Args:
-        xc: ``(n, D) float`` centred data.
+        xc: ``(n, D) float`` centred data, or the data itself with ``mean``.
         k: number of components, ``1 <= k <= min(n, D)``, or a function of the
             singular values ``(m,)`` returning it (so that only the needed
             directions are computed).
+        mean: ``(D,)`` to subtract from ``xc``, block by block in float64.
+            Centring float32 data in float32 leaves rounding of the size of
+            the mean in every row, which the spectrum shows as one more
+            direction with variance; in float64 it stays at rounding level.
 
     Returns:
         ``(S (m,), V (k, D))``: all ``m = min(n, D)`` singular values (descending,
@@ -111,13 +115,14 @@ def pca_svd(xc: torch.Tensor, k) -> tuple[torch.Tensor, torch.Tensor]:
     """
     n, D = xc.shape
     f64 = torch.float64
+    shift = (lambda b, cols: b) if mean is None else (lambda b, cols: b - mean[cols].to(f64))
     if D < 4 * n:
-        _, S, Vh = torch.linalg.svd(xc.to(f64), full_matrices=False)
+        _, S, Vh = torch.linalg.svd(shift(xc.to(f64), slice(None)), full_matrices=False)
         V = Vh[: k(S) if callable(k) else k]
     else:
         G = xc.new_zeros((n, n), dtype=f64)
         for cols in _col_blocks(D, n):
-            b = xc[:, cols].to(f64)
+            b = shift(xc[:, cols].to(f64), cols)
             G += b @ b.T
         lam, U = torch.linalg.eigh(G)
         lam, U = lam.flip(0), U.flip(1)
@@ -130,11 +135,11 @@ def pca_svd(xc: torch.Tensor, k) -> tuple[torch.Tensor, torch.Tensor]:
         V = torch.empty((k, D), dtype=f64, device=xc.device)
         A = U[:, :good].T / S[:good, None]
         for cols in _col_blocks(D, n):
-            V[:good, cols] = A @ xc[:, cols].to(f64)
+            V[:good, cols] = A @ shift(xc[:, cols].to(f64), cols)
         if good < k:
             V[good:] = _complete_basis(V[:good], k - good)
         if good and bool(S[good - 1] < 1e-3 * S[0]):
-            V = _rayleigh_ritz(xc, V)
+            V = _rayleigh_ritz(xc, V, shift)
     # deterministic signs: the largest-magnitude entry of every component positive
     idx = V.abs().argmax(1)
     sign = torch.sign(V.gather(1, idx[:, None]))
@@ -142,8 +147,11 @@ def pca_svd(xc: torch.Tensor, k) -> tuple[torch.Tensor, torch.Tensor]:
     return S, (V * sign).to(xc.dtype)
 
 
-def _rayleigh_ritz(xc: torch.Tensor, V: torch.Tensor) -> torch.Tensor:
-    """Orthonormalise the rows of ``V (k, D)`` and rotate them to the principal axes of ``xc`` in their span."""
+def _rayleigh_ritz(xc: torch.Tensor, V: torch.Tensor, shift) -> torch.Tensor:
+    """Orthonormalise the rows of ``V (k, D)`` and rotate them to the principal axes of ``xc`` in their span.
+
+    ``shift(block, cols)`` centres a float64 column block of ``xc``.
+    """
     n, D = xc.shape
     M = V.new_zeros((V.shape[0], V.shape[0]))
     for cols in _col_blocks(D, V.shape[0]):
@@ -152,7 +160,7 @@ def _rayleigh_ritz(xc: torch.Tensor, V: torch.Tensor) -> torch.Tensor:
     V = torch.linalg.solve_triangular(L, V, upper=False)
     Z = V.new_zeros((n, V.shape[0]))
     for cols in _col_blocks(D, n):
-        Z += xc[:, cols].to(V.dtype) @ V[:, cols].T
+        Z += shift(xc[:, cols].to(V.dtype), cols) @ V[:, cols].T
     _, _, Wh = torch.linalg.svd(Z, full_matrices=False)
     return Wh @ V
 
@@ -195,6 +203,7 @@ class TangentPCA:
         n_samples_, n_features_in_: ``int`` ``n`` and ``D``.
         layout_: :class:`~treegen.stats.features.Layout` (``parent (N,)``,
             union ``mask (N,)``, ``grid (H, W)``).
+        lambda_p_: ``float`` the ``lambda_p`` of the fit, used by the transforms.
     """
 
     def __init__(self, n_components=None, lambda_p: float = 1.0) -> None:
@@ -223,7 +232,6 @@ class TangentPCA:
         """Fit on feature vectors ``x (n, D)`` of trees already checked to be in ``layout``."""
         n, D = x.shape
         mean = x.to(torch.float64).mean(0)
-        xc = x - mean.to(x.dtype)
         total = [0.0]
 
         def choose(S: torch.Tensor) -> int:  # from the spectrum, before any direction is computed
@@ -232,7 +240,7 @@ class TangentPCA:
             ratio = sq / sq.sum() if total[0] > 0 else torch.zeros_like(S)
             return select_n_components(self.n_components, ratio, n, D)
 
-        S, V = pca_svd(xc, choose)
+        S, V = pca_svd(x, choose, mean=mean)
         total = total[0]
         k = V.shape[0]
         ev = S[:k].square() / (n - 1)
@@ -247,6 +255,7 @@ class TangentPCA:
         self.n_samples_ = n
         self.n_features_in_ = D
         self.layout_ = layout
+        self.lambda_p_ = float(self.lambda_p)  # what features and inverse use; a later lambda_p is for the next fit
         return self
 
     def _check_fitted(self) -> None:
@@ -258,7 +267,7 @@ class TangentPCA:
         """Feature vectors ``(B, D)`` of trees in the fitted layout (checked)."""
         self._check_fitted()
         check_common_layout(trees, self.layout_)
-        return tree_features(trees, self.lambda_p).to(self.mean_.dtype)
+        return tree_features(trees.to(self.mean_.device), self.lambda_p_).to(self.mean_.dtype)
 
     def transform(self, trees) -> torch.Tensor:
         """PCA coordinates: ``TreeBatch`` (fitted layout) or features ``(B, D)`` -> ``(B, k) float``."""
@@ -290,7 +299,7 @@ class TangentPCA:
             ``TreeBatch`` of ``B`` trees in the fitted layout, null slots zero.
         """
         x = self.inverse_features(z)
-        return _features_to_trees(x, self.layout_, self.lambda_p, mask)
+        return _features_to_trees(x, self.layout_, self.lambda_p_, mask)
 
     def mean_tree(self) -> TreeBatch:
         """The mean tree (``z = 0``, union mask): a ``TreeBatch`` of one tree."""
@@ -310,7 +319,10 @@ class TangentPCA:
         self._check_fitted()
         if isinstance(i, bool) or not isinstance(i, numbers.Integral) or not 0 <= int(i) < self.n_components_:
             raise ValueError(f"i={i!r} must be a component index in [0, {self.n_components_})")
-        taus = torch.as_tensor(taus, dtype=self.mean_.dtype, device=self.mean_.device).reshape(-1)
+        try:
+            taus = torch.as_tensor(taus, dtype=self.mean_.dtype, device=self.mean_.device).reshape(-1)
+        except (TypeError, ValueError, RuntimeError):
+            raise ValueError(f"taus must be a sequence of numbers (standard deviations), got {taus!r}") from None
         z = self.mean_.new_zeros(taus.shape[0], self.n_components_)
         z[:, int(i)] = taus * self.explained_variance_[int(i)].sqrt()
         return self.inverse_transform(z)
