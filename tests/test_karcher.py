@@ -51,6 +51,14 @@ def test_the_float32_mean_does_not_depend_on_the_order_either():
     b = karcher_mean(trees[[3, 1, 4, 0, 2]], iterations=3, progress=False, reparam_iterations=5)
     assert a.energies == b.energies
     assert torch.equal(a.mean.points, b.mean.points)
+    # trees of different structures: the slots their extra branches get do not follow the input order
+    herbs = generate_trees("herb", n=4, seed=0, grid=(8, 8))
+    perm = [2, 0, 3, 1]
+    a = karcher_mean(herbs, iterations=2, rotation="upright", progress=False)
+    b = karcher_mean(herbs[perm], iterations=2, rotation="upright", progress=False)
+    assert a.mean.num_slots > herbs.num_slots and a.energies == b.energies
+    assert torch.equal(a.mean.points, b.mean.points) and torch.equal(a.mean.parent, b.mean.parent)
+    assert torch.equal(a.registered.points[perm], b.registered.points)
 
 
 @pytest.mark.parametrize(

@@ -39,7 +39,8 @@ class KarcherResult:
     Attributes:
         mean: the mean tree (``B = 1``).
         registered: every input tree registered onto the mean, ``(n, N, H, W, 3)`` in one common layout with it.
-        energies: ``sum_i d(mean, tree_i)^2`` at the start of each iteration (never rising).
+        energies: ``sum_i d(mean, tree_i)^2`` of the starting mean, then after each
+            accepted step (never rising; an iteration that takes no step adds none).
         iterations: iterations run, those resumed from a checkpoint included.
         converged: whether the mean stopped moving: the full step of the last
             iteration (to the mean of the registered trees) was below ``tol``.
@@ -63,6 +64,10 @@ class KarcherResult:
 def common_layout(mean: TreeBatch, results) -> TreeBatch:
     """All registered trees in one layout: the mean's slots, then each tree's unmatched branches.
 
+    Row ``i`` is tree ``i``; the trees' extra slots follow in an order given
+    by the registered trees' content, so the slots do not depend on the
+    order of ``results``.
+
     Args:
         mean: ``B = 1``, ``N`` slots (all of ``results`` registered onto it).
         results: ``RegistrationResult`` per tree; each ``layout`` has the mean's
@@ -72,10 +77,14 @@ def common_layout(mean: TreeBatch, results) -> TreeBatch:
         ``TreeBatch (n, N + sum U_i, H, W, 3)``; slot ``k < N`` is the mean's slot ``k``.
     """
     N = mean.num_slots
-    extras = [r.layout.num_slots - N for r in results]
-    offsets = np.concatenate([[0], np.cumsum(extras)])
-    total = N + int(offsets[-1])
     n = len(results)
+    extras = [r.layout.num_slots - N for r in results]
+    # extra slots in an order given by the trees' content, not their position: the layout (and the
+    # mean made from it) is then the same, slot for slot, however the trees are ordered
+    order = sorted(range(n), key=lambda i: results[i].layout[1].fingerprint()) if any(extras) else range(n)
+    offsets = np.zeros(n, dtype=np.int64)
+    offsets[list(order)] = np.concatenate([[0], np.cumsum([extras[i] for i in order])[:-1]])
+    total = N + sum(extras)
     H, W = mean.grid_size
     ref = results[0].layout
     points = ref.points.new_zeros(n, total, H, W, 3)
@@ -175,7 +184,8 @@ def karcher_mean(
         backend: a :mod:`treegen.parallel` backend, or its name or config, to register the trees with
             (default: in-process, batched).
         checkpoint: a :class:`treegen.parallel.Checkpoint` (or folder): state saved after
-            every iteration and resumed from when present (a converged or stalled run returns at once);
+            every iteration and resumed from when present (a converged or stalled run runs no
+            iteration again; it registers the trees onto the saved mean once, for ``registered``);
             a checkpoint of other trees, ``tol``, ``max_halvings`` or options is refused.
         options: passed on to :func:`treegen.register` (weights, rotation, ...).
 
