@@ -32,6 +32,10 @@ def test_fit_writes_a_run_and_sample_reads_it(tmp_path, capsys):
         assert (run / name).is_file(), name
     assert list((run / "tensorboard").iterdir())
     assert list((run / "checkpoint").iterdir())  # the Karcher iterations, for a resumed fit
+    assert not (run / "previews").exists()
+    assert main(["fit", "--config", str(cfg)]) == 0
+    wrote = capsys.readouterr().out
+    assert "summary.json, tensorboard/" in wrote and "previews" not in wrote  # render: false writes none
     e = summary["karcher_energies"]
     assert all(b <= a + 1e-9 for a, b in zip(e, e[1:]))
     registered = treegen.load(run / "registered.npz")
@@ -113,6 +117,28 @@ def test_folder_data_is_checked_before_the_fit_naming_the_file(tmp_path):
         load_trees(cfg)
 
 
+def test_a_folder_alone_replaces_the_default_species_and_gives_all_its_trees(tmp_path):
+    from treegen.data.species import generate_tree
+    from treegen.pipeline import load_trees
+
+    folder = tmp_path / "trees"
+    for i in range(20):
+        treegen.save(folder / f"t{i:02d}.npz", generate_tree("herb", i, grid=(8, 8), max_branches=3))
+    cfg = validate_config({"data": {"folder": str(folder)}, "grid": [8, 8]})
+    assert cfg["data"]["species"] is None and load_trees(cfg).batch_size == 20  # not the default n of 16
+    assert load_trees(validate_config({"data": {"folder": str(folder), "n": 5}, "grid": [8, 8]})).batch_size == 5
+    assert validate_config({"data": {"folder": str(folder), "n": None}})["data"]["n"] is None
+    with pytest.raises(ValueError, match=r"data.n must be an integer >= 2, got None"):
+        validate_config({"data": {"species": "herb", "n": None}})
+
+
+def test_backend_options_in_a_config_are_those_of_the_backend():
+    cfg = validate_config({"backend": {"name": "processes", "workers": 2, "context": "forkserver", "retries": 1}})
+    assert cfg["backend"] == {"name": "processes", "workers": 2, "context": "forkserver", "retries": 1}
+    dask = validate_config({"backend": {"name": "dask", "address": "tcp://scheduler:8786"}})["backend"]
+    assert dask == {"name": "dask", "workers": None, "address": "tcp://scheduler:8786"}
+
+
 @pytest.mark.parametrize(
     "text, message",
     [
@@ -131,6 +157,9 @@ def test_folder_data_is_checked_before_the_fit_naming_the_file(tmp_path):
         ("backend: {name: inprocess, workers: 4}\n", r"backend.workers must be null or 1 for the inprocess backend, got 4"),
         ("backend: {name: threads}\n", r"backend.name must be one of \('inprocess', 'processes', 'dask'\), got 'threads'"),
         ("backend: {name: processes, workers: 0}\n", r"backend.workers must be an integer >= 1 or null, got 0"),
+        ("backend: {name: processes, address: x}\n",
+         r"unknown key backend.'address' for the processes backend; expected name, workers, context, retries"),
+        ("backend: [processes]\n", r"backend must be a mapping, got list"),
         ("model: {truncation: -1}\n", r"model.truncation must be"),
         ("render: maybe\n", r"render must be true or false, got 'maybe'"),
     ],

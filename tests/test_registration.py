@@ -9,6 +9,7 @@ from treegen import TreeBatch
 from treegen.registration.reparam import ReparamBasis, jacobian_det, optimize_reparam
 from treegen.registration.register import Weights, matching_energy, register, register_pairs
 from treegen.registration.tree import Tree, match_exhaustive, match_pruned
+from treegen.runtime import torch_threads
 
 from conftest import make_batch, mapped_and_true_points, permute_siblings, smooth_pair
 
@@ -113,6 +114,19 @@ def test_local_reparameterisation_beats_shift_only_and_never_folds(pair):
     coef, e, e0 = optimize_reparam(tq.q[a], sq.q[b] @ r.rotation.T, r.shift, ReparamBasis(), iterations=20)
     assert bool((e <= e0).all()) and bool((e < e0).any())
     assert bool((jacobian_det(coef, ReparamBasis(), H, W) > 0.05).all())
+
+
+def test_a_reparameterisation_that_costs_the_children_more_than_it_saves_is_not_kept():
+    # gamma moves the children's s; with a heavy lambda_p the shape gain of these pairs did not pay for it
+    from treegen.data import generate_trees
+
+    trees = generate_trees("shrub", n=6, seed=3, grid=(16, 16), max_branches=10)
+    with torch_threads(1):
+        for i, j in ((2, 4), (4, 5)):
+            r = register(trees[i], trees[j], rotation="none", lambda_p=3.0)
+            r0 = register(trees[i], trees[j], rotation="none", lambda_p=3.0, reparam=False)
+            assert r.distance <= r0.distance * (1 + 1e-6)
+            assert bool((r.coef == 0).all(1).any()) and bool((r.coef != 0).any())  # some pairs keep the identity
 
 
 def test_batched_registration_equals_per_pair_loop():

@@ -72,8 +72,26 @@ def _finite_nonnegative(value) -> bool:
 
 
 def validate_config(cfg: dict, source: str = "config") -> dict:
-    """Fill defaults and check every value; raises ``ValueError`` naming the key."""
-    cfg = _merge(DEFAULT_CONFIG, cfg or {}, "", source)
+    """Fill defaults and check every value; raises ``ValueError`` naming the key.
+
+    ``data.folder`` replaces the default species (``species`` need not be set
+    to null) and takes every tree of the folder unless ``data.n`` is given.
+    ``backend`` takes the options of the backend it names (``context``,
+    ``retries`` for ``processes``; ``address``, ``retries``, ``memory_limit``,
+    ``dashboard`` for ``dask``), checked here.
+    """
+    cfg = dict(cfg or {})
+    backend = cfg.pop("backend", {})
+    if not isinstance(backend, dict):
+        raise ValueError(f"{source}: backend must be a mapping, got {type(backend).__name__}")
+    user_data = cfg.get("data")
+    cfg = _merge(DEFAULT_CONFIG, cfg, "", source)
+    if isinstance(user_data, dict) and user_data.get("folder") is not None:
+        if "species" not in user_data:
+            cfg["data"]["species"] = None
+        if "n" not in user_data:
+            cfg["data"]["n"] = None  # the whole folder
+    cfg["backend"] = {**DEFAULT_CONFIG["backend"], **backend}
     data = cfg["data"]
     if (data["species"] is None) == (data["folder"] is None):
         raise ValueError(f"{source}: data needs exactly one of 'species' or 'folder', got species={data['species']!r}, folder={data['folder']!r}")
@@ -83,8 +101,11 @@ def validate_config(cfg: dict, source: str = "config") -> dict:
         if data["species"] not in list_species():
             raise ValueError(f"{source}: data.species must be one of {list_species()}, got {data['species']!r}")
     for key, low in (("n", 2), ("seed", 0)):
-        if not isinstance(data[key], int) or data[key] < low:
-            raise ValueError(f"{source}: data.{key} must be an integer >= {low}, got {data[key]!r}")
+        if key == "n" and data["folder"] is not None and data["n"] is None:
+            continue  # every tree of the folder
+        if isinstance(data[key], bool) or not isinstance(data[key], int) or data[key] < low:
+            whole = " (or null: the whole folder)" if key == "n" and data["folder"] is not None else ""
+            raise ValueError(f"{source}: data.{key} must be an integer >= {low}{whole}, got {data[key]!r}")
     g = cfg["grid"]
     if not (isinstance(g, (list, tuple)) and len(g) == 2 and all(isinstance(x, int) and x >= 3 for x in g)):
         raise ValueError(f"{source}: grid must be [H, W] with integers >= 3, got {g!r}")
@@ -126,7 +147,26 @@ def validate_config(cfg: dict, source: str = "config") -> dict:
         raise ValueError(f"{source}: backend.workers must be an integer >= 1 or null, got {workers!r}")
     if backend["name"] == "inprocess" and workers not in (None, 1):
         raise ValueError(f"{source}: backend.workers must be null or 1 for the inprocess backend, got {workers!r}")
+    options = backend_options(backend["name"])
+    unknown = sorted(set(backend) - {"name", "workers"} - set(options))
+    if unknown:
+        raise ValueError(
+            f"{source}: unknown key backend.{unknown[0]!r} for the {backend['name']} backend; "
+            f"expected name, workers{''.join(', ' + o for o in options)}"
+        )
     return cfg
+
+
+def backend_options(name: str) -> list[str]:
+    """Option names (besides ``workers``) that the backend ``name`` takes."""
+    import inspect
+
+    from .parallel.backends import DaskBackend, ProcessBackend
+
+    cls = {"processes": ProcessBackend, "dask": DaskBackend}.get(name)
+    if cls is None:
+        return []
+    return [p for p in inspect.signature(cls.__init__).parameters if p not in ("self", "workers")]
 
 
 def load_config(path) -> dict:
@@ -164,7 +204,7 @@ def load_trees(cfg: dict) -> TreeBatch:
     from .datasets import TreeFolderDataset
 
     ds = TreeFolderDataset(data["folder"])
-    count = min(len(ds), data["n"]) if data["n"] else len(ds)
+    count = len(ds) if data["n"] is None else min(len(ds), data["n"])
     if count < 2:  # before the Karcher mean, not after it
         raise ValueError(f"data.folder {data['folder']} holds {len(ds)} tree(s); a fit needs at least 2")
     items = [ds[i] for i in range(count)]

@@ -20,7 +20,7 @@ def cmd_fit(args) -> int:
         f"fitted {summary['trees']} trees: Karcher energy {summary['karcher_energies'][0]:.4g} -> "
         f"{summary['karcher_energies'][-1]:.4g} in {summary['karcher_iterations']} iteration(s)",
         f"{summary['n_components']} components explain {100 * summary['description_length'][-1]:.1f}% of the variance",
-        f"wrote {out}/model.npz, mean.npz, registered.npz, summary.json, previews/, tensorboard/ "
+        f"wrote {out}/model.npz, mean.npz, registered.npz, summary.json, {'previews/, ' if cfg['render'] else ''}tensorboard/ "
         f"({summary['seconds']['total']:.1f} s)",
     ]
     emit(args, dict(summary, output=str(out)), lines)

@@ -280,7 +280,68 @@ def _prepare(target, source, w, rotation, strategy, scale, rotation_iterations, 
     return _Stage(t1, t2, O, m, strategy, before, t0)
 
 
+def _carried_s(t2: Tree, pairs: np.ndarray, coef: torch.Tensor, basis: ReparamBasis) -> torch.Tensor:
+    """The source's ``s (n2,)`` with every child of a matched branch carried through its parent's ``gamma``.
+
+    A child sits at ``s`` along its parent; on the reparameterised parent that
+    point is at the ``u`` whose ring-averaged image is ``s`` (the u-map inverted).
+    """
+    dev = t2.s.device
+    s2 = t2.s.clone()
+    pair_of_2 = np.full(len(t2.parent), -1, dtype=np.int64)
+    pair_of_2[pairs[:, 1]] = np.arange(len(pairs))
+    kids = np.nonzero((t2.parent >= 0))[0]
+    kids = kids[pair_of_2[t2.parent[kids]] >= 0]
+    if len(kids):
+        grid_u, ubar = mean_u_map(coef, basis)
+        rows = ubar[torch.as_tensor(pair_of_2[t2.parent[kids]], device=dev)]  # (k, S)
+        s_k = t2.s[torch.as_tensor(kids, device=dev)]
+        idx = torch.searchsorted(rows, s_k[:, None].contiguous()).squeeze(1).clamp(1, rows.shape[1] - 1)
+        lo, hi = rows.gather(1, (idx - 1)[:, None]).squeeze(1), rows.gather(1, idx[:, None]).squeeze(1)
+        frac = ((s_k - lo) / (hi - lo).clamp(min=1e-12)).clamp(0, 1)
+        s2[torch.as_tensor(kids, device=dev)] = (grid_u[idx - 1] + frac * (grid_u[idx] - grid_u[idx - 1])).clamp(0, 1)
+    return s2
+
+
+def _helpful_gammas(st: _Stage, coef: torch.Tensor, basis: ReparamBasis, w: Weights) -> torch.Tensor:
+    """``coef`` with the ``gamma`` of a pair set to the identity where it raises the energy.
+
+    The reparameterisation lowers each pair's shape term, but it also moves
+    the ``s`` of the branch's children, which that optimisation does not see:
+    a pair keeps its ``gamma`` only if the shape term it saves is at least the
+    bifurcation energy its matched children lose. Pairs are independent (a
+    child's ``s`` depends on its parent's ``gamma`` only), so this takes the
+    better of the two for each: at the final rotation, the reparameterisation
+    never raises the energy of a pair with its children's ``s`` terms.
+    """
+    t1, t2, O, m = st.t1, st.t2, st.O, st.matching
+    pairs = m.pairs
+    if not len(pairs) or float(w.lambda_p) == 0 or not bool(coef.any()):
+        return coef
+    dev, dt = t1.q.device, t1.q.dtype
+    a, b = torch.as_tensor(pairs[:, 0], device=dev), torch.as_tensor(pairs[:, 1], device=dev)
+    q1, q2 = t1.q[a], _rotate_q(t2.q[b], O)
+    H, W = t1.points.shape[1:3]
+    cell = (1.0 / (H - 1)) * (2.0 * math.pi / W)
+    lam1 = _depth_weights(t1.depth, w.lambda_s, dev, dt)
+    warped = warp_srnf(q2, coef, m.shift, basis)
+    identity = warp_srnf(q2, torch.zeros_like(coef), m.shift, basis)
+    gain = w.lambda_m * cell * lam1[a] * ((q1 - identity).square().sum((1, 2, 3)) - (q1 - warped).square().sum((1, 2, 3)))
+    s_gamma = _carried_s(t2, pairs, coef, basis)
+    slot_pair = np.full(len(t2.parent), -1, dtype=np.int64)
+    slot_pair[pairs[:, 1]] = np.arange(len(pairs))
+    parent_of_b = t2.parent[pairs[:, 1]]
+    child = np.nonzero((parent_of_b >= 0) & (slot_pair[parent_of_b.clip(min=0)] >= 0))[0]  # matched pairs of matched parents
+    if not len(child):
+        return coef
+    ca, cb = a[child], b[child]
+    lost = w.lambda_p * lam1[ca] * ((t1.s[ca] - s_gamma[cb]).square() - (t1.s[ca] - t2.s[cb]).square())
+    loss = torch.zeros_like(gain).index_add_(0, torch.as_tensor(slot_pair[parent_of_b[child]], device=dev), lost)
+    return coef * (gain >= loss).to(coef.dtype)[:, None]
+
+
 def _finish(st: _Stage, coef: torch.Tensor, basis: ReparamBasis, w: Weights) -> RegistrationResult:
+    coef = _helpful_gammas(st, coef, basis, w)
     t1, t2, O, m = st.t1, st.t2, st.O, st.matching
     n1, n2 = len(t1), len(t2)
     pairs = m.pairs
@@ -303,20 +364,7 @@ def _finish(st: _Stage, coef: torch.Tensor, basis: ReparamBasis, w: Weights) -> 
     b = torch.as_tensor(pairs[:, 1], device=dev)
     if len(pairs):
         moved[b] = sample_surface(p2[b], coef, m.shift, basis)
-    # a child's s on its (reparameterised) parent: invert the ring-averaged u-map
-    s2 = t2.s.clone()
-    pair_of_2 = np.full(n2, -1, dtype=np.int64)
-    pair_of_2[pairs[:, 1]] = np.arange(len(pairs))
-    kids = np.nonzero((t2.parent >= 0))[0]
-    kids = kids[pair_of_2[t2.parent[kids]] >= 0]
-    if len(kids):
-        grid_u, ubar = mean_u_map(coef, basis)
-        rows = ubar[torch.as_tensor(pair_of_2[t2.parent[kids]], device=dev)]  # (k, S)
-        s_k = t2.s[torch.as_tensor(kids, device=dev)]
-        idx = torch.searchsorted(rows, s_k[:, None].contiguous()).squeeze(1).clamp(1, rows.shape[1] - 1)
-        lo, hi = rows.gather(1, (idx - 1)[:, None]).squeeze(1), rows.gather(1, idx[:, None]).squeeze(1)
-        frac = ((s_k - lo) / (hi - lo).clamp(min=1e-12)).clamp(0, 1)
-        s2[torch.as_tensor(kids, device=dev)] = (grid_u[idx - 1] + frac * (grid_u[idx] - grid_u[idx - 1])).clamp(0, 1)
+    s2 = _carried_s(t2, pairs, coef, basis)
     has2 = torch.as_tensor(src_of_slot >= 0, device=dev)
     src = torch.as_tensor(src_of_slot.clip(min=0), device=dev)
     has1 = torch.zeros(N, dtype=torch.bool, device=dev)
