@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
-# Create .venv and install treegen with its test extra. The CPU build of torch
-# is installed first and pinned here only, so the package itself keeps a range.
+# Create .venv and install treegen with its test extra. torch is installed first
+# and pinned here only (the package keeps a range): on the project's machines the
+# pin takes the CPU build on disk, and an installed torch 2.13.0 is kept as it is.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 PYTHON=${PYTHON:-python3}

@@ -54,6 +54,17 @@ def test_zero_symmetric_positive_and_weights(pair):
     torch.testing.assert_close(only_q + only_s, d12)
 
 
+def test_on_a_registered_layout_it_is_the_squared_registered_distance():
+    import treegen
+    from treegen.data import generate_trees
+
+    trees = generate_trees("herb", n=2, seed=1, grid=(8, 8), max_branches=4, dtype=torch.float64)
+    for lambda_p in (1.0, 2.5):
+        r = treegen.register(trees[0], trees[1], rotation="none", lambda_p=lambda_p)
+        d = elastic_distance(r.layout[0], r.layout[1], lambda_p=lambda_p)
+        assert float(d) == pytest.approx(r.distance**2, rel=1e-9)
+
+
 def test_one_tree_against_many(pair):
     t1, t2 = pair
     d = elastic_distance(t1[0], t2, reduction="none")

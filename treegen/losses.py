@@ -89,7 +89,12 @@ def elastic_distance(
     lambda_p: float = 1.0,
     reduction: str = "mean",
 ) -> torch.Tensor:
-    """Elastic distance between trees in a common layout (see the module docstring).
+    """Elastic distance between trees in a common layout, squared (see the module docstring).
+
+    This is the energy ``d``, without a square root: for the two trees of a
+    ``RegistrationResult.layout`` with ``lambda_s = 1`` it is
+    ``result.distance ** 2`` (``treegen.distance`` returns ``sqrt(E)``). A loss
+    wants the square: its gradient stays finite where the trees agree.
 
     Args:
         t1, t2: ``TreeBatch`` of ``B`` trees each (or one of them a single tree,
@@ -136,7 +141,7 @@ class ElasticTreeLoss(torch.nn.Module):
         lambda_p: weight of the bifurcation-parameter term (``>= 0``).
         reduction: ``"mean"``, ``"sum"`` or ``"none"``.
 
-    ``loss(t1, t2)`` returns the reduced distance; ``loss.features(trees)``
+    ``loss(t1, t2)`` returns the reduced squared distance; ``loss.features(trees)``
     returns :func:`elastic_features` with the same weights, whose squared
     Euclidean distances equal the per-pair loss.
     """

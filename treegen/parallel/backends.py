@@ -389,7 +389,9 @@ class ProcessBackend(Backend):
             items = ", ".join(f"{a}" if n == 1 else f"{a}-{a + n - 1}" for a, n in sorted(over))
             raise RuntimeError(
                 f"a worker process died (killed, or out of memory) {self.retries + 1} times while items {items} "
-                f"of the map were running (retries={self.retries}); the backend's pool has been started again"
+                f"of the map were running (retries={self.retries}); the backend's pool has been started again. "
+                "(Workers that die at once may not start: a script that makes a processes backend needs "
+                "an 'if __name__ == \"__main__\":' guard, as spawned workers import it.)"
             )
         for task in lost:
             submit(*task)
