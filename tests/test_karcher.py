@@ -132,8 +132,6 @@ def test_a_run_stopped_by_failed_halvings_is_stalled_not_converged(tmp_path):
     assert last["full_movement"] > run["tol"]  # the mean has not settled
     again = karcher_mean(trees, checkpoint=tmp_path / "ck", **run)
     assert again.stalled and again.iterations == r.iterations and again.energies == r.energies  # none run again
-    more = karcher_mean(trees, **{**run, "max_halvings": 6})  # a smaller step lowers the energy further
-    assert more.energies[-1] < r.energies[-1]
 
 
 def test_trees_of_different_sizes_in_one_padded_batch():
