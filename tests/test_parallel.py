@@ -172,12 +172,13 @@ def test_map_errors_and_configs():
 
 
 def _square_or_die(item):
-    """``i * i``, but first kill this worker ``deaths`` times for item ``i`` (counted in files of ``folder``)."""
-    folder, i, deaths = item
+    """``i * i`` after ``pause`` s, but first kill this worker ``deaths`` times for item ``i`` (counted in files)."""
+    folder, i, deaths, pause = item
     seen = len([p for p in os.listdir(folder) if p.startswith(f"{i}-")])
     if seen < deaths:
         open(os.path.join(folder, f"{i}-{seen}"), "w").close()
         os.kill(os.getpid(), signal.SIGKILL)
+    time.sleep(pause)
     return i * i
 
 
@@ -186,17 +187,22 @@ def _pid(item):
 
 
 @pytest.mark.skipif(sys.platform == "win32", reason="POSIX signals")
-def test_a_dead_worker_is_replaced_and_its_tasks_are_sent_again(tmp_path):
-    folder = str(tmp_path)
+def test_a_dead_worker_is_replaced_and_only_the_task_that_killed_it_is_charged(tmp_path):
+    def items(deaths, pause=0.0, n=6):
+        folder = tmp_path / f"run{len(list(tmp_path.iterdir()))}"
+        folder.mkdir()
+        return [(str(folder), i, deaths.get(i, 0), pause if i == 0 else 0.0) for i in range(n)]
+
     with get_backend("processes", workers=2, retries=1) as be:
         assert be.describe()["retries"] == 1
-        assert be.map(_square_or_die, [(folder, i, 1 if i == 3 else 0) for i in range(6)]) == [i * i for i in range(6)]
-        with pytest.raises(RuntimeError, match=r"died \(killed, or out of memory\) 2 times while items [-\d, ]*\b4\b"):
-            be.map(_square_or_die, [(folder, i, 99 if i == 4 else 0) for i in range(6)])
+        # items 1-3 each kill a worker once while item 0 runs on: item 0 is not charged their deaths
+        assert be.map(_square_or_die, items({1: 1, 2: 1, 3: 1}, pause=1.0)) == [i * i for i in range(6)]
+        with pytest.raises(RuntimeError, match=r"died \(killed, or out of memory\) 2 times while running items 4 of"):
+            be.map(_square_or_die, items({4: 99}))
         for pid in set(be.map(_pid, range(4))):  # workers killed while the pool is idle
             os.kill(pid, signal.SIGKILL)
         time.sleep(0.5)
-        assert be.map(_square_or_die, [(folder, i, 0) for i in range(3)]) == [0, 1, 4]
+        assert be.map(_square_or_die, items({}, n=3)) == [0, 1, 4]
     with pytest.raises(ValueError, match="retries must be an integer >= 0, got -1"):
         get_backend("processes", workers=1, retries=-1)
 

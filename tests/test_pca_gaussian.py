@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import copy
 import json
 import math
 
@@ -401,9 +402,17 @@ def test_lambda_p_of_the_fit_is_learned_state(trees, tmp_path):
     torch.testing.assert_close(other.encode(trees[:3]), z)
     assert float(PCAGaussian(lambda_p=2.0).fit(trees).lambda_p_) == 2.0
     # files and state dicts of older versions have no lambda_p_: fitted with the lambda_p they name
-    old = _rewrite(saved, tmp_path / "old.npz", lambda_p_=None,
+    old = _rewrite(saved, tmp_path / "old.npz", lambda_p_=None, version=np.array(1),
                    params=np.array(json.dumps({**fitted.get_params(), "lambda_p": 2.0})))
     torch.testing.assert_close(PCAGaussian.load(old).encode(trees[:3]), z)
+    with pytest.raises(ValueError, match=r"missing key\(s\) \['lambda_p_'\]"):  # a version 2 file must have it
+        PCAGaussian.load(_rewrite(saved, tmp_path / "bad.npz", lambda_p_=None))
+    import pickle
+
+    module = copy.deepcopy(fitted)
+    del module._buffers["lambda_p_"]  # a whole module pickled by an older version
+    back = pickle.loads(pickle.dumps(module))
+    assert back.is_fitted and float(back.lambda_p_) == 4.0  # its lambda_p, as that version used
     state = {k: v for k, v in fitted.state_dict().items() if k != "lambda_p_"}
     older = PCAGaussian(lambda_p=2.0)
     assert not older.load_state_dict(state).missing_keys

@@ -160,6 +160,8 @@ def test_backend_options_in_a_config_are_those_of_the_backend():
         ("backend: {name: processes, address: x}\n",
          r"unknown key backend.'address' for the processes backend; expected name, workers, context, retries"),
         ("backend: [processes]\n", r"backend must be a mapping, got list"),
+        ("backend: {name: processes, retries: -1}\n", r"backend.retries must be an integer >= 0, got -1"),
+        ("backend: {name: processes, context: fork}\n", r"backend.context must be 'spawn' or 'forkserver'"),
         ("model: {truncation: -1}\n", r"model.truncation must be"),
         ("render: maybe\n", r"render must be true or false, got 'maybe'"),
     ],

@@ -55,6 +55,7 @@ def atomic_path(path):
     # The name is drawn before the file is made, so an interrupt at any point after (even inside the open) can
     # still remove it; mkstemp only returns the name after some Python code, where Ctrl-C leaves the file behind.
     tmp = temp_name(path.parent, temp_prefix(path.name), ".tmp")
+    fd = None
     try:
         try:
             path.parent.mkdir(parents=True, exist_ok=True)
@@ -67,12 +68,16 @@ def atomic_path(path):
         if hasattr(os, "fchmod"):  # (not on Windows before Python 3.13)
             os.fchmod(fd, _new_file_mode(path))  # made 0600; give the mode a plain open would
         os.close(fd)
+        fd = None
         yield tmp
         try:
             os.replace(tmp, path)
         except OSError as exc:
             raise _naming(exc, path) from exc
     except BaseException:
+        if fd is not None:
+            with contextlib.suppress(OSError):
+                os.close(fd)
         if tmp is not None:
             with contextlib.suppress(OSError):  # (never made, or its folder is not there: the first error is raised)
                 os.unlink(tmp)

@@ -154,6 +154,12 @@ def validate_config(cfg: dict, source: str = "config") -> dict:
             f"{source}: unknown key backend.{unknown[0]!r} for the {backend['name']} backend; "
             f"expected name, workers{''.join(', ' + o for o in options)}"
         )
+    from .parallel.backends import check_backend_options
+
+    try:  # the values too, before any tree is generated or loaded
+        check_backend_options(backend["name"], **{k: v for k, v in backend.items() if k != "name"})
+    except (TypeError, ValueError) as exc:
+        raise ValueError(f"{source}: backend.{exc}") from None
     return cfg
 
 

@@ -71,7 +71,8 @@ __all__ = [
 ]
 
 FORMAT = "treegen-model"
-VERSION = 1
+VERSION = 2  # 2: learned hyper-parameters (PCAGaussian.lambda_p_) are buffers; version 1 files are read too
+_READS = (1, 2)
 _META_KEYS = ("format", "version", "class", "params")
 _REGISTRY: dict[str, type] = {}
 
@@ -256,8 +257,8 @@ class TreeGenerator(torch.nn.Module):
         version = data["version"]
         if version.dtype.kind not in "iu" or version.shape != ():
             raise ModelFileError(f"{path}: version must be an integer scalar, got {version!r}")
-        if int(version) != VERSION:
-            raise ModelFileError(f"{path}: unknown version {int(version)} (this treegen reads version {VERSION})")
+        if int(version) not in _READS:
+            raise ModelFileError(f"{path}: unknown version {int(version)} (this treegen reads versions {list(_READS)})")
         name = data["class"]
         if name.dtype.kind != "U" or name.shape != ():
             raise ModelFileError(f"{path}: class must be a string, got {name!r}")
@@ -277,7 +278,8 @@ class TreeGenerator(torch.nn.Module):
         except ValueError as exc:
             raise ModelFileError(f"{path}: params must be a JSON object of hyper-parameters ({exc})") from exc
         expected = set(_META_KEYS) | set(klass._buffer_names)
-        klass._complete_state(data, params)
+        if int(version) < VERSION:
+            klass._complete_state(data, params)
         missing = sorted(set(klass._buffer_names) - set(data))
         if missing:
             raise ModelFileError(f"{path}: missing key(s) {missing} of a {name} model")

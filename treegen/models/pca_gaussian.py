@@ -419,9 +419,17 @@ class PCAGaussian(TreeGenerator):
     # --------------------------------------------------------------- files
     @classmethod
     def _complete_state(cls, arrays: dict, params: dict) -> None:
-        # files and state dicts of versions before lambda_p_ was learned: fitted with the lambda_p they name
+        # Files of version 1 were fitted with the lambda_p they name. A state dict of that time names
+        # none: the receiving model's lambda_p is taken (as it was then), so give it the fit's.
         if "lambda_p_" not in arrays and "lambda_p" in params:
             arrays["lambda_p_"] = np.array(float(params["lambda_p"]), dtype=np.float64)
+
+    def __setstate__(self, state: dict) -> None:
+        # a whole module pickled by a version before lambda_p_ (torch.save(model)) stays fitted
+        super().__setstate__(state)
+        buffers = self.__dict__.get("_buffers", {})
+        if "lambda_p_" not in buffers and buffers.get("mean_") is not None:
+            buffers["lambda_p_"] = torch.tensor(float(self.lambda_p), dtype=torch.float64, device=buffers["mean_"].device)
 
     @classmethod
     def _check_state(cls, arrays: dict[str, np.ndarray], params: dict) -> None:

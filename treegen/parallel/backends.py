@@ -53,6 +53,7 @@ __all__ = [
     "single_threaded",
     "available_cpus",
     "split_trees",
+    "check_backend_options",
 ]
 
 BACKENDS = ("inprocess", "processes", "dask")
@@ -301,28 +302,26 @@ class ProcessBackend(Backend):
     """A pool of ``workers`` local processes, each with one torch thread.
 
     A worker that dies (killed, or by the out-of-memory killer) breaks a
-    ``ProcessPoolExecutor`` for good; here the pool is started again and the
-    tasks it lost are sent again, each at most ``retries`` times, so one
-    death neither ends the map nor leaves the backend unusable. An exception
-    raised by ``fn`` is not retried (it would recur).
+    ``ProcessPoolExecutor`` for good, failing every task in flight; here the
+    pool is started again and those tasks are sent again one at a time, so
+    that a later death is charged to the task that was running alone, and
+    a task is given up after ``retries`` such deaths. One death neither ends
+    the map nor leaves the backend unusable. An exception raised by ``fn``
+    is not retried (it would recur).
 
     Args:
         workers: number of processes (default: the cores available).
         context: multiprocessing start method, ``"spawn"`` (default, every
             platform) or ``"forkserver"`` (POSIX; faster to start workers).
             ``fork`` is refused: a forked torch thread pool can deadlock.
-        retries: times a task is sent again after a worker died while it
-            was in flight (default 2); then ``map`` raises a ``RuntimeError``
-            naming its items.
+        retries: times a task may kill its worker while running alone
+            (default 2); then ``map`` raises a ``RuntimeError`` naming its items.
     """
 
     name = "processes"
 
     def __init__(self, workers: int | None = None, context: str = "spawn", retries: int = 2):
-        _check_positive("workers", workers, allow_none=True)
-        if context not in ("spawn", "forkserver"):
-            raise ValueError(f"context must be 'spawn' or 'forkserver' (torch and fork do not mix), got {context!r}")
-        _check_retries(retries)
+        check_backend_options("processes", workers=workers, context=context, retries=retries)
         super().__init__(workers or available_cpus())
         self.context = context
         self.retries = retries
@@ -342,60 +341,65 @@ class ProcessBackend(Backend):
         self._pool = self._start_pool()
 
     def _submit_chunks(self, fn, chunks, window):
+        from collections import deque
         from concurrent.futures import FIRST_COMPLETED, wait
         from concurrent.futures.process import BrokenProcessPool
 
-        pending: dict = {}  # future -> (index of its first item, number of items, payload, deaths so far)
-
-        def submit(start, size, payload, deaths):
-            try:
-                future = self._pool.submit(_run_pickled, payload)
-            except BrokenProcessPool:  # a worker died while the pool was idle
-                self._restart_pool()
-                future = self._pool.submit(_run_pickled, payload)
-            pending[future] = (start, size, payload, deaths)
+        # A broken pool fails every task in flight, whichever worker died. The lost tasks are
+        # suspects: each is sent again alone, so that a death is charged only to the task running.
+        pending: dict = {}  # future -> [index of its first item, number of items, payload, deaths]
+        suspects: deque = deque()
 
         def died(future):
             return future.cancelled() or isinstance(future.exception(), BrokenProcessPool)
 
+        def broken(alone: bool):
+            """Start a fresh pool; the old one's lost tasks become suspects (charged a death if it ran alone)."""
+            self._restart_pool()  # every future of the old pool is finished now
+            for future, task in sorted(pending.items(), key=lambda item: item[1][0]):
+                if died(future):
+                    del pending[future]
+                    task[3] += alone
+                    if task[3] > self.retries:
+                        first, size = task[0], task[1]
+                        items = f"{first}" if size == 1 else f"{first}-{first + size - 1}"
+                        raise RuntimeError(
+                            f"a worker process died (killed, or out of memory) {task[3]} times while running "
+                            f"items {items} of the map alone (retries={self.retries}); the backend's pool has been "
+                            "started again. (Workers that die at once may not start: a script that makes a "
+                            "processes backend needs an 'if __name__ == \"__main__\":' guard, as spawned "
+                            "workers import it.)"
+                        )
+                    suspects.append(task)
+
+        def submit(task):
+            try:
+                future = self._pool.submit(_run_pickled, task[2])
+            except BrokenProcessPool:  # it broke since the last wait (or while idle)
+                broken(alone=False)
+                future = self._pool.submit(_run_pickled, task[2])
+            pending[future] = task
+
         try:
             while True:
-                for start, chunk in itertools.islice(chunks, window - len(pending)):
-                    submit(start, len(chunk), pickle.dumps((fn, chunk, start), protocol=pickle.HIGHEST_PROTOCOL), 0)
+                if suspects:
+                    if not pending:
+                        submit(suspects.popleft())
+                else:
+                    for start, chunk in itertools.islice(chunks, window - len(pending)):
+                        submit([start, len(chunk), pickle.dumps((fn, chunk, start), protocol=pickle.HIGHEST_PROTOCOL), 0])
                 if not pending:
                     return
                 done, _ = wait(pending, return_when=FIRST_COMPLETED)
                 if any(died(f) for f in done):
-                    done = self._resend_lost(pending, submit, died)
+                    broken(alone=len(pending) == 1)
+                    done = list(pending)  # the tasks that finished before the break
                 for future in sorted(done, key=lambda f: pending[f][0]):
                     start = pending.pop(future)[0]
                     yield start, pickle.loads(future.result())
         finally:  # an error, or the consumer stopped early: drop what has not started
             for future in pending:
                 future.cancel()
-
-    def _resend_lost(self, pending: dict, submit, died) -> list:
-        """After a worker died: restart the pool, send its lost tasks again; returns the finished futures."""
-        self._restart_pool()
-        finished, lost = [], []
-        for future, (start, size, payload, deaths) in list(pending.items()):
-            if died(future):
-                del pending[future]
-                lost.append((start, size, payload, deaths + 1))
-            else:
-                finished.append(future)
-        over = [(start, size) for start, size, _, deaths in lost if deaths > self.retries]
-        if over:
-            items = ", ".join(f"{a}" if n == 1 else f"{a}-{a + n - 1}" for a, n in sorted(over))
-            raise RuntimeError(
-                f"a worker process died (killed, or out of memory) {self.retries + 1} times while items {items} "
-                f"of the map were running (retries={self.retries}); the backend's pool has been started again. "
-                "(Workers that die at once may not start: a script that makes a processes backend needs "
-                "an 'if __name__ == \"__main__\":' guard, as spawned workers import it.)"
-            )
-        for task in lost:
-            submit(*task)
-        return finished
 
     def close(self, abort: bool = False) -> None:
         if not self._closed:
@@ -409,9 +413,29 @@ class ProcessBackend(Backend):
         return {**super().describe(), "context": self.context, "retries": self.retries}
 
 
-def _check_retries(retries) -> None:
+def check_backend_options(name: str, **options) -> None:
+    """Check the options of the backend ``name`` (``workers`` included) without starting it.
+
+    Raises ``ValueError`` (or ``TypeError`` for an address that is not a
+    string) naming the option; the backends' constructors check the same way.
+    """
+    if "workers" in options:
+        _check_positive("workers", options["workers"], allow_none=True)
+    retries = options.get("retries", 0)
     if not isinstance(retries, int) or isinstance(retries, bool) or retries < 0:
         raise ValueError(f"retries must be an integer >= 0, got {retries!r}")
+    if name == "processes" and options.get("context", "spawn") not in ("spawn", "forkserver"):
+        raise ValueError(f"context must be 'spawn' or 'forkserver' (torch and fork do not mix), got {options['context']!r}")
+    if name == "dask":
+        address = options.get("address")
+        if address is not None and not isinstance(address, str):
+            raise TypeError(f"address must be a scheduler address string like 'tcp://host:8786', got {address!r}")
+        for key in ("dashboard",):
+            if options.get(key) is not None and not isinstance(options[key], str):
+                raise ValueError(f"{key} must be an address string like ':8787' or None, got {options[key]!r}")
+        limit = options.get("memory_limit")
+        if limit is not None and (isinstance(limit, bool) or not isinstance(limit, (str, int))):
+            raise ValueError(f"memory_limit must be a size like '4GiB', a number of bytes or None, got {limit!r}")
 
 
 class DaskBackend(Backend):
@@ -445,8 +469,8 @@ class DaskBackend(Backend):
             raise ImportError(
                 "the dask backend needs dask and distributed: pip install 'treegen[scale]'"
             ) from exc
-        _check_positive("workers", workers, allow_none=True)
-        _check_retries(retries)
+        check_backend_options("dask", workers=workers, address=address, retries=retries,
+                              memory_limit=memory_limit, dashboard=dashboard)
         self.retries = retries
         self.address = address
         self._cluster = None
@@ -466,8 +490,6 @@ class DaskBackend(Backend):
                 self._cluster.close()
                 raise
         else:
-            if not isinstance(address, str):
-                raise TypeError(f"address must be a scheduler address string like 'tcp://host:8786', got {address!r}")
             self._client = Client(address)
         if address is None:
             size = len(self._cluster.workers)

@@ -280,6 +280,13 @@ def _prepare(target, source, w, rotation, strategy, scale, rotation_iterations, 
     return _Stage(t1, t2, O, m, strategy, before, t0)
 
 
+def _pair_of_source(t2: Tree, pairs: np.ndarray) -> np.ndarray:
+    """``(n2,)``: the matched pair of each source branch, ``-1`` where unmatched."""
+    pair_of_2 = np.full(len(t2.parent), -1, dtype=np.int64)
+    pair_of_2[pairs[:, 1]] = np.arange(len(pairs))
+    return pair_of_2
+
+
 def _carried_s(t2: Tree, pairs: np.ndarray, coef: torch.Tensor, basis: ReparamBasis) -> torch.Tensor:
     """The source's ``s (n2,)`` with every child of a matched branch carried through its parent's ``gamma``.
 
@@ -288,8 +295,7 @@ def _carried_s(t2: Tree, pairs: np.ndarray, coef: torch.Tensor, basis: ReparamBa
     """
     dev = t2.s.device
     s2 = t2.s.clone()
-    pair_of_2 = np.full(len(t2.parent), -1, dtype=np.int64)
-    pair_of_2[pairs[:, 1]] = np.arange(len(pairs))
+    pair_of_2 = _pair_of_source(t2, pairs)
     kids = np.nonzero((t2.parent >= 0))[0]
     kids = kids[pair_of_2[t2.parent[kids]] >= 0]
     if len(kids):
@@ -303,8 +309,8 @@ def _carried_s(t2: Tree, pairs: np.ndarray, coef: torch.Tensor, basis: ReparamBa
     return s2
 
 
-def _helpful_gammas(st: _Stage, coef: torch.Tensor, basis: ReparamBasis, w: Weights) -> torch.Tensor:
-    """``coef`` with the ``gamma`` of a pair set to the identity where it raises the energy.
+def _helpful_gammas(st: _Stage, coef: torch.Tensor, basis: ReparamBasis, w: Weights) -> tuple[torch.Tensor, torch.Tensor]:
+    """``coef`` with the ``gamma`` of a pair set to the identity where it raises the energy, and the carried ``s``.
 
     The reparameterisation lowers each pair's shape term, but it also moves
     the ``s`` of the branch's children, which that optimisation does not see:
@@ -313,11 +319,21 @@ def _helpful_gammas(st: _Stage, coef: torch.Tensor, basis: ReparamBasis, w: Weig
     child's ``s`` depends on its parent's ``gamma`` only), so this takes the
     better of the two for each: at the final rotation, the reparameterisation
     never raises the energy of a pair with its children's ``s`` terms.
+
+    Returns:
+        ``(coef (P, C), s (n2,))``: the kept coefficients and the source's
+        ``s`` carried through them (:func:`_carried_s`).
     """
     t1, t2, O, m = st.t1, st.t2, st.O, st.matching
     pairs = m.pairs
+    s_gamma = _carried_s(t2, pairs, coef, basis)
     if not len(pairs) or float(w.lambda_p) == 0 or not bool(coef.any()):
-        return coef
+        return coef, s_gamma
+    pair_of_2 = _pair_of_source(t2, pairs)
+    parent_of_b = t2.parent[pairs[:, 1]]
+    child = np.nonzero((parent_of_b >= 0) & (pair_of_2[parent_of_b.clip(min=0)] >= 0))[0]  # pairs of matched parents
+    if not len(child):
+        return coef, s_gamma
     dev, dt = t1.q.device, t1.q.dtype
     a, b = torch.as_tensor(pairs[:, 0], device=dev), torch.as_tensor(pairs[:, 1], device=dev)
     q1, q2 = t1.q[a], _rotate_q(t2.q[b], O)
@@ -327,21 +343,20 @@ def _helpful_gammas(st: _Stage, coef: torch.Tensor, basis: ReparamBasis, w: Weig
     warped = warp_srnf(q2, coef, m.shift, basis)
     identity = warp_srnf(q2, torch.zeros_like(coef), m.shift, basis)
     gain = w.lambda_m * cell * lam1[a] * ((q1 - identity).square().sum((1, 2, 3)) - (q1 - warped).square().sum((1, 2, 3)))
-    s_gamma = _carried_s(t2, pairs, coef, basis)
-    slot_pair = np.full(len(t2.parent), -1, dtype=np.int64)
-    slot_pair[pairs[:, 1]] = np.arange(len(pairs))
-    parent_of_b = t2.parent[pairs[:, 1]]
-    child = np.nonzero((parent_of_b >= 0) & (slot_pair[parent_of_b.clip(min=0)] >= 0))[0]  # matched pairs of matched parents
-    if not len(child):
-        return coef
     ca, cb = a[child], b[child]
     lost = w.lambda_p * lam1[ca] * ((t1.s[ca] - s_gamma[cb]).square() - (t1.s[ca] - t2.s[cb]).square())
-    loss = torch.zeros_like(gain).index_add_(0, torch.as_tensor(slot_pair[parent_of_b[child]], device=dev), lost)
-    return coef * (gain >= loss).to(coef.dtype)[:, None]
+    parent_pair = torch.as_tensor(pair_of_2[parent_of_b[child]], device=dev)
+    keep = gain >= torch.zeros_like(gain).index_add_(0, parent_pair, lost)
+    # the children of a pair that returns to the identity keep their own s
+    kids = np.nonzero(t2.parent >= 0)[0]
+    kids = kids[pair_of_2[t2.parent[kids]] >= 0]
+    reset = torch.as_tensor(kids, device=dev)[~keep[torch.as_tensor(pair_of_2[t2.parent[kids]], device=dev)]]
+    s_gamma[reset] = t2.s[reset]
+    return coef * keep.to(coef.dtype)[:, None], s_gamma
 
 
 def _finish(st: _Stage, coef: torch.Tensor, basis: ReparamBasis, w: Weights) -> RegistrationResult:
-    coef = _helpful_gammas(st, coef, basis, w)
+    coef, s2 = _helpful_gammas(st, coef, basis, w)
     t1, t2, O, m = st.t1, st.t2, st.O, st.matching
     n1, n2 = len(t1), len(t2)
     pairs = m.pairs
@@ -364,7 +379,6 @@ def _finish(st: _Stage, coef: torch.Tensor, basis: ReparamBasis, w: Weights) -> 
     b = torch.as_tensor(pairs[:, 1], device=dev)
     if len(pairs):
         moved[b] = sample_surface(p2[b], coef, m.shift, basis)
-    s2 = _carried_s(t2, pairs, coef, basis)
     has2 = torch.as_tensor(src_of_slot >= 0, device=dev)
     src = torch.as_tensor(src_of_slot.clip(min=0), device=dev)
     has1 = torch.zeros(N, dtype=torch.bool, device=dev)
