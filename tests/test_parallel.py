@@ -224,6 +224,19 @@ _ORPHANS = textwrap.dedent(
 )
 
 
+def _alive(pid: int) -> bool:
+    """Whether process ``pid`` runs: an exited orphan waits as a zombie until its new parent reaps it."""
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            return f.read().rsplit(")", 1)[1].split()[0] != "Z"
+    except OSError:
+        return True
+
+
 @pytest.mark.skipif(sys.platform == "win32", reason="POSIX signals")
 def test_workers_exit_when_their_parent_is_killed(tmp_path):
     script = tmp_path / "orphans.py"  # a file: spawned workers re-import the main module
@@ -233,17 +246,10 @@ def test_workers_exit_when_their_parent_is_killed(tmp_path):
     os.kill(proc.pid, signal.SIGKILL)
     proc.wait()
 
-    def alive(pid):
-        try:
-            os.kill(pid, 0)
-        except ProcessLookupError:
-            return False
-        return True
-
     deadline = time.monotonic() + 30
-    while any(alive(p) for p in pids) and time.monotonic() < deadline:
+    while any(_alive(p) for p in pids) and time.monotonic() < deadline:
         time.sleep(0.1)
-    left = [p for p in pids if alive(p)]
+    left = [p for p in pids if _alive(p)]
     for p in left:
         os.kill(p, signal.SIGKILL)
     assert not left, f"workers {left} outlived their killed parent"
@@ -280,9 +286,10 @@ def test_an_interrupted_map_stops_its_workers_at_once(tmp_path):
     proc.send_signal(signal.SIGTERM)  # the parent only, as kill and timeout send it
     proc.wait(timeout=60)
     assert time.monotonic() - t0 < 20  # not after the running and the queued tasks
-    time.sleep(0.5)
-    with pytest.raises(ProcessLookupError):
-        os.kill(worker, 0)
+    deadline = time.monotonic() + 10
+    while _alive(worker) and time.monotonic() < deadline:
+        time.sleep(0.1)
+    assert not _alive(worker)
 
 
 # ------------------------------------------------------- resumable matrices
