@@ -224,6 +224,24 @@ _ORPHANS = textwrap.dedent(
 )
 
 
+def _die_once_or_always(item):
+    folder, i, always = item
+    marker = os.path.join(folder, str(i))
+    if always or not os.path.exists(marker):
+        open(marker, "w").close()
+        os.kill(os.getpid(), signal.SIGKILL)
+    return i * 10
+
+
+@needs_dask
+@pytest.mark.skipif(sys.platform == "win32", reason="POSIX signals")
+def test_dask_tries_a_task_again_when_its_only_worker_dies(tmp_path):
+    with get_backend("dask", workers=1, retries=1) as be:  # fn lives on no other worker
+        assert be.map(_die_once_or_always, [(str(tmp_path), 1, False)]) == [10]
+        with pytest.raises(RuntimeError, match=r"worker processes died .* while running items 0 of the map"):
+            be.map(_die_once_or_always, [(str(tmp_path), 2, True)])
+
+
 def _alive(pid: int) -> bool:
     """Whether process ``pid`` runs: an exited orphan waits as a zombie until its new parent reaps it."""
     try:

@@ -105,6 +105,10 @@ def _exit_with_parent() -> None:
 _WORKER_READY = False
 
 
+def _identity(value):
+    return value
+
+
 def _run_chunk_in_worker(fn: Callable, chunk: list, start: int = 0) -> list:
     """``_run_chunk`` in a worker that treegen did not start itself (dask): :func:`_init_worker` once first."""
     global _WORKER_READY
@@ -445,7 +449,10 @@ class DaskBackend(Backend):
     with one thread each (closed by :meth:`close`); with ``address``
     (``"tcp://host:8786"``), connects to that scheduler and leaves its
     cluster running on close. Each task is retried ``retries`` times (a
-    worker that dies, or an exception in ``fn``), then its error is raised.
+    worker that dies, or an exception in ``fn``), then its error is raised
+    (a ``RuntimeError`` naming the items when its workers died). On an
+    existing cluster, worker deaths are counted by its scheduler's
+    ``distributed.scheduler.allowed-failures`` instead.
 
     Args:
         workers: processes of the local cluster (default: the cores
@@ -475,15 +482,19 @@ class DaskBackend(Backend):
         self.address = address
         self._cluster = None
         if address is None:
+            import dask
+
             kw = {} if memory_limit is None else {"memory_limit": memory_limit}
-            self._cluster = LocalCluster(
-                n_workers=workers or available_cpus(),
-                threads_per_worker=1,
-                processes=True,
-                dashboard_address=dashboard,
-                silence_logs=logging.ERROR,
-                **kw,
-            )
+            # a task whose worker dies is tried again retries times, as an exception in fn is
+            with dask.config.set({"distributed.scheduler.allowed-failures": retries}):
+                self._cluster = LocalCluster(
+                    n_workers=workers or available_cpus(),
+                    threads_per_worker=1,
+                    processes=True,
+                    dashboard_address=dashboard,
+                    silence_logs=logging.ERROR,
+                    **kw,
+                )
             try:
                 self._client = Client(self._cluster)
             except BaseException:
@@ -507,27 +518,39 @@ class DaskBackend(Backend):
 
         submit = self._client.submit
         pending: dict = {}  # key -> (future, index of its first item)
-        # fn (and what a partial binds, e.g. the current mean tree) goes to each worker once, not with every task
-        [fn_future] = self._client.scatter([fn], broadcast=True, hash=False)
+        from distributed import KilledWorker
+
+        # fn (and what a partial binds, e.g. the current mean tree) goes to each worker once, not with every
+        # task; made by a task, not scattered, so that the scheduler makes it again if its workers die
+        fn_future = self._client.submit(_identity, fn, pure=False, retries=self.retries)
+        self._client.replicate([fn_future])
 
         def more(n):
             for start, chunk in itertools.islice(chunks, n):
                 future = submit(_run_chunk_in_worker, fn_future, chunk, start, retries=self.retries, pure=False)
-                pending[future.key] = (future, start)
+                pending[future.key] = (future, start, len(chunk))
                 yield future
 
         queue = as_completed(list(more(window)))
         try:
             for future in queue:
-                _, start = pending.pop(future.key)
-                result = future.result()  # raises the task's error after its retries
+                _, start, size = pending.pop(future.key)
+                try:
+                    result = future.result()  # raises the task's error after its retries
+                except KilledWorker as exc:
+                    items = f"{start}" if size == 1 else f"{start}-{start + size - 1}"
+                    raise RuntimeError(
+                        f"worker processes died (killed, or out of memory) while running items {items} of the map, "
+                        "as many times as the scheduler allows (distributed.scheduler.allowed-failures; "
+                        f"retries={self.retries} on a local cluster)"
+                    ) from exc
                 future.release()
                 for new in more(1):
                     queue.add(new)
                 yield start, result
         finally:  # an error, or the consumer stopped early
             if pending:
-                self._client.cancel([f for f, _ in pending.values()])
+                self._client.cancel([entry[0] for entry in pending.values()])
             fn_future.release()
 
     def close(self, abort: bool = False) -> None:
