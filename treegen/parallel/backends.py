@@ -19,8 +19,9 @@ Backends (:func:`get_backend`):
 * ``"inprocess"``: a plain loop in the calling process (no pickling).
 * ``"processes"``: :class:`concurrent.futures.ProcessPoolExecutor` with the
   ``spawn`` (default) or ``forkserver`` start method: torch's thread pools
-  do not survive ``fork``. A task is sent again (twice by default) when a
-  worker dies while it runs, on a pool started afresh.
+  do not survive ``fork``. A pool whose worker died is started afresh and
+  the lost tasks sent again; a task that kills its worker is given up after
+  ``retries`` (2) tries.
 * ``"dask"``: :mod:`dask.distributed`; a ``LocalCluster`` of single-threaded
   worker processes started here, or an existing scheduler
   (``address="tcp://host:8786"``) for a real cluster. A task is retried
@@ -434,9 +435,9 @@ def check_backend_options(name: str, **options) -> None:
         address = options.get("address")
         if address is not None and not isinstance(address, str):
             raise TypeError(f"address must be a scheduler address string like 'tcp://host:8786', got {address!r}")
-        for key in ("dashboard",):
-            if options.get(key) is not None and not isinstance(options[key], str):
-                raise ValueError(f"{key} must be an address string like ':8787' or None, got {options[key]!r}")
+        dashboard = options.get("dashboard")
+        if dashboard is not None and not isinstance(dashboard, str):
+            raise ValueError(f"dashboard must be an address string like ':8787' or None, got {dashboard!r}")
         limit = options.get("memory_limit")
         if limit is not None and (isinstance(limit, bool) or not isinstance(limit, (str, int))):
             raise ValueError(f"memory_limit must be a size like '4GiB', a number of bytes or None, got {limit!r}")
@@ -514,12 +515,10 @@ class DaskBackend(Backend):
         return self._client
 
     def _submit_chunks(self, fn, chunks, window):
-        from dask.distributed import as_completed
+        from dask.distributed import KilledWorker, as_completed
 
         submit = self._client.submit
-        pending: dict = {}  # key -> (future, index of its first item)
-        from distributed import KilledWorker
-
+        pending: dict = {}  # key -> (future, index of its first item, number of items)
         # fn (and what a partial binds, e.g. the current mean tree) goes to each worker once, not with every
         # task; made by a task, not scattered, so that the scheduler makes it again if its workers die
         fn_future = self._client.submit(_identity, fn, pure=False, retries=self.retries)
