@@ -201,16 +201,25 @@ def karcher_mean(
                                 checkpoint=checkpoint, progress=progress, **options)
     t0 = time.perf_counter()
     items = tree_items(trees)
+    # worked on in an order given by the trees' content: a batched float32 registration can depend on
+    # a pair's position in the batch (seen with AVX2 kernels), and the mean must not depend on the order
+    prints = [_compact(t).fingerprint() for t in items]
+    order = sorted(range(len(items)), key=prints.__getitem__)
+    items = [items[i] for i in order]
     if isinstance(checkpoint, (str, bytes)) or hasattr(checkpoint, "__fspath__"):
         from .parallel.checkpoint import Checkpoint
 
         checkpoint = Checkpoint(checkpoint)
     if checkpoint is None:
-        return _karcher(items, iterations, tol, max_halvings, backend, None, progress, options, t0)
-    from ._atomic import exclusive
+        result = _karcher(items, iterations, tol, max_halvings, backend, None, progress, options, t0)
+    else:
+        from ._atomic import exclusive
 
-    with exclusive(checkpoint.folder / "lock", "this Karcher checkpoint"):
-        return _karcher(items, iterations, tol, max_halvings, backend, checkpoint, progress, options, t0)
+        with exclusive(checkpoint.folder / "lock", "this Karcher checkpoint"):
+            result = _karcher(items, iterations, tol, max_halvings, backend, checkpoint, progress, options, t0)
+    back = torch.as_tensor(np.argsort(order, kind="stable"), device=result.registered.device)
+    result.registered = result.registered[back]  # row i is input tree i again
+    return result
 
 
 def _check_arguments(iterations, tol, max_halvings, backend, checkpoint) -> None:
