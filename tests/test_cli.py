@@ -120,8 +120,13 @@ def test_module_entry_point_prints_help():
 @pytest.mark.parametrize("sig, code", [(signal.SIGTERM, 143), (signal.SIGINT, 130)])
 def test_a_terminated_command_exits_cleanly_and_leaves_no_temporary_files(tmp_path, sig, code):
     out = tmp_path / "trees"
+    def default_signals():  # a job started in the background inherits SIGINT ignored; a user's shell does not
+        signal.signal(signal.SIGINT, signal.SIG_DFL)
+        signal.signal(signal.SIGTERM, signal.SIG_DFL)
+
     proc = subprocess.Popen([sys.executable, "-m", "treegen", "generate", "--species", "conifer", "-n", "500",
-                             "--grid", "8", "8", "--out", str(out)], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+                             "--grid", "8", "8", "--out", str(out)], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            preexec_fn=default_signals)
     deadline = time.monotonic() + 120
     while not (out.exists() and any(p.suffix == ".npz" for p in out.iterdir())):  # stop it in the middle of its work
         assert proc.poll() is None and time.monotonic() < deadline, proc.communicate()

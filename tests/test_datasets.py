@@ -49,7 +49,7 @@ def test_dataloader_workers_give_the_single_process_batches():
     want = loop_batches(ds, 4)
     assert [len(b) for b in got] == [4, 3]
     assert all(same_trees(g, w) for g, w in zip(got, want))
-    assert list(loader)[1].points.shape == got[1].points.shape  # the next epoch is the same
+    assert all(same_trees(g, w) for g, w in zip(list(loader), want))  # the next epoch is the same
 
 
 def test_collate_pads_to_the_largest_tree_and_checks_its_items():

@@ -69,7 +69,8 @@ def test_damaged_files_are_refused_naming_the_file_and_key(tmp_path, offset):
     batch = make_batch(3, dtype=torch.float32)
     good = treegen.save(tmp_path / "good.npz", batch)
     copies = treegen.TreeBatch.cat([batch[:1]] * 3)
-    model = PCAGaussian(n_components=1).fit(copies.with_points(copies.points + 0.01 * torch.rand_like(copies.points)))
+    noise = torch.rand(copies.points.shape, generator=torch.Generator().manual_seed(0), dtype=copies.dtype)
+    model = PCAGaussian(n_components=1).fit(copies.with_points(copies.points + 0.01 * noise))
     good_model = model.save(tmp_path / "model.npz")
     for src, error, load in ((good, TreeFileError, treegen.load), (good_model, ModelFileError, PCAGaussian.load)):
         raw = bytearray(src.read_bytes())

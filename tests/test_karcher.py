@@ -112,16 +112,25 @@ def test_an_interrupted_mean_resumes_with_the_same_result(copies, tmp_path):
     assert same.energies == resumed.energies
 
 
-def test_a_converged_checkpoint_returns_at_once(copies, tmp_path):
+def _no_iteration(monkeypatch):
+    """Make any Karcher iteration fail the test (a resumed, finished run must run none)."""
+    import importlib
+
+    monkeypatch.setattr(importlib.import_module("treegen.karcher"), "_mean_of",
+                        lambda *args, **kwargs: pytest.fail("an iteration ran again"))
+
+
+def test_a_converged_checkpoint_returns_at_once(copies, tmp_path, monkeypatch):
     _, items = copies
     done = karcher_mean(items, iterations=6, tol=0.05, progress=False, checkpoint=tmp_path / "ck")
     assert done.converged and done.iterations < 6
+    _no_iteration(monkeypatch)
     again = karcher_mean(items, iterations=6, tol=0.05, progress=False, checkpoint=tmp_path / "ck")
     assert again.converged and again.iterations == done.iterations  # none run again
     assert again.energies == done.energies and torch.equal(again.mean.points, done.mean.points)
 
 
-def test_a_run_stopped_by_failed_halvings_is_stalled_not_converged(tmp_path):
+def test_a_run_stopped_by_failed_halvings_is_stalled_not_converged(tmp_path, monkeypatch):
     from treegen.data import generate_trees
 
     trees = generate_trees("shrub", n=7, seed=3, max_branches=6, grid=(8, 8), dtype=torch.float64)
@@ -130,6 +139,7 @@ def test_a_run_stopped_by_failed_halvings_is_stalled_not_converged(tmp_path):
     last = r.history[-1]
     assert r.stalled and not r.converged and last["step"] == 0.0  # every halved step raised the energy
     assert last["full_movement"] > run["tol"]  # the mean has not settled
+    _no_iteration(monkeypatch)
     again = karcher_mean(trees, checkpoint=tmp_path / "ck", **run)
     assert again.stalled and again.iterations == r.iterations and again.energies == r.energies  # none run again
 

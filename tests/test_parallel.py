@@ -129,12 +129,12 @@ def _tensors(item):
 def test_inprocess_sets_one_thread_and_restores(folder):
     _, items = folder
     before = torch.get_num_threads()
-    torch.set_num_threads(2)
+    torch.set_num_threads(3)  # not the machine's default: restored, not reset
     try:
         with get_backend() as backend:
             assert backend.map(_threads_and_item, "abc") == [(1, "a"), (1, "b"), (1, "c")]
             got = backend.map(functools.partial(treegen.distance, items[0]), items[1:3])
-        assert torch.get_num_threads() == 2
+        assert torch.get_num_threads() == 3
     finally:
         torch.set_num_threads(before)
     with single_threaded():
@@ -242,6 +242,16 @@ def test_dask_tries_a_task_again_when_its_only_worker_dies(tmp_path):
             be.map(_die_once_or_always, [(str(tmp_path), 2, True)])
 
 
+def _lines(proc):
+    """A queue of ``proc``'s stdout lines, read by a thread: ``get(timeout=...)`` fails where readline would hang."""
+    import queue
+    import threading
+
+    lines = queue.Queue()
+    threading.Thread(target=lambda: [lines.put(line) for line in proc.stdout], daemon=True).start()
+    return lines
+
+
 def _alive(pid: int) -> bool:
     """Whether process ``pid`` runs: an exited orphan waits as a zombie until its new parent reaps it."""
     try:
@@ -260,7 +270,8 @@ def test_workers_exit_when_their_parent_is_killed(tmp_path):
     script = tmp_path / "orphans.py"  # a file: spawned workers re-import the main module
     script.write_text(_ORPHANS)
     proc = subprocess.Popen([sys.executable, str(script)], stdout=subprocess.PIPE, text=True)
-    pids = [int(proc.stdout.readline()) for _ in range(2)]  # both workers are busy
+    lines = _lines(proc)
+    pids = [int(lines.get(timeout=120)) for _ in range(2)]  # both workers are busy
     os.kill(proc.pid, signal.SIGKILL)
     proc.wait()
 
@@ -299,7 +310,7 @@ def test_an_interrupted_map_stops_its_workers_at_once(tmp_path):
     script = tmp_path / "interrupted.py"
     script.write_text(_INTERRUPTED)
     proc = subprocess.Popen([sys.executable, str(script)], stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
-    worker = int(proc.stdout.readline())  # the first task runs
+    worker = int(_lines(proc).get(timeout=120))  # the first task runs
     t0 = time.monotonic()
     proc.send_signal(signal.SIGTERM)  # the parent only, as kill and timeout send it
     proc.wait(timeout=60)

@@ -303,7 +303,7 @@ def test_modes_are_mean_plus_tau_sqrt_eigenvalue_times_component(model):
     taus = torch.tensor([-1.5, 0.5, 2.0], dtype=torch.float64)
     for i in range(min(3, model.n_components_)):
         z = torch.zeros(3, model.n_components_, dtype=torch.float64)
-        z[:, i] = taus * float(model.explained_variance_[i]) ** 0.5
+        z[:, i] = taus * model.explained_variance_[i].sqrt()  # (Python's ** 0.5 can differ in the last bit)
         torch.testing.assert_close(model.mode(i, taus).points, model.decode(z).points, rtol=0, atol=0)
     with pytest.raises(ValueError, match="taus must be a sequence of numbers"):
         model.mode(0, "abc")
@@ -450,7 +450,7 @@ def test_load_rejects_bad_files(model, trees, tmp_path):
         "mean.npz": (dict(mean_=np.zeros(3)), r"mean\.npz: mean_ has shape \(3,\), expected"),
         "missing.npz": (dict(explained_variance_=None), r"missing\.npz: missing key\(s\) \['explained_variance_'\]"),
         "extra.npz": (dict(bonus=np.zeros(2)), r"extra\.npz: unexpected key\(s\) \['bonus'\]"),
-        "class.npz": (dict(**{"class": np.array("Other")}), r"class\.npz: unknown generator class 'Other'"),
+        "class.npz": (dict(**{"class": np.array("NoSuchGenerator")}), r"class\.npz: unknown generator class 'NoSuchGenerator'"),
         "version.npz": (dict(version=np.array(9)), r"version\.npz: unknown version 9"),
         "format.npz": (dict(format=np.array("something-else")), r"format\.npz: format must be 'treegen-model'"),
         "params.npz": (dict(params=np.array("{not json")), r"params\.npz: params must be a JSON object"),

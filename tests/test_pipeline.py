@@ -99,7 +99,12 @@ def test_a_refit_on_a_changed_folder_starts_afresh(tmp_path):
     treegen.save(folder / "t2.npz", generate_tree("herb", 40, grid=(12, 12), max_branches=5))
     second = run_fit(cfg, progress=False)  # same config, other trees: the old checkpoint is not resumed
     assert second["karcher_energies"][0] != first["karcher_energies"][0]
-    again = run_fit(cfg, progress=False)  # unchanged: resumed, the same result
+    import importlib
+
+    with pytest.MonkeyPatch.context() as mp:  # unchanged: resumed, no iteration runs again
+        mp.setattr(importlib.import_module("treegen.karcher"), "_mean_of",
+                   lambda *args, **kwargs: pytest.fail("an iteration ran again"))
+        again = run_fit(cfg, progress=False)
     assert again["karcher_energies"] == second["karcher_energies"]
 
 

@@ -110,7 +110,10 @@ def test_bad_arguments(tree):
 
 
 def test_renderer_failure_message(tree, monkeypatch):
-    pyrender = pytest.importorskip("pyrender")
+    try:
+        import pyrender
+    except ImportError as exc:  # (without libEGL its import fails with an ImportError, not a missing module)
+        pytest.skip(f"pyrender cannot be imported here: {exc}")
 
     def broken(*args, **kwargs):
         raise ValueError("eglInitialize failed (simulated)")

@@ -35,7 +35,8 @@ def _huge_pages_always() -> bool:
         mode = Path("/sys/kernel/mm/transparent_hugepage/enabled").read_text()
     except OSError:
         return False
-    return "[always]" in mode or os.environ.get("THP_MEM_ALLOC_ENABLE") == "1"
+    tunables = os.environ.get("GLIBC_TUNABLES", "")  # (glibc.malloc.hugetlb asks malloc for huge pages)
+    return "[always]" in mode or os.environ.get("THP_MEM_ALLOC_ENABLE") == "1" or "malloc.hugetlb" in tunables
 
 
 @pytest.mark.skipif(not sys.platform.startswith("linux"), reason="glibc malloc")
