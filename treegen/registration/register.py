@@ -280,11 +280,13 @@ def _prepare(target, source, w, rotation, strategy, scale, rotation_iterations, 
     return _Stage(t1, t2, O, m, strategy, before, t0)
 
 
-def _pair_of_source(t2: Tree, pairs: np.ndarray) -> np.ndarray:
-    """``(n2,)``: the matched pair of each source branch, ``-1`` where unmatched."""
+def _pair_of_source(t2: Tree, pairs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``(pair (n2,), kids (k,))``: each source branch's matched pair (``-1`` where unmatched), and
+    the source branches whose parent is matched (whose ``s`` its ``gamma`` moves)."""
     pair_of_2 = np.full(len(t2.parent), -1, dtype=np.int64)
     pair_of_2[pairs[:, 1]] = np.arange(len(pairs))
-    return pair_of_2
+    kids = np.nonzero(t2.parent >= 0)[0]
+    return pair_of_2, kids[pair_of_2[t2.parent[kids]] >= 0]
 
 
 def _carried_s(t2: Tree, pairs: np.ndarray, coef: torch.Tensor, basis: ReparamBasis) -> torch.Tensor:
@@ -295,9 +297,7 @@ def _carried_s(t2: Tree, pairs: np.ndarray, coef: torch.Tensor, basis: ReparamBa
     """
     dev = t2.s.device
     s2 = t2.s.clone()
-    pair_of_2 = _pair_of_source(t2, pairs)
-    kids = np.nonzero((t2.parent >= 0))[0]
-    kids = kids[pair_of_2[t2.parent[kids]] >= 0]
+    pair_of_2, kids = _pair_of_source(t2, pairs)
     if len(kids):
         grid_u, ubar = mean_u_map(coef, basis)
         rows = ubar[torch.as_tensor(pair_of_2[t2.parent[kids]], device=dev)]  # (k, S)
@@ -329,7 +329,7 @@ def _helpful_gammas(st: _Stage, coef: torch.Tensor, basis: ReparamBasis, w: Weig
     s_gamma = _carried_s(t2, pairs, coef, basis)
     if not len(pairs) or float(w.lambda_p) == 0 or not bool(coef.any()):
         return coef, s_gamma
-    pair_of_2 = _pair_of_source(t2, pairs)
+    pair_of_2, kids = _pair_of_source(t2, pairs)
     parent_of_b = t2.parent[pairs[:, 1]]
     child = np.nonzero((parent_of_b >= 0) & (pair_of_2[parent_of_b.clip(min=0)] >= 0))[0]  # pairs of matched parents
     if not len(child):
@@ -348,8 +348,6 @@ def _helpful_gammas(st: _Stage, coef: torch.Tensor, basis: ReparamBasis, w: Weig
     parent_pair = torch.as_tensor(pair_of_2[parent_of_b[child]], device=dev)
     keep = gain >= torch.zeros_like(gain).index_add_(0, parent_pair, lost)
     # the children of a pair that returns to the identity keep their own s
-    kids = np.nonzero(t2.parent >= 0)[0]
-    kids = kids[pair_of_2[t2.parent[kids]] >= 0]
     reset = torch.as_tensor(kids, device=dev)[~keep[torch.as_tensor(pair_of_2[t2.parent[kids]], device=dev)]]
     s_gamma[reset] = t2.s[reset]
     return coef * keep.to(coef.dtype)[:, None], s_gamma
