@@ -210,16 +210,13 @@ def karcher_mean(
         from .parallel.checkpoint import Checkpoint
 
         checkpoint = Checkpoint(checkpoint)
+    back = np.argsort(order, kind="stable").tolist()  # registered row i is input tree i again
     if checkpoint is None:
-        result = _karcher(items, iterations, tol, max_halvings, backend, None, progress, options, t0)
-    else:
-        from ._atomic import exclusive
+        return _karcher(items, back, iterations, tol, max_halvings, backend, None, progress, options, t0)
+    from ._atomic import exclusive
 
-        with exclusive(checkpoint.folder / "lock", "this Karcher checkpoint"):
-            result = _karcher(items, iterations, tol, max_halvings, backend, checkpoint, progress, options, t0)
-    back = torch.as_tensor(np.argsort(order, kind="stable"), device=result.registered.device)
-    result.registered = result.registered[back]  # row i is input tree i again
-    return result
+    with exclusive(checkpoint.folder / "lock", "this Karcher checkpoint"):
+        return _karcher(items, back, iterations, tol, max_halvings, backend, checkpoint, progress, options, t0)
 
 
 def _check_arguments(iterations, tol, max_halvings, backend, checkpoint) -> None:
@@ -235,8 +232,11 @@ def _check_arguments(iterations, tol, max_halvings, backend, checkpoint) -> None
         raise TypeError(f"checkpoint must be None, a folder or a Checkpoint, got {type(checkpoint).__name__}")
 
 
-def _karcher(items, iterations, tol, max_halvings, backend, checkpoint, progress, options, t0) -> KarcherResult:
-    """The iterations of :func:`karcher_mean` (the checkpoint, if any, locked by the caller)."""
+def _karcher(items, back, iterations, tol, max_halvings, backend, checkpoint, progress, options, t0) -> KarcherResult:
+    """The iterations of :func:`karcher_mean` (the checkpoint, if any, locked by the caller).
+
+    ``items`` in the order the work uses; ``back[i]`` is the position of input tree ``i`` among them.
+    """
     mean = _compact(items[initial_mean(items)])  # without its padding: registration layouts drop null slots
     energies: list[float] = []
     start = 0
@@ -299,7 +299,7 @@ def _karcher(items, iterations, tol, max_halvings, backend, checkpoint, progress
             break
     if bar is not None:
         bar.close()
-    registered = common_layout(mean, results)
+    registered = common_layout(mean, [results[j] for j in back])  # (its slots do not depend on the order)
     return KarcherResult(mean, registered, energies, start + ran, converged,
                          time.perf_counter() - t0, history, stalled)
 
