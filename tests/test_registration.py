@@ -129,6 +129,31 @@ def test_a_reparameterisation_that_costs_the_children_more_than_it_saves_is_not_
             assert bool((r.coef == 0).all(1).any()) and bool((r.coef != 0).any())  # some pairs keep the identity
 
 
+def test_the_reparameterisation_never_ends_further_apart_than_shift_only():
+    # on a coarse grid with curved branches the warped-SRNF energy the gammas are chosen on misjudges
+    # the resampled surfaces the distance is measured on (this pair: 2.408 with, 1.779 without)
+    from treegen.data import generate_trees
+
+    trees = generate_trees("weeping", n=4, seed=7, grid=(8, 8), max_branches=10, dtype=torch.float64)
+    a, b = trees[1].tree_list()[0], trees[0].tree_list()[0]
+    with torch_threads(1):
+        shift_only = register(a, b, reparam=False)
+        for kw in ({}, {"refine_rounds": 1}):
+            assert register(a, b, **kw).distance <= shift_only.distance * (1 + 1e-9)
+
+
+def test_a_small_pair_registers_the_same_alone_or_batched_with_a_large_one():
+    from treegen.data import generate_trees
+
+    big1 = treegen.example_tree(depth=6, children=7, grid=(4, 4), seed=0, dtype=torch.float64)  # 3,620 branches
+    big2 = treegen.example_tree(depth=6, children=7, grid=(4, 4), seed=1, dtype=torch.float64)
+    small = generate_trees("herb", n=2, seed=0, grid=(4, 4), max_branches=6, dtype=torch.float64)
+    a, b = small[0].tree_list()[0], small[1].tree_list()[0]
+    with torch_threads(1):
+        alone = register(a, b, rotation="none").distance
+        assert register_pairs([a, big1], [b, big2], rotation="none")[0].distance == alone
+
+
 def test_batched_registration_equals_per_pair_loop():
     trees = [make_batch(1, seed=s, grid=(12, 12), nulls=False) for s in (21, 22, 23)]
     targets, sources = [trees[0], trees[1], trees[2]], [trees[1], trees[2], trees[0]]
@@ -250,6 +275,11 @@ def test_bad_input_is_rejected():
             register(tree, tree, **{name: value})
     with pytest.raises(ValueError, match=r"basis must be a ReparamBasis or a pair \(u_modes, v_harmonics\), got 'big'"):
         register(tree, tree, basis="big")
+    for name, value, message in (("scale", "no", "True or False"), ("reparam", "no", "True or False"),
+                                 ("rotation_depth", -1, "an integer >= 0 or None"),
+                                 ("max_exhaustive_pairs", -1, "an integer >= 0")):
+        with pytest.raises(ValueError, match=rf"{name} must be {message}, got {value!r}"):
+            register(tree, tree, **{name: value})
     as_pair = register(tree, tree.with_points(tree.points * 1.1), basis=(3, 2), reparam_iterations=3)
     as_basis = register(tree, tree.with_points(tree.points * 1.1), basis=ReparamBasis(3, 2), reparam_iterations=3)
     assert as_pair.distance == as_basis.distance

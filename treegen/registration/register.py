@@ -250,6 +250,7 @@ class _Stage:
     strategy: str
     before: float
     t0: float
+    O_search: torch.Tensor | None = None  # the rotation before the refinement through the reparameterisations
 
 
 def _prepare(target, source, w, rotation, strategy, scale, rotation_iterations, max_exhaustive_pairs, rotation_depth) -> _Stage:
@@ -354,8 +355,28 @@ def _helpful_gammas(st: _Stage, coef: torch.Tensor, basis: ReparamBasis, w: Weig
 
 
 def _finish(st: _Stage, coef: torch.Tensor, basis: ReparamBasis, w: Weights) -> RegistrationResult:
-    coef, s2 = _helpful_gammas(st, coef, basis, w)
-    t1, t2, O, m = st.t1, st.t2, st.O, st.matching
+    """The registration result; never further apart than the shift-only registration (``reparam=False``).
+
+    The reparameterisations are chosen on the warped SRNFs ``(q o gamma) sqrt(det)``,
+    the distance is measured on the resampled surfaces ``F o gamma``: on coarse
+    grids with strongly curved branches the two can disagree, and the
+    rotation refined through the warped branches with them. Where the
+    shift-only layout at the searched rotation is closer, it is returned.
+    """
+    result = _layout_result(st, st.O, *_helpful_gammas(st, coef, basis, w), basis, w)
+    if st.O_search is not None and (bool(coef.any()) or not torch.equal(st.O_search, st.O)):
+        zero = torch.zeros_like(coef)
+        plain = _layout_result(st, st.O_search, zero, _carried_s(st.t2, st.matching.pairs, zero, basis), basis, w)
+        if plain.distance < result.distance:
+            plain.seconds = time.perf_counter() - st.t0
+            return plain
+    return result
+
+
+def _layout_result(st: _Stage, O: torch.Tensor, coef: torch.Tensor, s2: torch.Tensor, basis: ReparamBasis,
+                   w: Weights) -> RegistrationResult:
+    """The common layout and result of rotation ``O``, the stage's matching and ``coef``; ``s2`` the carried ``s``."""
+    t1, t2, m = st.t1, st.t2, st.matching
     n1, n2 = len(t1), len(t2)
     pairs = m.pairs
     matched2 = np.zeros(n2, dtype=bool)
@@ -446,6 +467,7 @@ def register_pairs(
         raise ValueError(f"targets and sources must have the same length, got {len(targets)} and {len(sources)}")
     w = Weights(lambda_m, lambda_p, lambda_s)
     basis = _check_counts(basis, reparam_iterations, rotation_iterations, refine_rounds)
+    _check_options(reparam, scale, rotation_depth, max_exhaustive_pairs)
     with torch_threads(1):  # many small tensors: see treegen.runtime.torch_threads
         stages = [
             _prepare(t, s, w, rotation, strategy, scale, rotation_iterations, max_exhaustive_pairs, rotation_depth)
@@ -474,6 +496,14 @@ def settled_options(options: dict) -> dict:
             for k, v in bound.arguments.items() if k not in ("targets", "sources")}
 
 
+def _check_options(reparam, scale, rotation_depth, max_exhaustive_pairs) -> None:
+    for name, value in (("reparam", reparam), ("scale", scale)):
+        if not isinstance(value, (bool, np.bool_)):  # ("no" is truthy)
+            raise ValueError(f"{name} must be True or False, got {value!r}")
+    check_int("rotation_depth", rotation_depth, 0, allow_none=True)
+    check_int("max_exhaustive_pairs", max_exhaustive_pairs, 0)
+
+
 def _check_counts(basis, reparam_iterations, rotation_iterations, refine_rounds) -> ReparamBasis:
     """The basis (a ``ReparamBasis`` or a pair ``(u_modes, v_harmonics)``), after checking the iteration counts."""
     check_int("reparam_iterations", reparam_iterations, 0)
@@ -489,12 +519,25 @@ def _check_counts(basis, reparam_iterations, rotation_iterations, refine_rounds)
 
 
 def _reparameterise(stages, basis, reparam, reparam_iterations, refine_rounds, rotation, w: Weights):
-    """Local reparameterisations of every matched pair of every stage, in one batch; refines rotations.
+    """Local reparameterisations of every matched pair of every stage, batched; refines rotations.
 
-    For trees with ``LARGE_TREE`` or more matched pairs, one refinement round and
-    the energy on every other cell along ``u`` and ``v`` (4 times less work).
+    Trees with ``LARGE_TREE`` or more matched pairs get one refinement round and
+    the energy on every other cell along ``u`` and ``v`` (4 times less work);
+    they are batched apart from the others, so that a pair's result does not
+    depend on what it is registered with.
     """
-    large = max((len(st.matching.pairs) for st in stages), default=0) >= LARGE_TREE
+    for st in stages:
+        st.O_search = st.O
+    large = [len(st.matching.pairs) >= LARGE_TREE for st in stages]
+    if any(large) and not all(large):
+        groups = [[i for i, g in enumerate(large) if g == flag] for flag in (False, True)]
+        coefs = [None] * len(stages)
+        for group in groups:
+            for i, c in zip(group, _reparameterise([stages[i] for i in group], basis, reparam, reparam_iterations,
+                                                   refine_rounds, rotation, w)):
+                coefs[i] = c
+        return coefs
+    large = bool(stages) and large[0]
     if refine_rounds is None:
         refine_rounds = 1 if large else 2
     coefs = []
