@@ -71,7 +71,7 @@ def test_geodesic_of_a_layout_and_bad_steps(path):
 
     assert torch.equal(geodesic(path.registration.layout, steps=np.int64(3)).trees.points, again.trees.points)
     for bad in (1, 2.5, "3"):
-        with pytest.raises(ValueError, match="steps must be an int of at least 2"):
+        with pytest.raises(ValueError, match=rf"steps must be an integer >= 2, got {bad!r}"):
             geodesic(path.registration.layout, steps=bad)
     with pytest.raises(ValueError, match="TreeBatch of 2 trees in one common layout"):
         geodesic(path.trees[0])

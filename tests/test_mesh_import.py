@@ -268,7 +268,8 @@ def test_siblings_leaving_at_one_point_import_alike_from_every_format(tmp_path):
     from treegen.io.mesh import export_mesh
 
     tree = generate_trees("conifer", n=1, seed=0, max_branches=6, grid=(12, 12), dtype=torch.float64)
-    index = TriangleIndex(tree_to_mesh(tree).vertices, tree_to_mesh(tree).faces)
+    mesh = tree_to_mesh(tree)
+    index = TriangleIndex(mesh.vertices, mesh.faces)
     off = {}
     for suffix in (".obj", ".glb"):
         back, report = mesh_to_tree(export_mesh(tree, tmp_path / f"t{suffix}"), tree_paths(tree), grid=(12, 12),

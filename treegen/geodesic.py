@@ -2,11 +2,11 @@
 
 from __future__ import annotations
 
-import numbers
 from dataclasses import dataclass
 
 import torch
 
+from ._checks import check_int
 from .geometry import from_tangent, tangent_inner
 from .structures import TreeBatch
 
@@ -81,8 +81,7 @@ def geodesic(t1: TreeBatch, t2: TreeBatch | None = None, steps: int = 7, **optio
             trees already in a common layout (e.g. ``RegistrationResult.layout``).
         steps: number of trees along the path (at least 2).
     """
-    if isinstance(steps, bool) or not isinstance(steps, numbers.Integral) or steps < 2:
-        raise ValueError(f"steps must be an int of at least 2 (both ends), got {steps!r}")
+    check_int("steps", steps, 2)  # (both ends)
     steps = int(steps)
     registration = None
     if t2 is None:

@@ -113,15 +113,14 @@ def common_layout(mean: TreeBatch, results) -> TreeBatch:
 def _mean_of(layout: TreeBatch, weights: torch.Tensor | None = None) -> TreeBatch:
     """Tangent-space average of a common layout: ``(n, N, ...)`` -> ``B = 1``.
 
-    The trees are summed in an order given by their content, not their
-    position: in float32 the order of a sum moves it by rounding, and the
-    registrations that follow magnify that (means 5e-3 apart were seen).
+    Summed in row order: in float32 the order of a sum moves it by rounding,
+    and the registrations that follow magnify that (means 5e-3 apart were
+    seen), so :func:`karcher_mean` gives the rows in an order given by the
+    trees' content.
     """
     n = layout.batch_size
-    order = torch.tensor(sorted(range(n), key=lambda i: layout[i].fingerprint()), device=layout.device)
-    layout = layout[order]
     t_u, t_v = layout.tangent()
-    w = torch.full((n,), 1.0 / n, dtype=layout.dtype, device=layout.device) if weights is None else weights[order]
+    w = torch.full((n,), 1.0 / n, dtype=layout.dtype, device=layout.device) if weights is None else weights
     f_u = torch.einsum("i,i...->...", w, t_u)[None]
     f_v = torch.einsum("i,i...->...", w, t_v)[None]
     s = torch.einsum("i,in->n", w, layout.s)[None].clamp(0, 1)

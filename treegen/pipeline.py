@@ -359,7 +359,8 @@ def run_sample(model_dir, n: int, seed: int, out, truncation: float | None = Non
     model_path = Path(model_dir)
     if model_path.is_dir():
         model_path = model_path / "model.npz"
-    if render and n:
+    preview = bool(render and n)
+    if preview:
         from .render import check_renderer
 
         check_renderer()  # before the work, not after it
@@ -377,10 +378,10 @@ def run_sample(model_dir, n: int, seed: int, out, truncation: float | None = Non
             if meshes:
                 names.append(export_mesh(one, stage / f"sample_{i:04d}.obj").name)
                 names.append(export_mesh(one, stage / f"sample_{i:04d}.glb", colors="depth").name)
-        if render and n:
+        if preview:
             _render(trees, stage / "samples.png", size=(240, 240), columns=min(4, n))
     payload = {"model": str(model_path), "n": n, "seed": seed, "files": [str(out / name) for name in names]}
-    if render and n:
+    if preview:
         payload["preview"] = str(out / "samples.png")
     return payload
 

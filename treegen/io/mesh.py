@@ -250,11 +250,12 @@ def export_mesh(trees: TreeBatch, path, index: int = 0, colors=None, file_type: 
         # (and never fewer than trimesh's own defaults, 8 for OBJ and 10 for OFF)
         kw["digits"] = max(8 if kind == "obj" else 10, 8 - math.floor(math.log10(extent)))
     elif kind in ("ply", "glb", "stl") and extent > 0:
-        lost = float(np.abs(mesh.vertices).max()) * np.finfo(np.float32).eps / extent
+        top = float(np.abs(mesh.vertices).max())
+        lost = top * np.finfo(np.float32).eps / extent
         if lost > 1e-4:  # these formats store float32 coordinates
             warnings.warn(
                 f"{path}: {kind.upper()} stores float32 coordinates, which round this tree (extent {extent:.3g}, "
-                f"coordinates up to {float(np.abs(mesh.vertices).max()):.3g}) by {lost:.1e} of its size; "
+                f"coordinates up to {top:.3g}) by {lost:.1e} of its size; "
                 "move it near the origin first, or write OBJ",
                 stacklevel=2,
             )

@@ -184,9 +184,15 @@ def load_mesh(mesh):
         raise MeshImportError(f"{name}: expected a triangle mesh, got {type(mesh).__name__}")
     if len(mesh.faces) == 0:
         raise MeshImportError(f"{name}: the mesh has no triangles")
-    if not np.isfinite(mesh.vertices).all():
-        raise MeshImportError(f"{name}: the mesh has non-finite vertex coordinates")
+    _check_vertices(mesh, name)
     return mesh
+
+
+def _check_vertices(mesh, name: str) -> None:
+    bad = int((~np.isfinite(mesh.vertices)).any(1).sum())
+    if bad:
+        raise MeshImportError(f"{name}: the mesh has non-finite vertex coordinates (NaN or inf) at {bad} of "
+                              f"{len(mesh.vertices)} vertices; expected all finite")
 
 
 def load_parts(mesh_or_scene, min_faces: int = 8) -> list:
@@ -220,10 +226,10 @@ def load_parts(mesh_or_scene, min_faces: int = 8) -> list:
         parts = list(obj.split(only_watertight=False)) if len(obj.faces) else []
     else:
         raise MeshImportError(f"{name}: expected a mesh or scene, got {type(obj).__name__}")
+    for part in parts:
+        _check_vertices(part, name)
     if not parts:
         raise MeshImportError(f"{name}: the mesh has no triangles")
-    if not all(np.isfinite(p.vertices).all() for p in parts):
-        raise MeshImportError(f"{name}: the mesh has non-finite vertex coordinates")
     parts = [p for p in parts if len(p.faces) >= int(min_faces)]
     if not parts:
         raise MeshImportError(f"{name}: no part with at least {min_faces} triangles")
@@ -696,7 +702,7 @@ def mesh_to_tree(
     share = f"{n_moved} of {moved.size} rings ({100.0 * n_moved / moved.size:.1f}%) lay outside the mesh"
     if n_moved > MAX_MISSED * moved.size:  # rings moved back inside do not miss, but the skeleton does not fit
         raise MeshImportError(f"{' and '.join(names)}: the skeleton leaves the mesh: {share} and had to be moved "
-                              "into it; check that they share coordinates and units")
+                              f"into it (at most {MAX_MISSED:.0%} may be); check that they share coordinates and units")
     if n_moved:
         warnings.warn(f"{share} and were moved into it (recenter=True); where the tree looks wrong, check the skeleton",
                       stacklevel=2)

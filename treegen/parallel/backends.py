@@ -41,6 +41,7 @@ from typing import Any, Callable, Iterable, Iterator
 
 import torch
 
+from .._checks import check_int
 from ..runtime import torch_threads
 
 __all__ = [
@@ -108,6 +109,11 @@ _WORKER_READY = False
 
 def _identity(value):
     return value
+
+
+def _item_range(start: int, size: int) -> str:
+    """Items ``start .. start + size - 1`` of a map, as an error message names them."""
+    return f"{start}" if size == 1 else f"{start}-{start + size - 1}"
 
 
 def _run_chunk_in_worker(fn: Callable, chunk: list, start: int = 0) -> list:
@@ -366,11 +372,9 @@ class ProcessBackend(Backend):
                     del pending[future]
                     task[3] += alone
                     if task[3] > self.retries:
-                        first, size = task[0], task[1]
-                        items = f"{first}" if size == 1 else f"{first}-{first + size - 1}"
                         raise RuntimeError(
                             f"a worker process died (killed, or out of memory) {task[3]} times while running "
-                            f"items {items} of the map alone (retries={self.retries}); the backend's pool has been "
+                            f"items {_item_range(task[0], task[1])} of the map alone (retries={self.retries}); the backend's pool has been "
                             "started again. (Workers that die at once may not start: a script that makes a "
                             "processes backend needs an 'if __name__ == \"__main__\":' guard, as spawned "
                             "workers import it.)"
@@ -426,9 +430,7 @@ def check_backend_options(name: str, **options) -> None:
     """
     if "workers" in options:
         _check_positive("workers", options["workers"], allow_none=True)
-    retries = options.get("retries", 0)
-    if not isinstance(retries, int) or isinstance(retries, bool) or retries < 0:
-        raise ValueError(f"retries must be an integer >= 0, got {retries!r}")
+    check_int("retries", options.get("retries", 0), 0)
     if name == "processes" and options.get("context", "spawn") not in ("spawn", "forkserver"):
         raise ValueError(f"context must be 'spawn' or 'forkserver' (torch and fork do not mix), got {options['context']!r}")
     if name == "dask":
@@ -537,9 +539,9 @@ class DaskBackend(Backend):
                 try:
                     result = future.result()  # raises the task's error after its retries
                 except KilledWorker as exc:
-                    items = f"{start}" if size == 1 else f"{start}-{start + size - 1}"
                     raise RuntimeError(
-                        f"worker processes died (killed, or out of memory) while running items {items} of the map, "
+                        f"worker processes died (killed, or out of memory) while running items "
+                        f"{_item_range(start, size)} of the map, "
                         "as many times as the scheduler allows (distributed.scheduler.allowed-failures; "
                         f"retries={self.retries} on a local cluster)"
                     ) from exc

@@ -250,7 +250,7 @@ class _Stage:
     strategy: str
     before: float
     t0: float
-    O_search: torch.Tensor | None = None  # the rotation before the refinement through the reparameterisations
+    O_search: torch.Tensor  # the rotation before the refinement through the reparameterisations
 
 
 def _prepare(target, source, w, rotation, strategy, scale, rotation_iterations, max_exhaustive_pairs, rotation_depth) -> _Stage:
@@ -278,7 +278,7 @@ def _prepare(target, source, w, rotation, strategy, scale, rotation_iterations, 
             rotation_depth = None if len(t1) + len(t2) <= 1000 else 2
         O = _search_rotation(t1, t2, w, rotation, rotation_iterations, rotation_depth)
     m = _match(t1, t2, O, w, strategy)
-    return _Stage(t1, t2, O, m, strategy, before, t0)
+    return _Stage(t1, t2, O, m, strategy, before, t0, O)
 
 
 def _pair_of_source(t2: Tree, pairs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -290,15 +290,16 @@ def _pair_of_source(t2: Tree, pairs: np.ndarray) -> tuple[np.ndarray, np.ndarray
     return pair_of_2, kids[pair_of_2[t2.parent[kids]] >= 0]
 
 
-def _carried_s(t2: Tree, pairs: np.ndarray, coef: torch.Tensor, basis: ReparamBasis) -> torch.Tensor:
+def _carried_s(t2: Tree, pairs: np.ndarray, coef: torch.Tensor, basis: ReparamBasis, pair_kids=None) -> torch.Tensor:
     """The source's ``s (n2,)`` with every child of a matched branch carried through its parent's ``gamma``.
 
     A child sits at ``s`` along its parent; on the reparameterised parent that
     point is at the ``u`` whose ring-averaged image is ``s`` (the u-map inverted).
+    ``pair_kids``: :func:`_pair_of_source` of ``t2`` and ``pairs``, when the caller has it.
     """
     dev = t2.s.device
     s2 = t2.s.clone()
-    pair_of_2, kids = _pair_of_source(t2, pairs)
+    pair_of_2, kids = _pair_of_source(t2, pairs) if pair_kids is None else pair_kids
     if len(kids):
         grid_u, ubar = mean_u_map(coef, basis)
         rows = ubar[torch.as_tensor(pair_of_2[t2.parent[kids]], device=dev)]  # (k, S)
@@ -327,10 +328,10 @@ def _helpful_gammas(st: _Stage, coef: torch.Tensor, basis: ReparamBasis, w: Weig
     """
     t1, t2, O, m = st.t1, st.t2, st.O, st.matching
     pairs = m.pairs
-    s_gamma = _carried_s(t2, pairs, coef, basis)
+    pair_of_2, kids = _pair_of_source(t2, pairs)
+    s_gamma = _carried_s(t2, pairs, coef, basis, (pair_of_2, kids))
     if not len(pairs) or float(w.lambda_p) == 0 or not bool(coef.any()):
         return coef, s_gamma
-    pair_of_2, kids = _pair_of_source(t2, pairs)
     parent_of_b = t2.parent[pairs[:, 1]]
     child = np.nonzero((parent_of_b >= 0) & (pair_of_2[parent_of_b.clip(min=0)] >= 0))[0]  # pairs of matched parents
     if not len(child):
@@ -338,12 +339,10 @@ def _helpful_gammas(st: _Stage, coef: torch.Tensor, basis: ReparamBasis, w: Weig
     dev, dt = t1.q.device, t1.q.dtype
     a, b = torch.as_tensor(pairs[:, 0], device=dev), torch.as_tensor(pairs[:, 1], device=dev)
     q1, q2 = t1.q[a], _rotate_q(t2.q[b], O)
-    H, W = t1.points.shape[1:3]
-    cell = (1.0 / (H - 1)) * (2.0 * math.pi / W)
     lam1 = _depth_weights(t1.depth, w.lambda_s, dev, dt)
     warped = warp_srnf(q2, coef, m.shift, basis)
     identity = warp_srnf(q2, torch.zeros_like(coef), m.shift, basis)
-    gain = w.lambda_m * cell * lam1[a] * ((q1 - identity).square().sum((1, 2, 3)) - (q1 - warped).square().sum((1, 2, 3)))
+    gain = w.lambda_m * lam1[a] * (srnf_sq_norms(q1 - identity) - srnf_sq_norms(q1 - warped))
     ca, cb = a[child], b[child]
     lost = w.lambda_p * lam1[ca] * ((t1.s[ca] - s_gamma[cb]).square() - (t1.s[ca] - t2.s[cb]).square())
     parent_pair = torch.as_tensor(pair_of_2[parent_of_b[child]], device=dev)
@@ -364,7 +363,7 @@ def _finish(st: _Stage, coef: torch.Tensor, basis: ReparamBasis, w: Weights) -> 
     shift-only layout at the searched rotation is closer, it is returned.
     """
     result = _layout_result(st, st.O, *_helpful_gammas(st, coef, basis, w), basis, w)
-    if st.O_search is not None and (bool(coef.any()) or not torch.equal(st.O_search, st.O)):
+    if bool(coef.any()) or not torch.equal(st.O_search, st.O):
         zero = torch.zeros_like(coef)
         plain = _layout_result(st, st.O_search, zero, _carried_s(st.t2, st.matching.pairs, zero, basis), basis, w)
         if plain.distance < result.distance:
@@ -526,8 +525,6 @@ def _reparameterise(stages, basis, reparam, reparam_iterations, refine_rounds, r
     they are batched apart from the others, so that a pair's result does not
     depend on what it is registered with.
     """
-    for st in stages:
-        st.O_search = st.O
     large = [len(st.matching.pairs) >= LARGE_TREE for st in stages]
     if any(large) and not all(large):
         groups = [[i for i, g in enumerate(large) if g == flag] for flag in (False, True)]
@@ -537,9 +534,9 @@ def _reparameterise(stages, basis, reparam, reparam_iterations, refine_rounds, r
                                                    refine_rounds, rotation, w)):
                 coefs[i] = c
         return coefs
-    large = bool(stages) and large[0]
+    large_trees = bool(stages) and large[0]
     if refine_rounds is None:
-        refine_rounds = 1 if large else 2
+        refine_rounds = 1 if large_trees else 2
     coefs = []
     if stages:
         qt = [st.t1.q[torch.as_tensor(st.matching.pairs[:, 0])] for st in stages]
@@ -550,7 +547,7 @@ def _reparameterise(stages, basis, reparam, reparam_iterations, refine_rounds, r
         coef_all = qt_all.new_zeros(len(sh), basis.num_coefficients)
         for round_ in range(refine_rounds if reparam else 0):
             coef_all, _, _ = optimize_reparam(qt_all, qs_all, sh, basis, iterations=reparam_iterations, init=coef_all,
-                                              stride=2 if large else 1)
+                                              stride=2 if large_trees else 1)
             if rotation == "none" or round_ == refine_rounds - 1:
                 break
             # the rotation seen through the reparameterised branches (warping commutes with rotation)
@@ -580,7 +577,7 @@ def unregistered_layout(target: TreeBatch, source: TreeBatch, scale: bool = Fals
     pairs = match_in_order(t1, t2)
     eye = torch.eye(3, dtype=t1.q.dtype, device=t1.q.device)
     zeros = torch.zeros(len(pairs), dtype=torch.int64, device=t1.q.device)
-    stage = _Stage(t1, t2, eye, Matching(pairs, zeros, zeros.to(t1.q.dtype)), "in-order", 0.0, time.perf_counter())
+    stage = _Stage(t1, t2, eye, Matching(pairs, zeros, zeros.to(t1.q.dtype)), "in-order", 0.0, time.perf_counter(), eye)
     basis = ReparamBasis()
     coef = t1.q.new_zeros(len(pairs), basis.num_coefficients)
     return _finish(stage, coef, basis, Weights()).layout
