@@ -7,9 +7,10 @@ end to end (the fused decoder of :mod:`treegen.stats.decoding`: a few slots
 at a time decoded for a block of trees and inverted while in cache) and, for
 reference, the unfused path: all tangent fields first
 (:meth:`PCAGaussian.decode_fields`, one matrix product), then one batched
-inversion and placement (:meth:`TreeBatch.from_tangent`). Prints one table
-per number of components; the target is 1,000 trees/s for ``sample(1000)``
-on 2 CPU cores.
+inversion and placement (:meth:`TreeBatch.from_tangent`). ``sample`` is timed eagerly and with
+:func:`treegen.runtime.use_compiled_kernels` (the first compiled call,
+which compiles, is reported apart). Prints one table per number of
+components; the target is 1,000 trees/s for ``sample(1000)`` on 2 CPU cores.
 """
 
 from __future__ import annotations
@@ -147,8 +148,16 @@ def table(args, train: TreeBatch, source: str, nc) -> None:
 
     with torch.no_grad():
         model.sample(min(n, 32), torch.Generator(device=args.device).manual_seed(0))  # warm-up
+        eager = median([timed_sample(r) for r in range(args.repeats)])
+        treegen.runtime.use_compiled_kernels(True)
+        try:
+            first = timed_sample(0)  # compiles the fused kernels (cached on disk by torch for later runs)
+            compiled = median([timed_sample(r) for r in range(args.repeats)])
+        finally:
+            treegen.runtime.use_compiled_kernels(False)
         rows = [
-            (f"sample({n}) fused", median([timed_sample(r) for r in range(args.repeats)]), TARGET),
+            (f"sample({n}) fused", eager, TARGET),
+            (f"sample({n}) fused, compiled", compiled, TARGET),
             ("unfused: fields only", median([timed(lambda z: unfused(z, False), r) for r in range(args.repeats)]), None),
             ("unfused: fields + inverse", median([timed(unfused, r) for r in range(args.repeats)]), None),
         ]
@@ -157,7 +166,7 @@ def table(args, train: TreeBatch, source: str, nc) -> None:
     print(
         f"device={args.device} threads={torch.get_num_threads()} allocator={args.allocator} dtype={args.dtype} base={source} "
         f"slots={N} real={real} grid={H}x{W} train={train.batch_size} k={model.n_components_} "
-        f"D={model.mean_.shape[0]:,} fit={fit_s:.2f}s"
+        f"D={model.mean_.shape[0]:,} fit={fit_s:.2f}s compiled first call={first:.2f}s"
     )
     print(f"{'path':<28}{'s/call':>9}{'trees/s':>11}{'branches/s':>13}{'target':>9}{'ok':>5}")
     for name, t, target in rows:

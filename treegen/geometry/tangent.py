@@ -21,9 +21,11 @@ from __future__ import annotations
 import math
 
 import torch
+import torch.nn.functional as F
 
 from ._cache import tensor_cache
 from ._chunks import blockwise, planes
+from ._compiled import compiled_call
 from .grid import check_grids, grid_steps, medial_axis
 from .srnf import _sqrt_scaled_planes
 
@@ -391,6 +393,87 @@ def square_rows_(rows: torch.Tensor) -> torch.Tensor:
     return norm
 
 
+def _check_rows(rows: torch.Tensor) -> tuple[int, int]:
+    """``(H, W)`` of ring-major rows ``(2H-1, 3, n, W+1)``, or a ValueError."""
+    R, three, n, W1 = rows.shape if rows.dim() == 4 else (0, 0, 0, 0)
+    H, W = (R + 1) // 2, W1 - 1
+    if three != 3 or R != 2 * H - 1 or H < 2 or W < 1 or not rows.is_contiguous():
+        raise ValueError(
+            f"rows must be a contiguous (2H-1, 3, n, W+1) tensor with H >= 2, got {tuple(rows.shape)}"
+        )
+    return H, W
+
+
+def ring_rhs(rows: torch.Tensor) -> torch.Tensor:
+    """Right-hand side ``(H, 3, n, W)`` of the normal equations from scaled differences ``(2H-1, 3, n, W+1)``.
+
+    The rows are those of :func:`ring_spectrum`; the result is
+    ``a_(i-1) - a_i + b_i(j-1) - b_i(j)`` (``a`` the u-rows, ``b`` the
+    v-rows, zero outside), contiguous.
+    """
+    H, W = _check_rows(rows)
+    a, b = rows[: H - 1, ..., 1:], rows[H - 1 :]
+    rhs = torch.sub(b[..., :-1], b[..., 1:])  # b_(j-1) - b_j, (H, 3, n, W)
+    rhs[1:].add_(a)
+    rhs[:-1].sub_(a)
+    return rhs
+
+
+def _tangent_rows_rhs(rows: torch.Tensor, energy_weight: torch.Tensor | None):
+    """:func:`tangent_ring_rhs` written for ``torch.compile``: one kernel, each ``|t|`` shared by its three coordinates."""
+    H = (rows.shape[0] + 1) // 2
+    x, y, z = rows.unbind(1)
+    sq_norm = x * x + y * y + z * z
+    norm = sq_norm.sqrt()
+    planes = []
+    for p in (x, y, z):
+        d = p * norm
+        a, b = d[: H - 1, :, 1:], d[H - 1 :]
+        planes.append(b[..., :-1] - b[..., 1:] + F.pad(a, (0, 0, 0, 0, 1, 0)) - F.pad(a, (0, 0, 0, 0, 0, 1)))
+    rhs = torch.stack(planes, 1)
+    energy = None if energy_weight is None else (sq_norm[..., 1:].sum(-1) * energy_weight[:, None]).sum(0)
+    return rhs, energy
+
+
+def tangent_ring_rhs(
+    rows: torch.Tensor, energy_weight: torch.Tensor | None = None
+) -> tuple[torch.Tensor, torch.Tensor | None]:
+    """Right-hand side ``(H, 3, n, W)`` from tangent-field rows ``(2H-1, 3, n, W+1)`` (no autograd; may overwrite ``rows``).
+
+    The rows are tangent fields times ``ring_row_scale``: squared
+    (:func:`square_rows_`) they are the scaled differences of
+    :func:`ring_spectrum`. With :func:`treegen.runtime.use_compiled_kernels`
+    on, squaring and differences run as one compiled kernel and ``rows``
+    is left as it is; otherwise eagerly, squaring ``rows`` in place.
+
+    Returns:
+        ``(rhs, energy)``: ``energy (n,)`` is each branch's
+        ``sum_rows energy_weight[row] * sum_points |row|^2`` over points
+        ``1 .. W`` when ``energy_weight (2H-1,)`` is given, else ``None``.
+    """
+    H, W = _check_rows(rows)
+    out = compiled_call(
+        _tangent_rows_rhs,
+        ("tangent_ring_rhs", H, W, rows.dtype, rows.device.type, energy_weight is not None),
+        (rows, energy_weight),
+        dynamic=((0, 2),),
+    )
+    if out is not None:
+        return out
+    norm = square_rows_(rows)
+    energy = None if energy_weight is None else (norm[..., 1:].square().sum(-1) * energy_weight[:, None]).sum(0)
+    return ring_rhs(rows), energy
+
+
+def rhs_spectrum(rhs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Spectra and axes of branches from the right-hand side ``(H, 3, n, W)`` of :func:`ring_rhs`; see :func:`ring_spectrum`."""
+    H, three, n, W = rhs.shape
+    m = _ring_solver(H, W, rhs.dtype, rhs.device)
+    freq = torch.mm(m["Ut"], rhs.reshape(-1, W).t())  # (W, H*3*n): one ring transform per row
+    spec = torch.bmm(freq.view(W, H, 3 * n).transpose(1, 2), m["invT"])  # (W, 3*n, H)
+    return spec, spec[0].view(3, n, H) * m["u00"]
+
+
 def ring_spectrum(rows: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """Least-squares spectra of ``n`` branches from scaled differences in the ring-major layout (no autograd).
 
@@ -400,7 +483,7 @@ def ring_spectrum(rows: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
             ``F_v``, each multiplied by ``ring_row_scale(H, W)[row] ** 2``;
             points ``1 .. W`` are the ring's, point 0 repeats point ``W``.
             :func:`square_rows_` makes them from tangent fields multiplied
-            by ``ring_row_scale``.
+            by ``ring_row_scale`` (:func:`tangent_ring_rhs` does both steps).
 
     Returns:
         ``(spectrum (W, 3*n, H), axis (3, n, H))``: each branch's surface
@@ -408,20 +491,7 @@ def ring_spectrum(rows: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         :func:`translate_spectrum`, make it with :func:`spectrum_to_surface`),
         and the ring centroids of those surfaces.
     """
-    R, three, n, W1 = rows.shape
-    H, W = (R + 1) // 2, W1 - 1
-    if three != 3 or R != 2 * H - 1 or H < 2 or W < 1 or not rows.is_contiguous():
-        raise ValueError(
-            f"rows must be a contiguous (2H-1, 3, n, W+1) tensor with H >= 2, got {tuple(rows.shape)}"
-        )
-    m = _ring_solver(H, W, rows.dtype, rows.device)
-    a, b = rows[: H - 1, ..., 1:], rows[H - 1 :]
-    rhs = torch.sub(b[..., :-1], b[..., 1:])  # b_(j-1) - b_j, (H, 3, n, W)
-    rhs[1:].add_(a)
-    rhs[:-1].sub_(a)
-    freq = torch.mm(m["Ut"], rhs.view(-1, W).t())  # (W, H*3*n): one ring transform per row
-    spec = torch.bmm(freq.view(W, H, 3 * n).transpose(1, 2), m["invT"])  # (W, 3*n, H)
-    return spec, spec[0].view(3, n, H) * m["u00"]
+    return rhs_spectrum(ring_rhs(rows))
 
 
 def translate_spectrum(spectrum: torch.Tensor, shift: torch.Tensor) -> None:

@@ -20,7 +20,7 @@ import torch
 
 from ..geometry import interpolate_axis, u_edge_weights, v_edge_weights
 from ..geometry._cache import tensor_cache
-from ..geometry.tangent import ring_row_scale, ring_spectrum, spectrum_to_surface, square_rows_, translate_spectrum
+from ..geometry.tangent import ring_row_scale, rhs_spectrum, spectrum_to_surface, tangent_ring_rhs, translate_spectrum
 from ..structures import TreeBatch, branch_depth
 from .features import Layout
 
@@ -104,7 +104,7 @@ def decode_trees(
     cols_u, cols_v, scale, energy_weight = _ring_columns(H, W)
     cols_u, cols_v = cols_u.to(dev), cols_v.to(dev)
     scale = scale.to(dev, dt).repeat_interleave(3)[:, None, None]  # (R*3, 1, 1): features -> rows
-    energy_weight = energy_weight.to(dev, dt)[:, None]  # (R, 1)
+    energy_weight = energy_weight.to(dev, dt) if prune is not None else None  # (R,)
     points = torch.empty((B, N, H, W, 3), dtype=dt, device=dev)
     axes = torch.zeros((B, N, H, 3), dtype=dt, device=dev)  # placed medial axes
     energy = torch.zeros((B, N), dtype=dt, device=dev) if prune is not None else None
@@ -130,10 +130,10 @@ def decode_trees(
             b1 = min(B, b0 + bt)
             n = (b1 - b0) * c  # branches: trees outer, slots inner
             rows = torch.matmul(z1[b0:b1], comp).view(R, 3, n, W + 1)
-            norm = square_rows_(rows)
+            rhs, slot_energy = tangent_ring_rhs(rows, energy_weight)
             if energy is not None:
-                energy[b0:b1, run] = (norm[..., 1:].square().sum(-1) * energy_weight).sum(0).view(b1 - b0, c)
-            spec, axis = ring_spectrum(rows)  # axis (3, n, H)
+                energy[b0:b1, run] = slot_energy.view(b1 - b0, c)
+            spec, axis = rhs_spectrum(rhs)  # axis (3, n, H)
             if shifts is not None:  # roots stay at the origin
                 shift = shifts[b0:b1].reshape(n, 3)
                 translate_spectrum(spec, shift)
