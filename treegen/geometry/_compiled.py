@@ -40,9 +40,9 @@ def compiled_call(fn: Callable, key: tuple, args: tuple, dynamic: tuple[tuple[in
     except Exception as err:  # compile errors come in many types; any of them means: run eagerly
         _failed.add(key)
         _kernels.pop(key, None)
+        first_line = next(iter(str(err).splitlines()), "")
         warnings.warn(
-            f"treegen: compiled kernels are unavailable ({type(err).__name__}: {str(err).splitlines()[0] if str(err) else ''}); "
-            "running eagerly",
+            f"treegen: compiled kernels are unavailable ({type(err).__name__}: {first_line}); running eagerly",
             RuntimeWarning,
             stacklevel=3,
         )
