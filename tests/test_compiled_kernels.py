@@ -103,8 +103,8 @@ def test_the_switch_takes_a_bool_and_the_environment_sets_it_at_import():
     with pytest.raises(TypeError, match="enabled must be a bool, got str"):
         runtime.use_compiled_kernels("yes")
     assert runtime.compiled_kernels_enabled() is False
+    assert [runtime._env_flag(v) for v in (None, "", " 0 ", "False", "no", "off", "1", "yes", "ON")] == [False] * 6 + [True] * 3
     code = "import treegen.runtime as r; print(r.compiled_kernels_enabled())"
-    for value, want in (("1", "True"), ("0", "False"), ("", "False")):
-        env = dict(os.environ, TREEGEN_COMPILE=value)
-        out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, check=True)
-        assert out.stdout.strip() == want
+    env = dict(os.environ, TREEGEN_COMPILE="1")
+    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == "True"

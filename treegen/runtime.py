@@ -28,7 +28,13 @@ __all__ = [
     "apply_allocator_option",
 ]
 
-_compiled_kernels = os.environ.get("TREEGEN_COMPILE", "").strip().lower() not in ("", "0", "false", "no", "off")
+
+def _env_flag(value: str | None) -> bool:
+    """An environment switch: unset, empty, ``0``, ``false``, ``no`` and ``off`` are off; anything else is on."""
+    return (value or "").strip().lower() not in ("", "0", "false", "no", "off")
+
+
+_compiled_kernels = _env_flag(os.environ.get("TREEGEN_COMPILE"))
 
 _M_TRIM_THRESHOLD = -1
 _M_MMAP_THRESHOLD = -3
