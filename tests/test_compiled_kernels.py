@@ -65,6 +65,17 @@ def test_compiled_rhs_and_energy_equal_the_eager_ones_for_any_number_of_branches
     assert none is None
 
 
+def test_one_branch_runs_eagerly_so_the_kernel_is_not_specialised_to_it(compiled, monkeypatch):
+    monkeypatch.setattr(_compiled, "_kernels", {})
+    rows = _rows(5, 6, 1, 0)
+    runtime.use_compiled_kernels(False)
+    want = tangent_ring_rhs(rows.clone())[0]
+    runtime.use_compiled_kernels(True)
+    torch.testing.assert_close(tangent_ring_rhs(rows.clone())[0], want, rtol=0, atol=0)
+    assert not _compiled._kernels
+    _compiled_rhs(_rows(5, 6, 3, 1), None)  # compiles for n >= 2
+
+
 def test_samples_with_compiled_kernels_equal_the_eager_samples(compiled):
     trees = perturbed_copies(base_tree(), 12, seed=5)
     model = PCAGaussian(n_components=0.95, min_branch_fraction=0.5).fit(trees)  # pruning uses the kernel's energy

@@ -21,11 +21,15 @@ def compiled_call(fn: Callable, key: tuple, args: tuple, dynamic: tuple[tuple[in
     """``torch.compile(fn)(*args)`` where compiled kernels are on; ``None`` where they are off or compiling failed.
 
     ``dynamic`` lists ``(argument, dimension)`` pairs whose size varies
-    between calls, so one compiled kernel serves them all.
+    between calls, so one compiled kernel serves them all; where one of
+    them is 0 or 1 (sizes that torch.compile would specialise on, compiling
+    again for the next size) the caller runs eagerly.
     """
     from .. import runtime
 
     if not runtime.compiled_kernels_enabled() or key in _failed:
+        return None
+    if any(args[arg].shape[dim] < 2 for arg, dim in dynamic):
         return None
     kernel = _kernels.get(key)
     if kernel is None:
