@@ -93,7 +93,7 @@ def use_compiled_kernels(enabled: bool = True) -> None:
 
     With it, :meth:`treegen.PCAGaussian.sample` and ``decode`` square the
     decoded tangent fields and build the normal equations' right-hand side
-    in one compiled kernel instead of eight passes over memory: about 10%
+    in one compiled kernel instead of eight passes over memory: typically 5-10%
     faster on 100-branch trees (``scripts/bench_generation_pca.py``). The
     first call for each grid and dtype in a process compiles for a few
     seconds (it needs a C++ compiler; compiled code is cached on disk by
