@@ -147,6 +147,7 @@ def table(args, train: TreeBatch, source: str, nc) -> None:
         return sorted(times)[len(times) // 2]
 
     with torch.no_grad():
+        treegen.runtime.use_compiled_kernels(False)  # also where TREEGEN_COMPILE is set
         model.sample(min(n, 32), torch.Generator(device=args.device).manual_seed(0))  # warm-up
         eager = median([timed_sample(r) for r in range(args.repeats)])
         treegen.runtime.use_compiled_kernels(True)

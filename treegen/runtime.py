@@ -93,14 +93,16 @@ def use_compiled_kernels(enabled: bool = True) -> None:
 
     With it, :meth:`treegen.PCAGaussian.sample` and ``decode`` square the
     decoded tangent fields and build the normal equations' right-hand side
-    in one compiled kernel instead of eight passes over memory: typically 5-10%
-    faster on 100-branch trees (``scripts/bench_generation_pca.py``). The
-    first call for each grid and dtype in a process compiles for a few
-    seconds (it needs a C++ compiler; compiled code is cached on disk by
-    torch), so it pays off for jobs of thousands of trees. Where compiling
-    fails, treegen warns once and stays eager. Results equal the eager ones
-    to rounding. Off by default; ``TREEGEN_COMPILE=1`` in the environment
-    turns it on at import.
+    in one compiled kernel instead of eight elementwise passes over memory
+    (four more with ``min_branch_fraction``): typically 5-10% faster on
+    100-branch trees (``scripts/bench_generation_pca.py``). The first call
+    for each grid, dtype and device in a process compiles for a few seconds
+    (on the CPU it needs a C++ compiler, on CUDA Triton; compiled code is
+    cached on disk by torch), so it pays off for jobs of thousands of trees.
+    Where compiling fails, treegen warns once and stays eager. Results equal
+    the eager ones to rounding. Off by default; ``TREEGEN_COMPILE`` in the
+    environment turns it on at import for any value but empty, ``0``,
+    ``false``, ``no`` or ``off``.
     """
     if not isinstance(enabled, bool):
         raise TypeError(f"enabled must be a bool, got {type(enabled).__name__}")

@@ -2,19 +2,39 @@
 
 A kernel is compiled once per key (grid, dtype, device, variant) the first
 time :func:`treegen.runtime.use_compiled_kernels` is on; a failure to
-compile (no C++ compiler, an unsupported backend) is reported once and the
-caller runs its eager code from then on.
+compile (no C++ compiler on the CPU, no Triton on CUDA) is reported once and
+the caller runs its eager code for that key from then on.
 """
 
 from __future__ import annotations
 
+import threading
+import types
 import warnings
 from typing import Callable
 
 import torch
 
 _kernels: dict[tuple, Callable] = {}
+_warm: set[tuple] = set()  # keys whose first call (the compile) has run
 _failed: set[tuple] = set()
+_first_calls = threading.Lock()  # one compile per key, and inductor's settings are global
+
+
+def _own_code(fn: Callable, key: tuple) -> Callable:
+    """A copy of ``fn`` with a code object of its own.
+
+    torch.compile keeps its graphs, and its limit of recompiles, per code
+    object: without a copy every key would share ``fn``'s few slots.
+    """
+    code = fn.__code__.replace(co_name=f"{fn.__name__}_{abs(hash(key)):x}")
+    return types.FunctionType(code, fn.__globals__, code.co_name, fn.__defaults__, fn.__closure__)
+
+
+def _root_cause(err: BaseException) -> BaseException:
+    while err.__cause__ is not None:
+        err = err.__cause__
+    return err
 
 
 def compiled_call(fn: Callable, key: tuple, args: tuple, dynamic: tuple[tuple[int, int], ...] = ()):
@@ -23,7 +43,9 @@ def compiled_call(fn: Callable, key: tuple, args: tuple, dynamic: tuple[tuple[in
     ``dynamic`` lists ``(argument, dimension)`` pairs whose size varies
     between calls, so one compiled kernel serves them all; where one of
     them is 0 or 1 (sizes that torch.compile would specialise on, compiling
-    again for the next size) the caller runs eagerly.
+    again for the next size) the caller runs eagerly. The caller checks its
+    arguments first: any error from compiling or running the kernel is
+    taken as "cannot compile here".
     """
     from .. import runtime
 
@@ -31,23 +53,33 @@ def compiled_call(fn: Callable, key: tuple, args: tuple, dynamic: tuple[tuple[in
         return None
     if any(args[arg].shape[dim] < 2 for arg, dim in dynamic):
         return None
-    kernel = _kernels.get(key)
-    if kernel is None:
-        kernel = _kernels[key] = torch.compile(fn, dynamic=False, fullgraph=True)
-    for arg, dim in dynamic:
-        torch._dynamo.mark_dynamic(args[arg], dim)
-    try:
-        from torch._inductor import config
+    if key in _warm:
+        for arg, dim in dynamic:
+            torch._dynamo.mark_dynamic(args[arg], dim)
+        return _kernels[key](*args)
+    with _first_calls:
+        if key in _failed:
+            return None
+        try:
+            from torch._inductor import config
 
-        with config.patch(compile_threads=1):  # no pool of compile workers for one small kernel
-            return kernel(*args)
-    except Exception as err:  # compile errors come in many types; any of them means: run eagerly
-        _failed.add(key)
-        _kernels.pop(key, None)
-        first_line = next(iter(str(err).splitlines()), "")
-        warnings.warn(
-            f"treegen: compiled kernels are unavailable ({type(err).__name__}: {first_line}); running eagerly",
-            RuntimeWarning,
-            stacklevel=3,
-        )
-        return None
+            kernel = _kernels.get(key)
+            if kernel is None:
+                kernel = _kernels[key] = torch.compile(_own_code(fn, key), dynamic=False, fullgraph=True)
+            for arg, dim in dynamic:
+                torch._dynamo.mark_dynamic(args[arg], dim)
+            with config.patch(compile_threads=1):  # no pool of compile workers for one small kernel
+                out = kernel(*args)
+        except Exception as err:  # compile errors come in many types; any of them means: run eagerly
+            _failed.add(key)
+            _kernels.pop(key, None)
+            cause = _root_cause(err)
+            first_line = next(iter(str(cause).splitlines()), "")
+            warnings.warn(
+                f"treegen: compiled kernels are unavailable ({type(cause).__name__}: {first_line}); running eagerly",
+                RuntimeWarning,
+                stacklevel=3,
+            )
+            return None
+        _warm.add(key)
+        return out

@@ -398,8 +398,9 @@ def _check_rows(rows: torch.Tensor) -> tuple[int, int]:
     R, three, n, W1 = rows.shape if rows.dim() == 4 else (0, 0, 0, 0)
     H, W = (R + 1) // 2, W1 - 1
     if three != 3 or R != 2 * H - 1 or H < 2 or W < 1 or not rows.is_contiguous():
+        layout = "" if rows.is_contiguous() else " (not contiguous)"
         raise ValueError(
-            f"rows must be a contiguous (2H-1, 3, n, W+1) tensor with H >= 2, got {tuple(rows.shape)}"
+            f"rows must be a contiguous (2H-1, 3, n, W+1) tensor with H >= 2 and W >= 1, got {tuple(rows.shape)}{layout}"
         )
     return H, W
 
@@ -417,6 +418,12 @@ def ring_rhs(rows: torch.Tensor) -> torch.Tensor:
     rhs[1:].add_(a)
     rhs[:-1].sub_(a)
     return rhs
+
+
+def _rhs_kernel_key(rows: torch.Tensor, with_energy: bool) -> tuple:
+    """The compiled kernel of :func:`tangent_ring_rhs` that serves ``rows``: one per grid, dtype, device and variant."""
+    R, _, _, W1 = rows.shape
+    return ("tangent_ring_rhs", (R + 1) // 2, W1 - 1, rows.dtype, rows.device.type, with_energy)
 
 
 def _tangent_rows_rhs(rows: torch.Tensor, energy_weight: torch.Tensor | None):
@@ -438,13 +445,13 @@ def _tangent_rows_rhs(rows: torch.Tensor, energy_weight: torch.Tensor | None):
 def tangent_ring_rhs(
     rows: torch.Tensor, energy_weight: torch.Tensor | None = None
 ) -> tuple[torch.Tensor, torch.Tensor | None]:
-    """Right-hand side ``(H, 3, n, W)`` from tangent-field rows ``(2H-1, 3, n, W+1)`` (no autograd; may overwrite ``rows``).
+    """Right-hand side ``(H, 3, n, W)`` from tangent-field rows ``(2H-1, 3, n, W+1)`` (no autograd; overwrites ``rows``).
 
     The rows are tangent fields times ``ring_row_scale``: squared
     (:func:`square_rows_`) they are the scaled differences of
     :func:`ring_spectrum`. With :func:`treegen.runtime.use_compiled_kernels`
-    on, squaring and differences run as one compiled kernel and ``rows``
-    is left as it is; otherwise eagerly, squaring ``rows`` in place.
+    on, squaring and differences run as one compiled kernel; otherwise
+    eagerly, squaring ``rows`` in place.
 
     Returns:
         ``(rhs, energy)``: ``energy (n,)`` is each branch's
@@ -452,12 +459,16 @@ def tangent_ring_rhs(
         ``1 .. W`` when ``energy_weight (2H-1,)`` is given, else ``None``.
     """
     H, W = _check_rows(rows)
-    out = compiled_call(
-        _tangent_rows_rhs,
-        ("tangent_ring_rhs", H, W, rows.dtype, rows.device.type, energy_weight is not None),
-        (rows, energy_weight),
-        dynamic=((0, 2),),
-    )
+    if torch.is_grad_enabled() and rows.requires_grad:
+        raise ValueError("rows must not require grad: tangent_ring_rhs works without autograd (use surface_from_tangent)")
+    if energy_weight is not None and (
+        energy_weight.shape != (2 * H - 1,) or energy_weight.dtype != rows.dtype or energy_weight.device != rows.device
+    ):
+        raise ValueError(
+            f"energy_weight must be a ({2 * H - 1},) tensor of the rows' dtype {rows.dtype} on {rows.device}, "
+            f"got {tuple(energy_weight.shape)} {energy_weight.dtype} on {energy_weight.device}"
+        )
+    out = compiled_call(_tangent_rows_rhs, _rhs_kernel_key(rows, energy_weight is not None), (rows, energy_weight), dynamic=((0, 2),))
     if out is not None:
         return out
     norm = square_rows_(rows)
@@ -467,7 +478,9 @@ def tangent_ring_rhs(
 
 def rhs_spectrum(rhs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """Spectra and axes of branches from the right-hand side ``(H, 3, n, W)`` of :func:`ring_rhs`; see :func:`ring_spectrum`."""
-    H, three, n, W = rhs.shape
+    H, three, n, W = rhs.shape if rhs.dim() == 4 else (0, 0, 0, 0)
+    if three != 3 or H < 2 or W < 1:
+        raise ValueError(f"rhs must be an (H, 3, n, W) tensor with H >= 2 and W >= 1, got {tuple(rhs.shape)}")
     m = _ring_solver(H, W, rhs.dtype, rhs.device)
     freq = torch.mm(m["Ut"], rhs.reshape(-1, W).t())  # (W, H*3*n): one ring transform per row
     spec = torch.bmm(freq.view(W, H, 3 * n).transpose(1, 2), m["invT"])  # (W, 3*n, H)
