@@ -445,7 +445,7 @@ def _tangent_rows_rhs(rows: torch.Tensor, energy_weight: torch.Tensor | None):
 def tangent_ring_rhs(
     rows: torch.Tensor, energy_weight: torch.Tensor | None = None
 ) -> tuple[torch.Tensor, torch.Tensor | None]:
-    """Right-hand side ``(H, 3, n, W)`` from tangent-field rows ``(2H-1, 3, n, W+1)`` (no autograd; overwrites ``rows``).
+    """Right-hand side ``(H, 3, n, W)`` from tangent-field rows ``(2H-1, 3, n, W+1)`` (no autograd; ``rows`` may be overwritten).
 
     The rows are tangent fields times ``ring_row_scale``: squared
     (:func:`square_rows_`) they are the scaled differences of
@@ -468,7 +468,8 @@ def tangent_ring_rhs(
             f"energy_weight must be a ({2 * H - 1},) tensor of the rows' dtype {rows.dtype} on {rows.device}, "
             f"got {tuple(energy_weight.shape)} {energy_weight.dtype} on {energy_weight.device}"
         )
-    out = compiled_call(_tangent_rows_rhs, _rhs_kernel_key(rows, energy_weight is not None), (rows, energy_weight), dynamic=((0, 2),))
+    key = _rhs_kernel_key(rows, energy_weight is not None)
+    out = compiled_call(_tangent_rows_rhs, key, (rows, energy_weight), dynamic=((0, 2),))  # n varies
     if out is not None:
         return out
     norm = square_rows_(rows)
