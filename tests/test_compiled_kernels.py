@@ -59,7 +59,7 @@ def _compiled_rhs(rows, weight):
     fallbacks = [str(w.message) for w in caught if UNAVAILABLE in str(w.message)]
     assert not fallbacks, fallbacks
     key = _rhs_kernel_key(rows, weight is not None)
-    assert key in _compiled._warm and key not in _compiled._failed
+    assert key in _compiled._kernels and key not in _compiled._failed
     return out
 
 
@@ -88,7 +88,6 @@ def test_compiled_rhs_and_energy_equal_the_eager_ones_with_one_kernel_for_any_nu
 
 def test_one_branch_runs_eagerly_so_the_kernel_is_not_specialised_to_it(compiled, monkeypatch):
     monkeypatch.setattr(_compiled, "_kernels", {})
-    monkeypatch.setattr(_compiled, "_warm", set())
     rows = _rows(5, 6, 1, 0)
     torch.testing.assert_close(tangent_ring_rhs(rows.clone())[0], _eager_rhs(rows)[0], rtol=0, atol=0)
     assert not _compiled._kernels
@@ -100,7 +99,6 @@ def test_every_grid_gets_its_own_kernel_whatever_torch_compiles_per_function(com
     config = torch._dynamo.config
     limit = "recompile_limit" if hasattr(config, "recompile_limit") else "cache_size_limit"  # renamed in torch 2.6
     monkeypatch.setattr(_compiled, "_kernels", {})
-    monkeypatch.setattr(_compiled, "_warm", set())
     with config.patch(**{limit: 1}):
         for grid in ((3, 4), (4, 3)):
             rows = _rows(*grid, 5, 0)
@@ -113,7 +111,6 @@ def test_threads_that_meet_a_kernel_first_compile_it_once(compiled, monkeypatch)
     from torch._dynamo.utils import counters
 
     monkeypatch.setattr(_compiled, "_kernels", {})
-    monkeypatch.setattr(_compiled, "_warm", set())
     rows = [_rows(6, 5, 4, seed) for seed in range(4)]
     out = [None] * 4
     graphs = counters["stats"]["unique_graphs"]
@@ -137,7 +134,7 @@ def test_samples_with_compiled_kernels_equal_the_eager_samples(compiled):
     got = model.sample(40, torch.Generator().manual_seed(1))
     H, W = trees.grid_size
     key = _rhs_kernel_key(torch.empty(2 * H - 1, 3, 1, W + 1, dtype=torch.float64), True)
-    assert key in _compiled._warm and key not in _compiled._failed  # the compiled kernel ran
+    assert key in _compiled._kernels and key not in _compiled._failed  # the compiled kernel ran
     runtime.use_compiled_kernels(False)
     want = model.sample(40, torch.Generator().manual_seed(1))
     assert torch.equal(got.mask, want.mask) and not bool(want.mask.all())
@@ -164,8 +161,8 @@ def test_a_kernel_that_does_not_compile_warns_once_with_its_cause_and_runs_eager
         return kernel
 
     monkeypatch.setattr(torch, "compile", no_compiler)
-    for name, value in (("_kernels", {}), ("_warm", set()), ("_failed", set())):
-        monkeypatch.setattr(_compiled, name, value)
+    monkeypatch.setattr(_compiled, "_kernels", {})
+    monkeypatch.setattr(_compiled, "_failed", set())
     rows = _rows(5, 6, 4, 0)
     want = _eager_rhs(rows)[0]
     with pytest.warns(RuntimeWarning, match=r"compiled kernels are unavailable \(OSError: no C\+\+ compiler found\); running eagerly"):

@@ -15,8 +15,7 @@ from typing import Callable
 
 import torch
 
-_kernels: dict[tuple, Callable] = {}
-_warm: set[tuple] = set()  # keys whose first call (the compile) has run
+_kernels: dict[tuple, Callable] = {}  # keys whose first call (the compile) has run
 _failed: set[tuple] = set()
 _first_calls = threading.Lock()  # one compile per key, and inductor's settings are global
 
@@ -53,33 +52,36 @@ def compiled_call(fn: Callable, key: tuple, args: tuple, dynamic: tuple[tuple[in
         return None
     if any(args[arg].shape[dim] < 2 for arg, dim in dynamic):
         return None
-    if key in _warm:
-        for arg, dim in dynamic:
-            torch._dynamo.mark_dynamic(args[arg], dim)
-        return _kernels[key](*args)
+    kernel = _kernels.get(key)
+    if kernel is not None:
+        return _run(kernel, args, dynamic)
     with _first_calls:
-        if key in _failed:
+        if key in _failed:  # another thread failed to compile it meanwhile
             return None
-        try:
-            from torch._inductor import config
+        kernel = _kernels.get(key)
+        if kernel is None:
+            try:
+                from torch._inductor import config
 
-            kernel = _kernels.get(key)
-            if kernel is None:
-                kernel = _kernels[key] = torch.compile(_own_code(fn, key), dynamic=False, fullgraph=True)
-            for arg, dim in dynamic:
-                torch._dynamo.mark_dynamic(args[arg], dim)
-            with config.patch(compile_threads=1):  # no pool of compile workers for one small kernel
-                out = kernel(*args)
-        except Exception as err:  # compile errors come in many types; any of them means: run eagerly
-            _failed.add(key)
-            _kernels.pop(key, None)
-            cause = _root_cause(err)
-            first_line = next(iter(str(cause).splitlines()), "")
-            warnings.warn(
-                f"treegen: compiled kernels are unavailable ({type(cause).__name__}: {first_line}); running eagerly",
-                RuntimeWarning,
-                stacklevel=3,
-            )
-            return None
-        _warm.add(key)
-        return out
+                kernel = torch.compile(_own_code(fn, key), dynamic=False, fullgraph=True)
+                with config.patch(compile_threads=1):  # no pool of compile workers for one small kernel
+                    out = _run(kernel, args, dynamic)
+            except Exception as err:  # compile errors come in many types; any of them means: run eagerly
+                _failed.add(key)
+                cause = _root_cause(err)
+                first_line = next(iter(str(cause).splitlines()), "")
+                warnings.warn(
+                    f"treegen: compiled kernels are unavailable ({type(cause).__name__}: {first_line}); running eagerly",
+                    RuntimeWarning,
+                    stacklevel=3,
+                )
+                return None
+            _kernels[key] = kernel
+            return out
+    return _run(kernel, args, dynamic)
+
+
+def _run(kernel: Callable, args: tuple, dynamic: tuple[tuple[int, int], ...]):
+    for arg, dim in dynamic:
+        torch._dynamo.mark_dynamic(args[arg], dim)
+    return kernel(*args)
