@@ -20,6 +20,7 @@ import torch
 
 from ..geometry import interpolate_axis, u_edge_weights, v_edge_weights
 from ..geometry._cache import tensor_cache
+from ..geometry._native import native_ring_inverse
 from ..geometry.tangent import ring_row_scale, rhs_spectrum, spectrum_to_surface, tangent_ring_rhs, translate_spectrum
 from ..structures import TreeBatch, branch_depth
 from .features import Layout
@@ -110,15 +111,12 @@ def decode_trees(
     energy = torch.zeros((B, N), dtype=dt, device=dev) if prune is not None else None
     # the mean as a last component with coordinate 1: one product, no broadcast copy of the mean
     z1 = torch.cat([z, z.new_ones(B, 1)], 1)
+    native = native_ring_inverse(H, W, dt, dev)
     bt = max(1, min(B, TREES_PER_BLOCK))
     for chunk in _slot_chunks(layout, SLOTS_PER_CHUNK) if B else []:
         c = chunk.shape[0]
         slots = chunk.to(dev)[:, None]
         cols = torch.cat([cols_u + slots * ((H - 1) * W * 3), cols_v + nu + slots * (H * W * 3)])
-        cols = cols.flatten()  # (R, 3, c, W+1): ring-major, then coordinate, slot, point
-        comp = z.new_empty((R * 3, k + 1, c * (W + 1)))
-        torch.mul(components[:, cols].view(k, R * 3, -1).transpose(0, 1), scale, out=comp[:, :k])
-        torch.mul(mean[cols].view(R * 3, -1), scale[:, 0], out=comp[:, k])
         first, last = int(chunk[0]), int(chunk[-1])
         run = slice(first, last + 1) if last - first + 1 == c else chunk.to(dev)  # a view when contiguous
         par = parent[run]
@@ -126,6 +124,22 @@ def decode_trees(
         shifts = None  # where every tree's branches of this chunk go: (B, c, 3), parents are placed
         if bool(placed.any()):
             shifts = interpolate_axis(axes[:, par.clamp(min=0)], s[:, run]) * placed[:, None].to(dt)
+        if native is not None:  # branches outermost: one product per block, then one kernel call
+            cols = cols.permute(2, 0, 1, 3).flatten()  # (c, R, 3, W+1)
+            comp = z.new_empty((k + 1, c, R * 3, W + 1))
+            torch.mul(components[:, cols].view(k, c, R * 3, W + 1), scale[:, 0], out=comp[:k])
+            torch.mul(mean[cols].view(c, R * 3, W + 1), scale[:, 0], out=comp[k])
+            comp = comp.view(k + 1, -1)
+            for b0 in range(0, B, bt):
+                b1 = min(B, b0 + bt)
+                rows = torch.mm(z1[b0:b1], comp).view(b1 - b0, c, R, 3, W + 1)
+                shift = None if shifts is None else shifts[b0:b1]
+                native(rows, chunk, points, axes, slice(b0, b1), shift, energy_weight, energy)
+            continue
+        cols = cols.flatten()  # (R, 3, c, W+1): ring-major, then coordinate, slot, point
+        comp = z.new_empty((R * 3, k + 1, c * (W + 1)))
+        torch.mul(components[:, cols].view(k, R * 3, -1).transpose(0, 1), scale, out=comp[:, :k])
+        torch.mul(mean[cols].view(R * 3, -1), scale[:, 0], out=comp[:, k])
         for b0 in range(0, B, bt):
             b1 = min(B, b0 + bt)
             n = (b1 - b0) * c  # branches: trees outer, slots inner

@@ -1,0 +1,163 @@
+"""The native sampling kernel (``treegen/geometry/_ring_inverse.c``): the torch path's trees, a cache, and a fallback."""
+
+from __future__ import annotations
+
+import warnings
+
+import pytest
+import torch
+
+from test_pca import base_tree, perturbed_copies
+from treegen import runtime
+from treegen.geometry import _native
+from treegen.models import PCAGaussian
+from treegen.stats.decoding import decode_trees
+from treegen.stats.features import Layout, feature_dim
+
+UNAVAILABLE = "native sampling kernel is unavailable"
+
+
+@pytest.fixture(scope="module")
+def cache(tmp_path_factory):
+    """One cache folder for the module: each grid is built once."""
+    folder = tmp_path_factory.mktemp("kernels")
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setenv("TREEGEN_CACHE_DIR", str(folder))
+        mp.setattr(_native, "_libraries", {})
+        yield folder
+
+
+@pytest.fixture
+def native(cache):
+    """Compiled kernels on; skip where this machine has no C compiler at all (elsewhere a fallback is a bug)."""
+    if _native._compiler() is None:
+        pytest.skip("no C compiler on this machine")
+    before = runtime.compiled_kernels_enabled()
+    runtime.use_compiled_kernels(True)
+    try:
+        yield cache
+    finally:
+        runtime.use_compiled_kernels(before)
+
+
+def _decode(on: bool, *args, **kwargs):
+    runtime.use_compiled_kernels(on)
+    try:
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always")
+            trees = decode_trees(*args, **kwargs)
+    finally:
+        runtime.use_compiled_kernels(True)
+    fallbacks = [str(w.message) for w in caught if UNAVAILABLE in str(w.message)]
+    assert not fallbacks, fallbacks
+    return trees
+
+
+def _random_model(parent, grid, k, seed):
+    """Mean and components of a random model in ``parent``'s layout, float32 (values like tangent fields)."""
+    g = torch.Generator().manual_seed(seed)
+    N = len(parent)
+    H, W = grid
+    D = feature_dim(N, H, W)
+    mean = torch.randn(D, generator=g) * 0.5 + 0.3
+    mean[-N:] = torch.rand(N, generator=g)  # s, with lambda_p = 1
+    components = torch.randn(k, D, generator=g) * 0.1
+    layout = Layout(torch.tensor(parent), torch.ones(N, dtype=torch.bool), grid)
+    return mean, components, layout
+
+
+# W = 32: whole vectors; W = 12 and 20: a padded last vector; H = 5: a product with a partial row block
+@pytest.mark.parametrize("grid", [(8, 32), (5, 12), (7, 20)])
+def test_native_trees_equal_the_torch_path_with_placement_pruning_and_slots_out_of_order(native, grid):
+    # depth 0, 1, 2, 1, 2, 1: the slots of one depth are not contiguous, so chunks gather their slots
+    parent = [-1, 0, 1, 0, 3, 0]
+    mean, components, layout = _random_model(parent, grid, k=5, seed=sum(grid))
+    z = torch.randn(37, 5, generator=torch.Generator().manual_seed(1))
+
+    def prune(energy):  # keep branches of below-median energy, roots always: the energies must agree
+        return (energy < energy.median()) | (layout.parent < 0)
+
+    for kwargs in ({}, {"prune": prune}):
+        got = _decode(True, z, mean, components, layout, 1.0, **kwargs)
+        want = _decode(False, z, mean, components, layout, 1.0, **kwargs)
+        assert torch.equal(got.mask, want.mask)
+        scale = float(want.points.abs().max())
+        torch.testing.assert_close(got.points, want.points, rtol=0, atol=2e-6 * scale)
+        torch.testing.assert_close(got.s, want.s, rtol=0, atol=0)
+    assert {p.name.split("_")[2] for p in native.glob("*.so")} >= {f"{grid[0]}x{grid[1]}"}
+
+
+def test_native_samples_equal_the_torch_path_and_do_not_depend_on_the_number_of_threads(native):
+    trees = perturbed_copies(base_tree(dtype=torch.float32, grid=(6, 16)), 16, seed=3)
+    model = PCAGaussian(n_components=0.95, min_branch_fraction=0.3).fit(trees)
+    got = model.sample(64, torch.Generator().manual_seed(2))
+    runtime.use_compiled_kernels(False)
+    want = model.sample(64, torch.Generator().manual_seed(2))
+    runtime.use_compiled_kernels(True)
+    assert torch.equal(got.mask, want.mask) and not bool(want.mask.all())
+    torch.testing.assert_close(got.points, want.points, rtol=0, atol=2e-6 * float(want.points.abs().max()))
+    with runtime.torch_threads(1):
+        one = model.sample(64, torch.Generator().manual_seed(2))
+    assert torch.equal(one.points, got.points)  # each branch is computed alone, whatever thread runs it
+
+
+def test_float64_and_a_switch_that_is_off_use_the_torch_path(native):
+    assert _native.native_ring_inverse(8, 8, torch.float64, torch.device("cpu")) is None
+    assert _native.native_ring_inverse(8, 8, torch.float32, torch.device("cpu")) is not None
+    runtime.use_compiled_kernels(False)
+    assert _native.native_ring_inverse(8, 8, torch.float32, torch.device("cpu")) is None
+
+
+def test_a_built_kernel_is_loaded_from_the_cache_without_compiling(native, monkeypatch):
+    path = _native._build(4, 16)
+    assert path.exists() and not list(native.glob("*.tmp"))
+    real_run = _native.subprocess.run
+
+    def version_only(cmd, **kwargs):
+        if "--version" not in cmd:
+            raise RuntimeError("no compile expected")
+        return real_run(cmd, **kwargs)
+
+    monkeypatch.setattr(_native.subprocess, "run", version_only)
+    with pytest.raises(RuntimeError, match="no compile expected"):
+        _native._build(4, 17)  # a new grid compiles
+    assert _native._build(4, 16) == path  # a built one does not
+    assert not list(native.glob("*.tmp"))
+
+
+def test_without_a_compiler_treegen_warns_once_and_samples_on_the_torch_path(native, monkeypatch, tmp_path):
+    monkeypatch.setenv("CC", str(tmp_path / "no-such-cc"))
+    monkeypatch.setenv("TREEGEN_CACHE_DIR", str(tmp_path / "empty"))
+    monkeypatch.setattr(_native, "_libraries", {})
+    parent = [-1, 0, 0]
+    mean, components, layout = _random_model(parent, (5, 12), k=3, seed=0)
+    z = torch.randn(9, 3, generator=torch.Generator().manual_seed(0))
+    runtime.use_compiled_kernels(False)
+    want = decode_trees(z, mean, components, layout, 1.0)
+    runtime.use_compiled_kernels(True)
+    with pytest.warns(RuntimeWarning, match=r"native sampling kernel is unavailable \(FileNotFoundError: .*no-such-cc"):
+        got = decode_trees(z, mean, components, layout, 1.0)
+    torch.testing.assert_close(got.points, want.points, rtol=0, atol=1e-5)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # the failure is remembered: no second warning
+        decode_trees(z, mean, components, layout, 1.0)
+    assert not list((tmp_path / "empty").glob("*"))  # nothing half-built is left
+
+
+def test_the_kernel_refuses_operands_it_would_write_past(native):
+    H, W = 5, 12
+    invert = _native.native_ring_inverse(H, W, torch.float32, torch.device("cpu"))
+    rows = torch.zeros(3, 2, 2 * H - 1, 3, W + 1)
+    points, axes = torch.zeros(4, 6, H, W, 3), torch.zeros(4, 6, H, 3)
+    slots = torch.tensor([1, 2])
+    invert(rows, slots, points, axes, slice(1, 4), None, None, None)  # fits
+    with pytest.raises(ValueError, match=r"rows must be a contiguous \(3, 2, 9, 3, 13\) torch.float32 CPU tensor, got \(3, 2, 9, 3, 13\) torch.float64"):
+        invert(rows.double(), slots, points, axes, slice(1, 4), None, None, None)
+    with pytest.raises(ValueError, match=r"trees must be a slice of 3 trees within 0 .. 4, got slice\(2, 5, None\)"):
+        invert(rows, slots, points, axes, slice(2, 5), None, None, None)
+    with pytest.raises(ValueError, match=r"slots must lie in \[0, 6\), got \[1, 6\]"):
+        invert(rows, torch.tensor([1, 6]), points, axes, slice(1, 4), None, None, None)
+    with pytest.raises(ValueError, match=r"axes must be a contiguous \(4, 6, 5, 3\) .* \(not contiguous\)"):
+        invert(rows, slots, points, axes.transpose(0, 1).contiguous().transpose(0, 1), slice(1, 4), None, None, None)
+    with pytest.raises(ValueError, match="energy_weight and energy must be given together"):
+        invert(rows, slots, points, axes, slice(1, 4), None, torch.ones(2 * H - 1), None)

@@ -1,0 +1,235 @@
+"""The sampler's inversion as a native kernel, built on first use with the system's C compiler.
+
+With :func:`treegen.runtime.use_compiled_kernels` on, float32 trees on the
+CPU are inverted by ``_ring_inverse.c``: one branch at a time in cache,
+where the eager and ``torch.compile`` paths pass each block of branches
+through memory a dozen times. The library is built once per grid and CPU
+(``cc -O3 -march=native``, OpenMP when the compiler has it) into a cache
+folder, ``TREEGEN_CACHE_DIR`` or ``~/.cache/treegen``, written atomically,
+and loaded with ``ctypes``; later processes load it at once. Where no
+compiler works, treegen warns once and the caller runs its other path.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import hashlib
+import os
+import platform
+import shutil
+import subprocess
+import tempfile
+import threading
+import warnings
+from pathlib import Path
+
+import torch
+
+from ._cache import tensor_cache
+from .grid import grid_steps
+
+_SOURCE = Path(__file__).with_name("_ring_inverse.c")
+_libraries: dict[tuple[int, int], ctypes.CDLL | None] = {}
+_building = threading.Lock()
+
+_P, _I = ctypes.c_void_p, ctypes.c_int64
+_ARGTYPES = [_P, _I, _I, _I, _I, _I, _P, _P, _P, _P, _P, ctypes.c_float, _P, _P, _I, _I, _P, _I, _I, _P, _P, _P, _I, ctypes.c_int]
+
+
+def cache_dir() -> Path:
+    """Where built kernels are kept: ``TREEGEN_CACHE_DIR``, else ``$XDG_CACHE_HOME/treegen`` or ``~/.cache/treegen``."""
+    env = os.environ.get("TREEGEN_CACHE_DIR")
+    if env:
+        return Path(env)
+    base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
+    return Path(base) / "treegen"
+
+
+def _cpu_signature() -> str:
+    """The CPU's model and feature flags: a kernel built with ``-march=native`` runs only where they match."""
+    try:
+        with open("/proc/cpuinfo") as f:
+            info = [line for line in f if line.startswith(("model name", "flags", "Features", "CPU part"))]
+        return "".join(sorted(set(info)))
+    except OSError:
+        return platform.processor()
+
+
+def _compiler() -> str | None:
+    cc = os.environ.get("CC")
+    if cc:
+        return cc
+    return next((c for c in ("cc", "gcc", "clang") if shutil.which(c)), None)
+
+
+def _flag_sets() -> list[list[str]]:
+    """Compiler flags, best first: native vector width and OpenMP, then plainer builds."""
+    native = ["-march=native"] + (["-mprefer-vector-width=512"] if platform.machine() in ("x86_64", "AMD64") else [])
+    common = ["-O3", "-fno-math-errno", "-shared", "-fPIC"]
+    return [common + native + ["-fopenmp"], common + native, common]
+
+
+def _build(H: int, W: int) -> Path:
+    """Compile the kernel for an ``H x W`` grid into the cache (atomically); returns the library's path."""
+    cc = _compiler()
+    if cc is None:
+        raise RuntimeError("no C compiler found (set CC)")
+    version = subprocess.run([cc, "--version"], capture_output=True, text=True, timeout=60).stdout
+    source = _SOURCE.read_bytes()
+    key = hashlib.sha256(b"\0".join([source, cc.encode(), version.encode(), _cpu_signature().encode(), f"{H}x{W}".encode()]))
+    folder = cache_dir()
+    path = folder / f"ring_inverse_{H}x{W}_{key.hexdigest()[:16]}.so"
+    if path.exists():
+        return path
+    folder.mkdir(parents=True, exist_ok=True)
+    errors = []
+    for flags in _flag_sets():
+        fd, tmp = tempfile.mkstemp(prefix=path.stem, suffix=".so.tmp", dir=folder)
+        os.close(fd)
+        cmd = [cc, *flags, f"-DGH={H}", f"-DGW={W}", "-o", tmp, str(_SOURCE), "-lm"]
+        try:
+            done = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
+            if done.returncode == 0:
+                os.replace(tmp, path)
+                return path
+        finally:
+            if os.path.exists(tmp):
+                os.unlink(tmp)
+        errors.append(next(iter(done.stderr.strip().splitlines()), f"exit status {done.returncode}"))
+    raise RuntimeError(f"{cc} failed to build the kernel: {errors[-1]}")
+
+
+def _library(H: int, W: int) -> ctypes.CDLL | None:
+    """The loaded kernel for an ``H x W`` grid, built on first use; ``None`` (after one warning) where it cannot be."""
+    key = (H, W)
+    if key in _libraries:
+        return _libraries[key]
+    with _building:
+        if key not in _libraries:
+            try:
+                lib = ctypes.CDLL(str(_build(H, W)))
+                lib.treegen_ring_invert.argtypes = _ARGTYPES
+                lib.treegen_ring_invert.restype = ctypes.c_int
+            except Exception as err:  # no compiler, a failed build, an unloadable library: all mean "not here"
+                lib = None
+                warnings.warn(
+                    f"treegen: the native sampling kernel is unavailable ({type(err).__name__}: {err}); "
+                    "using the torch path",
+                    RuntimeWarning,
+                    stacklevel=4,
+                )
+            _libraries[key] = lib
+    return _libraries[key]
+
+
+@tensor_cache(8)
+def _factors(H: int, W: int) -> dict[str, torch.Tensor]:
+    """The kernel's matrices, float32, rings padded to whole vectors of 16.
+
+    ``fwd (W, WP)`` and ``back (W, WP)``: the orthonormal ring transform
+    ``U`` of :func:`treegen.geometry.tangent._ring_solver` and its inverse;
+    ``lower``, ``pivot_inv``, ``upper (H, WP)``: the LU factors of each
+    frequency's tridiagonal system ``L_u + lam_m C`` (the constant mode with
+    ring 0 pinned, as there); ``u00`` the constant mode's value.
+    """
+    from .tangent import _forward_difference, _fourier_modes, _trapezoid
+
+    f64 = torch.float64
+    du, dv = grid_steps(H, W)
+    lam, U = _fourier_modes(W, dv)
+    Lu = _forward_difference(H, du).T @ _forward_difference(H, du)
+    diag = torch.diagonal(Lu)[:, None] + lam[None, :] * _trapezoid(H)[:, None]  # (H, W)
+    off = torch.diagonal(Lu, 1)[:, None].repeat(1, W)  # (H-1, W): couples rings h and h+1
+    diag[0, 0], off[0, 0] = 1.0, 0.0  # constant mode: ring 0 decoupled, then zeroed
+    pivot = torch.empty(H, W, dtype=f64)
+    lower = torch.zeros(H, W, dtype=f64)
+    pivot[0] = diag[0]
+    for h in range(1, H):  # Thomas elimination, once per grid
+        lower[h] = off[h - 1] / pivot[h - 1]
+        pivot[h] = diag[h] - lower[h] * off[h - 1]
+    pivot_inv = 1.0 / pivot
+    pivot_inv[0, 0] = 0.0
+    upper = torch.zeros(H, W, dtype=f64)
+    upper[:-1] = off
+    WP = -(-W // 16) * 16
+
+    def padded(x: torch.Tensor) -> torch.Tensor:
+        return torch.nn.functional.pad(x, (0, WP - W)).to(torch.float32).contiguous()
+
+    mats = {"fwd": padded(U), "back": padded(U.T), "lower": padded(lower), "pivot_inv": padded(pivot_inv), "upper": padded(upper)}
+    mats["u00"] = U[0, 0]
+    return mats
+
+
+def native_ring_inverse(H: int, W: int, dtype: torch.dtype, device: torch.device):
+    """The native inversion for this grid, dtype and device, or ``None`` where the caller must use its torch path.
+
+    Returns a function ``invert(rows, slots, points, axes, trees, shift, energy_weight, energy)``:
+
+    - ``rows (T, c, 2H-1, 3, W+1)`` float32, contiguous: the ring-major rows of
+      :func:`treegen.geometry.tangent.tangent_ring_rhs` with the branches
+      outermost (``T`` trees, ``c`` slots);
+    - ``slots (c,) int64``: the output slot of each;
+    - ``points (B, N, H, W, 3)`` and ``axes (B, N, H, 3)``, contiguous,
+      written at trees ``trees.start .. trees.stop - 1`` (``T`` of them);
+    - ``shift (T, c, 3)`` or ``None``: where each branch moves;
+    - ``energy_weight (2H-1,)`` and ``energy (B, N)`` or ``None``: each
+      branch's weighted tangent energy, as ``tangent_ring_rhs`` gives it.
+    """
+    from .. import runtime
+
+    if not runtime.compiled_kernels_enabled() or dtype != torch.float32 or torch.device(device).type != "cpu":
+        return None
+    lib = _library(H, W)
+    if lib is None:
+        return None
+    m = _factors(H, W)
+    kernel = lib.treegen_ring_invert
+
+    def invert(rows, slots, points, axes, trees: slice, shift, energy_weight, energy) -> None:
+        T, c = rows.shape[:2]
+        N = points.shape[1]
+        _check_operands(H, W, rows, slots, points, axes, trees, shift, energy_weight, energy)
+        if shift is not None:
+            shift = shift.contiguous()
+        n_threads = torch.get_num_threads() if T * c >= 32 else 1
+        status = kernel(
+            rows.data_ptr(), T, c, rows.stride(0), rows.stride(1), rows.stride(3),
+            m["fwd"].data_ptr(), m["back"].data_ptr(), m["lower"].data_ptr(), m["pivot_inv"].data_ptr(),
+            m["upper"].data_ptr(), float(m["u00"]), slots.data_ptr(),
+            points[trees].data_ptr(), N * H * W * 3, H * W * 3, axes[trees].data_ptr(), N * H * 3, H * 3,
+            None if shift is None else shift.data_ptr(),
+            None if energy_weight is None else energy_weight.data_ptr(),
+            None if energy is None else energy[trees].data_ptr(), N, n_threads,
+        )  # fmt: skip
+        if status != 0:
+            raise MemoryError("treegen: the native sampling kernel could not allocate its scratch memory")
+
+    return invert
+
+
+def _check_operands(H, W, rows, slots, points, axes, trees, shift, energy_weight, energy) -> None:
+    """The kernel writes through raw pointers: refuse any operand of another shape, dtype or layout."""
+    T, c = rows.shape[:2] if rows.dim() == 5 else (0, 0)
+    B, N = points.shape[:2]
+    want = {
+        "rows": (rows, (T, c, 2 * H - 1, 3, W + 1), torch.float32),
+        "slots": (slots, (c,), torch.int64),
+        "points": (points, (B, N, H, W, 3), torch.float32),
+        "axes": (axes, (B, N, H, 3), torch.float32),
+        "shift": (shift, (T, c, 3), torch.float32),
+        "energy_weight": (energy_weight, (2 * H - 1,), torch.float32),
+        "energy": (energy, (B, N), torch.float32),
+    }
+    for name, (x, shape, dtype) in want.items():
+        if x is None and name in ("shift", "energy_weight", "energy"):
+            continue
+        if x is None or tuple(x.shape) != shape or x.dtype != dtype or x.device.type != "cpu" or not x.is_contiguous():
+            got = "None" if x is None else f"{tuple(x.shape)} {x.dtype} on {x.device}{'' if x.is_contiguous() else ' (not contiguous)'}"
+            raise ValueError(f"{name} must be a contiguous {shape} {dtype} CPU tensor, got {got}")
+    if (energy_weight is None) != (energy is None):
+        raise ValueError("energy_weight and energy must be given together")
+    if not (0 <= trees.start and trees.stop == trees.start + T <= B and trees.step in (None, 1)):
+        raise ValueError(f"trees must be a slice of {T} trees within 0 .. {B}, got {trees}")
+    if c and not (0 <= int(slots.min()) and int(slots.max()) < N):
+        raise ValueError(f"slots must lie in [0, {N}), got {slots.tolist()}")

@@ -1,0 +1,178 @@
+/* The sampler's inversion of decoded tangent-field rows, one branch at a time in cache.
+ *
+ * Built by treegen/geometry/_native.py for one grid: GH rings of GW points.
+ * For every branch it squares the rows (t |t|), forms the right-hand side of
+ * the normal equations, transforms it around the rings, solves one
+ * tridiagonal system per frequency along u, moves the branch into place,
+ * transforms back and writes the surface (GH, GW, 3), its ring centroids
+ * (GH, 3) and, optionally, its tangent energy. It is the same arithmetic as
+ * tangent_ring_rhs + rhs_spectrum + translate_spectrum + spectrum_to_surface,
+ * with the dense per-frequency inverse replaced by its LU factors.
+ */
+#include <math.h>
+#include <stdint.h>
+#include <stdlib.h>
+#include <string.h>
+#ifdef _OPENMP
+#include <omp.h>
+#endif
+
+#define R (2 * GH - 1)       /* rows: GH-1 u-edges, then GH rings */
+#define VL 16                /* floats per vector */
+#define NV ((GW + VL - 1) / VL)
+#define WP (NV * VL)         /* ring length padded to whole vectors */
+#define DW (WP + VL)         /* stride of the squared rows: room to read one vector past the ring */
+#define RB (NV <= 2 ? 8 : (NV <= 4 ? 4 : 2)) /* rows per register block of the products */
+
+typedef float vf __attribute__((vector_size(64)));
+typedef float vfu __attribute__((vector_size(64), aligned(4)));
+
+static inline vf ld(const float *p) { return *(const vfu *)p; }
+static inline void st(float *p, vf v) { *(vfu *)p = v; }
+static inline vf splat(float a) { return (vf){a, a, a, a, a, a, a, a, a, a, a, a, a, a, a, a}; }
+
+/* C[M][WP] = A[M][0..K) (row stride WP) @ B[K][WP] */
+static inline void product(const float *restrict A, const float *restrict B, float *restrict C, int64_t M, int K) {
+    int64_t i = 0;
+    for (; i + RB <= M; i += RB) {
+        vf acc[RB][NV];
+        for (int r = 0; r < RB; ++r)
+            for (int v = 0; v < NV; ++v) acc[r][v] = splat(0.f);
+        for (int k = 0; k < K; ++k) {
+            vf b[NV];
+            for (int v = 0; v < NV; ++v) b[v] = ld(B + k * WP + v * VL);
+            for (int r = 0; r < RB; ++r) {
+                vf a = splat(A[(i + r) * WP + k]);
+                for (int v = 0; v < NV; ++v) acc[r][v] += a * b[v];
+            }
+        }
+        for (int r = 0; r < RB; ++r)
+            for (int v = 0; v < NV; ++v) st(C + (i + r) * WP + v * VL, acc[r][v]);
+    }
+    for (; i < M; ++i) {
+        vf acc[NV];
+        for (int v = 0; v < NV; ++v) acc[v] = splat(0.f);
+        for (int k = 0; k < K; ++k) {
+            vf a = splat(A[i * WP + k]);
+            for (int v = 0; v < NV; ++v) acc[v] += a * ld(B + k * WP + v * VL);
+        }
+        for (int v = 0; v < NV; ++v) st(C + i * WP + v * VL, acc[v]);
+    }
+}
+
+/* Squared rows d (R, 3, DW) of one branch, point p of the ring at d[..][p + 1], d[..][0] = d[..][GW];
+ * returns the weighted tangent energy sum_r weight[r] sum_p |t|^2 (0 without weights). */
+static float square_rows(const float *restrict base, int64_t stride, const float *restrict weight, float *restrict d) {
+    float energy = 0.f;
+    float s2[WP] __attribute__((aligned(64)));
+    for (int r = 0; r < R; ++r) {
+        const float *x = base + (int64_t)(3 * r) * stride + 1, *y = x + stride, *z = y + stride;
+        float *dx = d + (3 * r) * DW, *dy = dx + DW, *dz = dy + DW;
+        for (int p = 0; p < GW; ++p) {
+            s2[p] = x[p] * x[p] + y[p] * y[p] + z[p] * z[p];
+            float norm = sqrtf(s2[p]);
+            dx[p + 1] = x[p] * norm;
+            dy[p + 1] = y[p] * norm;
+            dz[p + 1] = z[p] * norm;
+        }
+        dx[0] = dx[GW];
+        dy[0] = dy[GW];
+        dz[0] = dz[GW];
+        if (weight) {
+            float e = 0.f;
+            for (int p = 0; p < GW; ++p) e += s2[p];
+            energy += weight[r] * e;
+        }
+    }
+    return energy;
+}
+
+/* rows: branch (tree t, slot s) at rows + t * sr_tree + s * sr_slot, (R, 3, GW + 1) with row stride sr_rc.
+ * fwd (GW, WP): the ring transform, fwd[j][m]; back (GW, WP): its inverse, back[m][w].
+ * lower, pivot_inv, upper (GH, WP): LU factors of every frequency's system along u.
+ * Output slot of local slot s: slot_index[s]; points (t, slot) at points + t * sp_tree + slot * sp_slot,
+ * axes at axes + t * sa_tree + slot * sa_slot, energy at energy[t * se_tree + slot] (when weight).
+ * shift (n_trees, n_slots, 3) or NULL. Returns 0, or -1 where scratch memory could not be had. */
+int treegen_ring_invert(const float *restrict rows, int64_t n_trees, int64_t n_slots, int64_t sr_tree,
+                         int64_t sr_slot, int64_t sr_rc, const float *restrict fwd, const float *restrict back,
+                         const float *restrict lower, const float *restrict pivot_inv, const float *restrict upper,
+                         float u00, const int64_t *restrict slot_index, float *restrict points, int64_t sp_tree,
+                         int64_t sp_slot, float *restrict axes, int64_t sa_tree, int64_t sa_slot,
+                         const float *restrict shift, const float *restrict weight, float *restrict energy,
+                         int64_t se_tree, int n_threads) {
+    int64_t n = n_trees * n_slots;
+    if (n_threads < 1) n_threads = 1;
+    /* per thread: d (R*3, DW), then rhs, spec, f (GH*3, WP) each */
+    size_t floats = ((size_t)R * 3 * DW + (size_t)3 * GH * 3 * WP + 15) / 16 * 16;
+    float *scratch = aligned_alloc(64, floats * sizeof(float) * (size_t)n_threads);
+    if (!scratch) return -1;
+    memset(scratch, 0, floats * sizeof(float) * (size_t)n_threads); /* the padding stays zero */
+#pragma omp parallel num_threads(n_threads)
+    {
+#ifdef _OPENMP
+        float *d = scratch + floats * (size_t)omp_get_thread_num();
+#else
+        float *d = scratch;
+#endif
+        float *rhs = d + R * 3 * DW, *spec = rhs + GH * 3 * WP, *f = spec + GH * 3 * WP;
+#pragma omp for schedule(static)
+        for (int64_t i = 0; i < n; ++i) {
+            int64_t tree = i / n_slots, local = i % n_slots, slot = slot_index[local];
+            float e = square_rows(rows + tree * sr_tree + local * sr_slot, sr_rc, weight, d);
+            if (weight) energy[tree * se_tree + slot] = e;
+            /* rhs_(h,c)(j) = b_h(j-1) - b_h(j) + a_(h-1)(j) - a_h(j) */
+            for (int h = 0; h < GH; ++h)
+                for (int c = 0; c < 3; ++c) {
+                    const float *b = d + ((GH - 1 + h) * 3 + c) * DW;
+                    float *o = rhs + (h * 3 + c) * WP;
+                    for (int v = 0; v < NV; ++v) {
+                        int j = v * VL;
+                        vf acc = ld(b + j) - ld(b + j + 1);
+                        if (h >= 1) acc += ld(d + ((h - 1) * 3 + c) * DW + j + 1);
+                        if (h <= GH - 2) acc -= ld(d + (h * 3 + c) * DW + j + 1);
+                        st(o + j, acc);
+                    }
+                }
+            product(rhs, fwd, spec, GH * 3, GW);
+            for (int h = 1; h < GH; ++h)
+                for (int c = 0; c < 3; ++c)
+                    for (int v = 0; v < NV; ++v) {
+                        float *x = spec + (h * 3 + c) * WP + v * VL;
+                        st(x, ld(x) - ld(lower + h * WP + v * VL) * ld(x - 3 * WP));
+                    }
+            for (int c = 0; c < 3; ++c)
+                for (int v = 0; v < NV; ++v) {
+                    float *x = spec + ((GH - 1) * 3 + c) * WP + v * VL;
+                    st(x, ld(x) * ld(pivot_inv + (GH - 1) * WP + v * VL));
+                }
+            for (int h = GH - 2; h >= 0; --h)
+                for (int c = 0; c < 3; ++c)
+                    for (int v = 0; v < NV; ++v) {
+                        float *x = spec + (h * 3 + c) * WP + v * VL;
+                        int m = h * WP + v * VL;
+                        st(x, (ld(x) - ld(upper + m) * ld(x + 3 * WP)) * ld(pivot_inv + m));
+                    }
+            /* the constant mode carries the translation and the ring centroids */
+            float *ax = axes + tree * sa_tree + slot * sa_slot;
+            for (int h = 0; h < GH; ++h)
+                for (int c = 0; c < 3; ++c) {
+                    float *x0 = spec + (h * 3 + c) * WP;
+                    if (shift) x0[0] += shift[i * 3 + c] / u00;
+                    ax[h * 3 + c] = x0[0] * u00;
+                }
+            product(spec, back, f, GH * 3, GW);
+            float *out = points + tree * sp_tree + slot * sp_slot;
+            for (int h = 0; h < GH; ++h) {
+                const float *fx = f + (h * 3) * WP, *fy = fx + WP, *fz = fy + WP;
+                float *q = out + h * GW * 3;
+                for (int w = 0; w < GW; ++w) {
+                    q[3 * w] = fx[w];
+                    q[3 * w + 1] = fy[w];
+                    q[3 * w + 2] = fz[w];
+                }
+            }
+        }
+    }
+    free(scratch);
+    return 0;
+}
