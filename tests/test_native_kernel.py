@@ -161,3 +161,19 @@ def test_the_kernel_refuses_operands_it_would_write_past(native):
         invert(rows, slots, points, axes.transpose(0, 1).contiguous().transpose(0, 1), slice(1, 4), None, None, None)
     with pytest.raises(ValueError, match="energy_weight and energy must be given together"):
         invert(rows, slots, points, axes, slice(1, 4), None, torch.ones(2 * H - 1), None)
+
+
+def test_a_kernel_built_without_openmp_splits_the_trees_over_threads_of_its_own(native, monkeypatch, tmp_path):
+    parent = [-1, 0, 1, 0]
+    mean, components, layout = _random_model(parent, (6, 16), k=4, seed=4)
+    z = torch.randn(23, 4, generator=torch.Generator().manual_seed(3))
+    with runtime.torch_threads(2):
+        want = _decode(True, z, mean, components, layout, 1.0)
+        monkeypatch.setenv("TREEGEN_CACHE_DIR", str(tmp_path))
+        monkeypatch.setattr(_native, "_libraries", {})
+        flag_sets = _native._flag_sets
+        monkeypatch.setattr(_native, "_flag_sets", lambda: [f for f in flag_sets() if "-fopenmp" not in f])
+        lib = _native._library(6, 16)
+        assert lib is not None and lib.treegen_ring_openmp() == 0
+        got = _decode(True, z, mean, components, layout, 1.0)
+    assert torch.equal(got.points, want.points) and torch.equal(got.mask, want.mask)

@@ -184,19 +184,14 @@ def native_ring_inverse(H: int, W: int, dtype: torch.dtype, device: torch.device
     if lib is None:
         return None
     m = _factors(H, W)
-    kernel = lib.treegen_ring_invert
+    mats = [m[name].data_ptr() for name in ("fwd", "back", "lower", "pivot_inv", "upper")]
+    openmp = bool(lib.treegen_ring_openmp())
 
-    def invert(rows, slots, points, axes, trees: slice, shift, energy_weight, energy) -> None:
-        T, c = rows.shape[:2]
+    def run(rows, slots, points, axes, trees, shift, energy_weight, energy, n_threads) -> None:
         N = points.shape[1]
-        _check_operands(H, W, rows, slots, points, axes, trees, shift, energy_weight, energy)
-        if shift is not None:
-            shift = shift.contiguous()
-        n_threads = torch.get_num_threads() if T * c >= 32 else 1
-        status = kernel(
-            rows.data_ptr(), T, c, rows.stride(0), rows.stride(1), rows.stride(3),
-            m["fwd"].data_ptr(), m["back"].data_ptr(), m["lower"].data_ptr(), m["pivot_inv"].data_ptr(),
-            m["upper"].data_ptr(), float(m["u00"]), slots.data_ptr(),
+        status = lib.treegen_ring_invert(
+            rows.data_ptr(), rows.shape[0], rows.shape[1], rows.stride(0), rows.stride(1), rows.stride(3),
+            *mats, float(m["u00"]), slots.data_ptr(),
             points[trees].data_ptr(), N * H * W * 3, H * W * 3, axes[trees].data_ptr(), N * H * 3, H * 3,
             None if shift is None else shift.data_ptr(),
             None if energy_weight is None else energy_weight.data_ptr(),
@@ -205,7 +200,39 @@ def native_ring_inverse(H: int, W: int, dtype: torch.dtype, device: torch.device
         if status != 0:
             raise MemoryError("treegen: the native sampling kernel could not allocate its scratch memory")
 
+    def invert(rows, slots, points, axes, trees: slice, shift, energy_weight, energy) -> None:
+        _check_operands(H, W, rows, slots, points, axes, trees, shift, energy_weight, energy)
+        n_threads = torch.get_num_threads()
+        if openmp or n_threads == 1 or rows.shape[0] < 2:
+            run(rows, slots, points, axes, trees, shift, energy_weight, energy, n_threads)
+            return
+        # built without OpenMP: the trees in parts on threads of our own (ctypes releases the GIL)
+        T = rows.shape[0]
+        bounds = [T * p // n_threads for p in range(n_threads + 1)]
+        parts = [(a, b) for a, b in zip(bounds, bounds[1:]) if b > a]
+
+        def part(a, b):
+            sub = slice(trees.start + a, trees.start + b)
+            run(rows[a:b], slots, points, axes, sub, None if shift is None else shift[a:b], energy_weight, energy, 1)
+
+        futures = [_pool(n_threads).submit(part, a, b) for a, b in parts[1:]]
+        part(*parts[0])
+        for future in futures:
+            future.result()
+
     return invert
+
+
+_workers: list = []
+
+
+def _pool(n_threads: int):
+    """Worker threads for libraries built without OpenMP (one fewer than torch's threads: the caller works too)."""
+    if not _workers or _workers[0]._max_workers < n_threads - 1:
+        from concurrent.futures import ThreadPoolExecutor
+
+        _workers[:] = [ThreadPoolExecutor(max_workers=n_threads - 1, thread_name_prefix="treegen-native")]
+    return _workers[0]
 
 
 def _check_operands(H, W, rows, slots, points, axes, trees, shift, energy_weight, energy) -> None:

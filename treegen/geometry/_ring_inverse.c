@@ -87,91 +87,128 @@ static float square_rows(const float *restrict base, int64_t stride, const float
     return energy;
 }
 
+/* The operands of one call (see treegen_ring_invert). */
+typedef struct {
+    const float *rows;
+    int64_t n_slots, sr_tree, sr_slot, sr_rc;
+    const float *fwd, *back, *lower, *pivot_inv, *upper;
+    float u00;
+    const int64_t *slot_index;
+    float *points;
+    int64_t sp_tree, sp_slot;
+    float *axes;
+    int64_t sa_tree, sa_slot;
+    const float *shift, *weight;
+    float *energy;
+    int64_t se_tree;
+} operands;
+
+/* Floats of one thread's scratch: d (R*3, DW), then rhs, spec, f (GH*3, WP) each; zeroed, so the padding is 0. */
+#define SCRATCH (((size_t)R * 3 * DW + (size_t)3 * GH * 3 * WP + 15) / 16 * 16)
+
+/* Branches begin .. end - 1 (tree-major) of one call. */
+static void invert_branches(const operands *o, int64_t begin, int64_t end, float *restrict d) {
+    float *rhs = d + R * 3 * DW, *spec = rhs + GH * 3 * WP, *f = spec + GH * 3 * WP;
+    for (int64_t i = begin; i < end; ++i) {
+        int64_t tree = i / o->n_slots, local = i % o->n_slots, slot = o->slot_index[local];
+        float e = square_rows(o->rows + tree * o->sr_tree + local * o->sr_slot, o->sr_rc, o->weight, d);
+        if (o->weight) o->energy[tree * o->se_tree + slot] = e;
+        /* rhs_(h,c)(j) = b_h(j-1) - b_h(j) + a_(h-1)(j) - a_h(j) */
+        for (int h = 0; h < GH; ++h)
+            for (int c = 0; c < 3; ++c) {
+                const float *b = d + ((GH - 1 + h) * 3 + c) * DW;
+                float *out = rhs + (h * 3 + c) * WP;
+                for (int v = 0; v < NV; ++v) {
+                    int j = v * VL;
+                    vf acc = ld(b + j) - ld(b + j + 1);
+                    if (h >= 1) acc += ld(d + ((h - 1) * 3 + c) * DW + j + 1);
+                    if (h <= GH - 2) acc -= ld(d + (h * 3 + c) * DW + j + 1);
+                    st(out + j, acc);
+                }
+            }
+        product(rhs, o->fwd, spec, GH * 3, GW);
+        /* every frequency's tridiagonal system along u: forward elimination, back substitution */
+        for (int h = 1; h < GH; ++h)
+            for (int c = 0; c < 3; ++c)
+                for (int v = 0; v < NV; ++v) {
+                    float *x = spec + (h * 3 + c) * WP + v * VL;
+                    st(x, ld(x) - ld(o->lower + h * WP + v * VL) * ld(x - 3 * WP));
+                }
+        for (int c = 0; c < 3; ++c)
+            for (int v = 0; v < NV; ++v) {
+                float *x = spec + ((GH - 1) * 3 + c) * WP + v * VL;
+                st(x, ld(x) * ld(o->pivot_inv + (GH - 1) * WP + v * VL));
+            }
+        for (int h = GH - 2; h >= 0; --h)
+            for (int c = 0; c < 3; ++c)
+                for (int v = 0; v < NV; ++v) {
+                    float *x = spec + (h * 3 + c) * WP + v * VL;
+                    int m = h * WP + v * VL;
+                    st(x, (ld(x) - ld(o->upper + m) * ld(x + 3 * WP)) * ld(o->pivot_inv + m));
+                }
+        /* the constant mode carries the translation and the ring centroids */
+        float *ax = o->axes + tree * o->sa_tree + slot * o->sa_slot;
+        for (int h = 0; h < GH; ++h)
+            for (int c = 0; c < 3; ++c) {
+                float *x0 = spec + (h * 3 + c) * WP;
+                if (o->shift) x0[0] += o->shift[i * 3 + c] / o->u00;
+                ax[h * 3 + c] = x0[0] * o->u00;
+            }
+        product(spec, o->back, f, GH * 3, GW);
+        float *out = o->points + tree * o->sp_tree + slot * o->sp_slot;
+        for (int h = 0; h < GH; ++h) {
+            const float *fx = f + (h * 3) * WP, *fy = fx + WP, *fz = fy + WP;
+            float *q = out + h * GW * 3;
+            for (int w = 0; w < GW; ++w) {
+                q[3 * w] = fx[w];
+                q[3 * w + 1] = fy[w];
+                q[3 * w + 2] = fz[w];
+            }
+        }
+    }
+}
+
+/* 1 where the library was built with OpenMP (treegen_ring_invert then runs n_threads threads), else 0. */
+int treegen_ring_openmp(void) {
+#ifdef _OPENMP
+    return 1;
+#else
+    return 0;
+#endif
+}
+
 /* rows: branch (tree t, slot s) at rows + t * sr_tree + s * sr_slot, (R, 3, GW + 1) with row stride sr_rc.
  * fwd (GW, WP): the ring transform, fwd[j][m]; back (GW, WP): its inverse, back[m][w].
  * lower, pivot_inv, upper (GH, WP): LU factors of every frequency's system along u.
  * Output slot of local slot s: slot_index[s]; points (t, slot) at points + t * sp_tree + slot * sp_slot,
  * axes at axes + t * sa_tree + slot * sa_slot, energy at energy[t * se_tree + slot] (when weight).
  * shift (n_trees, n_slots, 3) or NULL. Returns 0, or -1 where scratch memory could not be had. */
-int treegen_ring_invert(const float *restrict rows, int64_t n_trees, int64_t n_slots, int64_t sr_tree,
-                         int64_t sr_slot, int64_t sr_rc, const float *restrict fwd, const float *restrict back,
-                         const float *restrict lower, const float *restrict pivot_inv, const float *restrict upper,
-                         float u00, const int64_t *restrict slot_index, float *restrict points, int64_t sp_tree,
-                         int64_t sp_slot, float *restrict axes, int64_t sa_tree, int64_t sa_slot,
-                         const float *restrict shift, const float *restrict weight, float *restrict energy,
-                         int64_t se_tree, int n_threads) {
+int treegen_ring_invert(const float *rows, int64_t n_trees, int64_t n_slots, int64_t sr_tree, int64_t sr_slot,
+                        int64_t sr_rc, const float *fwd, const float *back, const float *lower,
+                        const float *pivot_inv, const float *upper, float u00, const int64_t *slot_index,
+                        float *points, int64_t sp_tree, int64_t sp_slot, float *axes, int64_t sa_tree,
+                        int64_t sa_slot, const float *shift, const float *weight, float *energy, int64_t se_tree,
+                        int n_threads) {
+    operands o = {rows, n_slots, sr_tree, sr_slot, sr_rc, fwd, back, lower, pivot_inv, upper, u00, slot_index,
+                  points, sp_tree, sp_slot, axes, sa_tree, sa_slot, shift, weight, energy, se_tree};
     int64_t n = n_trees * n_slots;
-    if (n_threads < 1) n_threads = 1;
-    /* per thread: d (R*3, DW), then rhs, spec, f (GH*3, WP) each */
-    size_t floats = ((size_t)R * 3 * DW + (size_t)3 * GH * 3 * WP + 15) / 16 * 16;
-    float *scratch = aligned_alloc(64, floats * sizeof(float) * (size_t)n_threads);
-    if (!scratch) return -1;
-    memset(scratch, 0, floats * sizeof(float) * (size_t)n_threads); /* the padding stays zero */
-#pragma omp parallel num_threads(n_threads)
-    {
-#ifdef _OPENMP
-        float *d = scratch + floats * (size_t)omp_get_thread_num();
-#else
-        float *d = scratch;
+#ifndef _OPENMP
+    n_threads = 1;
 #endif
-        float *rhs = d + R * 3 * DW, *spec = rhs + GH * 3 * WP, *f = spec + GH * 3 * WP;
-#pragma omp for schedule(static)
-        for (int64_t i = 0; i < n; ++i) {
-            int64_t tree = i / n_slots, local = i % n_slots, slot = slot_index[local];
-            float e = square_rows(rows + tree * sr_tree + local * sr_slot, sr_rc, weight, d);
-            if (weight) energy[tree * se_tree + slot] = e;
-            /* rhs_(h,c)(j) = b_h(j-1) - b_h(j) + a_(h-1)(j) - a_h(j) */
-            for (int h = 0; h < GH; ++h)
-                for (int c = 0; c < 3; ++c) {
-                    const float *b = d + ((GH - 1 + h) * 3 + c) * DW;
-                    float *o = rhs + (h * 3 + c) * WP;
-                    for (int v = 0; v < NV; ++v) {
-                        int j = v * VL;
-                        vf acc = ld(b + j) - ld(b + j + 1);
-                        if (h >= 1) acc += ld(d + ((h - 1) * 3 + c) * DW + j + 1);
-                        if (h <= GH - 2) acc -= ld(d + (h * 3 + c) * DW + j + 1);
-                        st(o + j, acc);
-                    }
-                }
-            product(rhs, fwd, spec, GH * 3, GW);
-            for (int h = 1; h < GH; ++h)
-                for (int c = 0; c < 3; ++c)
-                    for (int v = 0; v < NV; ++v) {
-                        float *x = spec + (h * 3 + c) * WP + v * VL;
-                        st(x, ld(x) - ld(lower + h * WP + v * VL) * ld(x - 3 * WP));
-                    }
-            for (int c = 0; c < 3; ++c)
-                for (int v = 0; v < NV; ++v) {
-                    float *x = spec + ((GH - 1) * 3 + c) * WP + v * VL;
-                    st(x, ld(x) * ld(pivot_inv + (GH - 1) * WP + v * VL));
-                }
-            for (int h = GH - 2; h >= 0; --h)
-                for (int c = 0; c < 3; ++c)
-                    for (int v = 0; v < NV; ++v) {
-                        float *x = spec + (h * 3 + c) * WP + v * VL;
-                        int m = h * WP + v * VL;
-                        st(x, (ld(x) - ld(upper + m) * ld(x + 3 * WP)) * ld(pivot_inv + m));
-                    }
-            /* the constant mode carries the translation and the ring centroids */
-            float *ax = axes + tree * sa_tree + slot * sa_slot;
-            for (int h = 0; h < GH; ++h)
-                for (int c = 0; c < 3; ++c) {
-                    float *x0 = spec + (h * 3 + c) * WP;
-                    if (shift) x0[0] += shift[i * 3 + c] / u00;
-                    ax[h * 3 + c] = x0[0] * u00;
-                }
-            product(spec, back, f, GH * 3, GW);
-            float *out = points + tree * sp_tree + slot * sp_slot;
-            for (int h = 0; h < GH; ++h) {
-                const float *fx = f + (h * 3) * WP, *fy = fx + WP, *fz = fy + WP;
-                float *q = out + h * GW * 3;
-                for (int w = 0; w < GW; ++w) {
-                    q[3 * w] = fx[w];
-                    q[3 * w + 1] = fy[w];
-                    q[3 * w + 2] = fz[w];
-                }
-            }
+    if (n_threads < 1 || n < 2 * (int64_t)n_threads) n_threads = 1;
+    float *scratch = aligned_alloc(64, SCRATCH * sizeof(float) * (size_t)n_threads);
+    if (!scratch) return -1;
+    memset(scratch, 0, SCRATCH * sizeof(float) * (size_t)n_threads);
+    if (n_threads == 1) { /* no parallel region: safe in forked workers too */
+        invert_branches(&o, 0, n, scratch);
+    } else {
+#ifdef _OPENMP
+#pragma omp parallel num_threads(n_threads)
+        {
+            int64_t t = omp_get_thread_num(), k = omp_get_num_threads();
+            invert_branches(&o, n * t / k, n * (t + 1) / k, scratch + SCRATCH * (size_t)t);
         }
+#endif
     }
     free(scratch);
     return 0;
