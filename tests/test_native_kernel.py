@@ -102,10 +102,11 @@ def test_native_samples_equal_the_torch_path_and_do_not_depend_on_the_number_of_
 
 
 def test_float64_and_a_switch_that_is_off_use_the_torch_path(native):
-    assert _native.native_ring_inverse(8, 8, torch.float64, torch.device("cpu")) is None
-    assert _native.native_ring_inverse(8, 8, torch.float32, torch.device("cpu")) is not None
+    ones = torch.ones(15)
+    assert _native.native_ring_inverse(8, 8, torch.float64, torch.device("cpu"), ones, None) is None
+    assert _native.native_ring_inverse(8, 8, torch.float32, torch.device("cpu"), ones, None) is not None
     runtime.use_compiled_kernels(False)
-    assert _native.native_ring_inverse(8, 8, torch.float32, torch.device("cpu")) is None
+    assert _native.native_ring_inverse(8, 8, torch.float32, torch.device("cpu"), ones, None) is None
 
 
 def test_a_built_kernel_is_loaded_from_the_cache_without_compiling(native, monkeypatch):
@@ -146,21 +147,29 @@ def test_without_a_compiler_treegen_warns_once_and_samples_on_the_torch_path(nat
 
 def test_the_kernel_refuses_operands_it_would_write_past(native):
     H, W = 5, 12
-    invert = _native.native_ring_inverse(H, W, torch.float32, torch.device("cpu"))
-    rows = torch.zeros(3, 2, 2 * H - 1, 3, W + 1)
+    R = 2 * H - 1
+    invert = _native.native_ring_inverse(H, W, torch.float32, torch.device("cpu"), torch.ones(R), None)
+    t_u, t_v = torch.zeros(3, 2, H - 1, W, 3), torch.zeros(3, 2, H, W, 3)
+    mean_u, mean_v = t_u[0], t_v[0]
     points, axes = torch.zeros(4, 6, H, W, 3), torch.zeros(4, 6, H, 3)
-    slots = torch.tensor([1, 2])
-    invert(rows, slots, points, axes, slice(1, 4), None, None, None)  # fits
-    with pytest.raises(ValueError, match=r"rows must be a contiguous \(3, 2, 9, 3, 13\) torch.float32 CPU tensor, got \(3, 2, 9, 3, 13\) torch.float64"):
-        invert(rows.double(), slots, points, axes, slice(1, 4), None, None, None)
-    with pytest.raises(ValueError, match=r"trees must be a slice of 3 trees within 0 .. 4, got slice\(2, 5, None\)"):
-        invert(rows, slots, points, axes, slice(2, 5), None, None, None)
-    with pytest.raises(ValueError, match=r"slots must lie in \[0, 6\), got \[1, 6\]"):
-        invert(rows, torch.tensor([1, 6]), points, axes, slice(1, 4), None, None, None)
-    with pytest.raises(ValueError, match=r"axes must be a contiguous \(4, 6, 5, 3\) .* \(not contiguous\)"):
-        invert(rows, slots, points, axes.transpose(0, 1).contiguous().transpose(0, 1), slice(1, 4), None, None, None)
-    with pytest.raises(ValueError, match="energy_weight and energy must be given together"):
-        invert(rows, slots, points, axes, slice(1, 4), None, torch.ones(2 * H - 1), None)
+    ok = (t_u, t_v, mean_u, mean_v, slice(1, 3), points, axes, slice(1, 4), None, None)
+    invert(*ok)  # fits
+
+    def refused(match, **changes):
+        names = ["t_u", "t_v", "mean_u", "mean_v", "slots", "points", "axes", "trees", "shift", "energy"]
+        args = dict(zip(names, ok), **changes)
+        with pytest.raises(ValueError, match=match):
+            invert(*args.values())
+
+    refused(r"t_u must be a contiguous \(3, 2, 4, 12, 3\) torch.float32 CPU tensor, got \(3, 2, 4, 12, 3\) torch.float64", t_u=t_u.double())
+    refused(r"t_v must be a contiguous \(3, 2, 5, 12, 3\) .*, got \(3, 2, 5, 12, 2\)", t_v=t_v[..., :2])
+    refused(r"mean_v must be a contiguous \(2, 5, 12, 3\) .*, got \(1, 5, 12, 3\)", mean_v=mean_v[:1])
+    refused(r"trees must be a slice of 3 trees within 0 .. 4, got slice\(2, 5, None\)", trees=slice(2, 5))
+    refused(r"slots must be a slice of 2 slots within 0 .. 6, got slice\(5, 7, None\)", slots=slice(5, 7))
+    refused(r"axes must be a contiguous \(4, 6, 5, 3\) .* \(not contiguous\)", axes=axes.transpose(0, 1).contiguous().transpose(0, 1))
+    refused("energy must be given exactly when the kernel was made with row_energy", energy=torch.zeros(4, 6))
+    with pytest.raises(ValueError, match=r"row_factor and row_energy must have shape \(9,\), got \(8,\)"):
+        _native.native_ring_inverse(H, W, torch.float32, torch.device("cpu"), torch.ones(8), None)
 
 
 def test_a_kernel_built_without_openmp_splits_the_trees_over_threads_of_its_own(native, monkeypatch, tmp_path):

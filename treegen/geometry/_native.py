@@ -33,7 +33,7 @@ _libraries: dict[tuple[int, int], ctypes.CDLL | None] = {}
 _building = threading.Lock()
 
 _P, _I = ctypes.c_void_p, ctypes.c_int64
-_ARGTYPES = [_P, _I, _I, _I, _I, _I, _P, _P, _P, _P, _P, ctypes.c_float, _P, _P, _I, _I, _P, _I, _I, _P, _P, _P, _I, ctypes.c_int]
+_ARGTYPES = [_P, _P, _P, _P, _P, _I, _I, _I, _I, _P, _P, _P, _P, _P, ctypes.c_float, _I, _P, _I, _I, _P, _I, _I, _P, _P, _P, _I, ctypes.c_int]
 
 
 def cache_dir() -> Path:
@@ -161,20 +161,26 @@ def _factors(H: int, W: int) -> dict[str, torch.Tensor]:
     return mats
 
 
-def native_ring_inverse(H: int, W: int, dtype: torch.dtype, device: torch.device):
+def native_ring_inverse(
+    H: int, W: int, dtype: torch.dtype, device: torch.device, row_factor: torch.Tensor, row_energy: torch.Tensor | None
+):
     """The native inversion for this grid, dtype and device, or ``None`` where the caller must use its torch path.
 
-    Returns a function ``invert(rows, slots, points, axes, trees, shift, energy_weight, energy)``:
+    ``row_factor (2H-1,)``: each ring-major row's factor, so that
+    ``row_factor[r] * t |t|`` are the scaled differences of
+    :func:`treegen.geometry.tangent.ring_spectrum` (rows ``0 .. H-2`` the
+    u-edges, then the rings); ``row_energy (2H-1,)`` or ``None``: the
+    weight of each row's ``sum |t|^2`` in the tangent energy.
 
-    - ``rows (T, c, 2H-1, 3, W+1)`` float32, contiguous: the ring-major rows of
-      :func:`treegen.geometry.tangent.tangent_ring_rhs` with the branches
-      outermost (``T`` trees, ``c`` slots);
-    - ``slots (c,) int64``: the output slot of each;
-    - ``points (B, N, H, W, 3)`` and ``axes (B, N, H, 3)``, contiguous,
-      written at trees ``trees.start .. trees.stop - 1`` (``T`` of them);
+    Returns a function ``invert(t_u, t_v, mean_u, mean_v, slots, points, axes, trees, shift, energy)``:
+
+    - ``t_u (T, c, H-1, W, 3)`` and ``t_v (T, c, H, W, 3)``, contiguous, plus
+      ``mean_u (c, H-1, W, 3)`` and ``mean_v (c, H, W, 3)``: the tangent
+      fields of ``T`` trees in the slots ``slots`` (a slice of ``c``);
+    - ``points (B, N, H, W, 3)`` and ``axes (B, N, H, 3)``, contiguous: the
+      surfaces and ring centroids, written at trees ``trees`` (a slice of ``T``);
     - ``shift (T, c, 3)`` or ``None``: where each branch moves;
-    - ``energy_weight (2H-1,)`` and ``energy (B, N)`` or ``None``: each
-      branch's weighted tangent energy, as ``tangent_ring_rhs`` gives it.
+    - ``energy (B, N)``, given with ``row_energy``: each branch's tangent energy.
     """
     from .. import runtime
 
@@ -186,34 +192,38 @@ def native_ring_inverse(H: int, W: int, dtype: torch.dtype, device: torch.device
     m = _factors(H, W)
     mats = [m[name].data_ptr() for name in ("fwd", "back", "lower", "pivot_inv", "upper")]
     openmp = bool(lib.treegen_ring_openmp())
+    alpha = row_factor.to(torch.float32).contiguous()
+    weight = None if row_energy is None else row_energy.to(torch.float32).contiguous()
+    if alpha.shape != (2 * H - 1,) or (weight is not None and weight.shape != (2 * H - 1,)):
+        raise ValueError(f"row_factor and row_energy must have shape ({2 * H - 1},), got {tuple(row_factor.shape)}")
 
-    def run(rows, slots, points, axes, trees, shift, energy_weight, energy, n_threads) -> None:
+    def run(t_u, t_v, mean_u, mean_v, slots, points, axes, trees, shift, energy, n_threads) -> None:
         N = points.shape[1]
         status = lib.treegen_ring_invert(
-            rows.data_ptr(), rows.shape[0], rows.shape[1], rows.stride(0), rows.stride(1), rows.stride(3),
-            *mats, float(m["u00"]), slots.data_ptr(),
+            t_u.data_ptr(), t_v.data_ptr(), mean_u.data_ptr(), mean_v.data_ptr(), alpha.data_ptr(), t_u.shape[0], t_u.shape[1], t_u.stride(0),
+            t_v.stride(0), *mats, float(m["u00"]), slots.start,
             points[trees].data_ptr(), N * H * W * 3, H * W * 3, axes[trees].data_ptr(), N * H * 3, H * 3,
-            None if shift is None else shift.data_ptr(),
-            None if energy_weight is None else energy_weight.data_ptr(),
+            None if shift is None else shift.data_ptr(), None if weight is None else weight.data_ptr(),
             None if energy is None else energy[trees].data_ptr(), N, n_threads,
         )  # fmt: skip
         if status != 0:
             raise MemoryError("treegen: the native sampling kernel could not allocate its scratch memory")
 
-    def invert(rows, slots, points, axes, trees: slice, shift, energy_weight, energy) -> None:
-        _check_operands(H, W, rows, slots, points, axes, trees, shift, energy_weight, energy)
+    def invert(t_u, t_v, mean_u, mean_v, slots: slice, points, axes, trees: slice, shift, energy) -> None:
+        _check_operands(H, W, t_u, t_v, mean_u, mean_v, slots, points, axes, trees, shift, weight is not None, energy)
         n_threads = torch.get_num_threads()
-        if openmp or n_threads == 1 or rows.shape[0] < 2:
-            run(rows, slots, points, axes, trees, shift, energy_weight, energy, n_threads)
+        T = t_u.shape[0]
+        if openmp or n_threads == 1 or T < 2:
+            run(t_u, t_v, mean_u, mean_v, slots, points, axes, trees, shift, energy, n_threads)
             return
         # built without OpenMP: the trees in parts on threads of our own (ctypes releases the GIL)
-        T = rows.shape[0]
         bounds = [T * p // n_threads for p in range(n_threads + 1)]
         parts = [(a, b) for a, b in zip(bounds, bounds[1:]) if b > a]
 
         def part(a, b):
             sub = slice(trees.start + a, trees.start + b)
-            run(rows[a:b], slots, points, axes, sub, None if shift is None else shift[a:b], energy_weight, energy, 1)
+            shift_ab = None if shift is None else shift[a:b]
+            run(t_u[a:b], t_v[a:b], mean_u, mean_v, slots, points, axes, sub, shift_ab, energy, 1)
 
         futures = [_pool(n_threads).submit(part, a, b) for a, b in parts[1:]]
         part(*parts[0])
@@ -235,28 +245,29 @@ def _pool(n_threads: int):
     return _workers[0]
 
 
-def _check_operands(H, W, rows, slots, points, axes, trees, shift, energy_weight, energy) -> None:
+def _check_operands(H, W, t_u, t_v, mean_u, mean_v, slots, points, axes, trees, shift, with_energy, energy) -> None:
     """The kernel writes through raw pointers: refuse any operand of another shape, dtype or layout."""
-    T, c = rows.shape[:2] if rows.dim() == 5 else (0, 0)
+    T, c = t_u.shape[:2] if t_u.dim() == 5 else (0, 0)
     B, N = points.shape[:2]
     want = {
-        "rows": (rows, (T, c, 2 * H - 1, 3, W + 1), torch.float32),
-        "slots": (slots, (c,), torch.int64),
-        "points": (points, (B, N, H, W, 3), torch.float32),
-        "axes": (axes, (B, N, H, 3), torch.float32),
-        "shift": (shift, (T, c, 3), torch.float32),
-        "energy_weight": (energy_weight, (2 * H - 1,), torch.float32),
-        "energy": (energy, (B, N), torch.float32),
+        "t_u": (t_u, (T, c, H - 1, W, 3)),
+        "t_v": (t_v, (T, c, H, W, 3)),
+        "mean_u": (mean_u, (c, H - 1, W, 3)),
+        "mean_v": (mean_v, (c, H, W, 3)),
+        "points": (points, (B, N, H, W, 3)),
+        "axes": (axes, (B, N, H, 3)),
+        "shift": (shift, (T, c, 3)),
+        "energy": (energy, (B, N)),
     }
-    for name, (x, shape, dtype) in want.items():
-        if x is None and name in ("shift", "energy_weight", "energy"):
+    for name, (x, shape) in want.items():
+        if x is None and name in ("shift", "energy"):
             continue
-        if x is None or tuple(x.shape) != shape or x.dtype != dtype or x.device.type != "cpu" or not x.is_contiguous():
+        if x is None or tuple(x.shape) != shape or x.dtype != torch.float32 or x.device.type != "cpu" or not x.is_contiguous():
             got = "None" if x is None else f"{tuple(x.shape)} {x.dtype} on {x.device}{'' if x.is_contiguous() else ' (not contiguous)'}"
-            raise ValueError(f"{name} must be a contiguous {shape} {dtype} CPU tensor, got {got}")
-    if (energy_weight is None) != (energy is None):
-        raise ValueError("energy_weight and energy must be given together")
+            raise ValueError(f"{name} must be a contiguous {shape} torch.float32 CPU tensor, got {got}")
+    if with_energy != (energy is not None):
+        raise ValueError("energy must be given exactly when the kernel was made with row_energy")
+    if not (0 <= slots.start and slots.stop == slots.start + c <= N and slots.step in (None, 1)):
+        raise ValueError(f"slots must be a slice of {c} slots within 0 .. {N}, got {slots}")
     if not (0 <= trees.start and trees.stop == trees.start + T <= B and trees.step in (None, 1)):
         raise ValueError(f"trees must be a slice of {T} trees within 0 .. {B}, got {trees}")
-    if c and not (0 <= int(slots.min()) and int(slots.max()) < N):
-        raise ValueError(f"slots must lie in [0, {N}), got {slots.tolist()}")

@@ -60,20 +60,26 @@ static inline void product(const float *restrict A, const float *restrict B, flo
     }
 }
 
-/* Squared rows d (R, 3, DW) of one branch, point p of the ring at d[..][p + 1], d[..][0] = d[..][GW];
- * returns the weighted tangent energy sum_r weight[r] sum_p |t|^2 (0 without weights). */
-static float square_rows(const float *restrict base, int64_t stride, const float *restrict weight, float *restrict d) {
+/* Squared rows d (R, 3, DW) of one branch from its tangent fields t_u (GH-1, GW, 3) and t_v (GH, GW, 3),
+ * each plus its mean: d[r][c][p + 1] = alpha[r] t_c |t| at point p, d[..][0] = d[..][GW]; returns the tangent energy
+ * sum_r weight[r] sum_p |t|^2 (0 without weights). */
+static float square_rows(const float *restrict t_u, const float *restrict t_v, const float *restrict mean_u,
+                         const float *restrict mean_v, const float *restrict alpha, const float *restrict weight,
+                         float *restrict d) {
     float energy = 0.f;
     float s2[WP] __attribute__((aligned(64)));
     for (int r = 0; r < R; ++r) {
-        const float *x = base + (int64_t)(3 * r) * stride + 1, *y = x + stride, *z = y + stride;
+        const float *t = r < GH - 1 ? t_u + r * GW * 3 : t_v + (r - (GH - 1)) * GW * 3;
+        const float *mu = r < GH - 1 ? mean_u + r * GW * 3 : mean_v + (r - (GH - 1)) * GW * 3;
         float *dx = d + (3 * r) * DW, *dy = dx + DW, *dz = dy + DW;
+        float a = alpha[r];
         for (int p = 0; p < GW; ++p) {
-            s2[p] = x[p] * x[p] + y[p] * y[p] + z[p] * z[p];
-            float norm = sqrtf(s2[p]);
-            dx[p + 1] = x[p] * norm;
-            dy[p + 1] = y[p] * norm;
-            dz[p + 1] = z[p] * norm;
+            float x = t[3 * p] + mu[3 * p], y = t[3 * p + 1] + mu[3 * p + 1], z = t[3 * p + 2] + mu[3 * p + 2];
+            s2[p] = x * x + y * y + z * z;
+            float scale = a * sqrtf(s2[p]);
+            dx[p + 1] = x * scale;
+            dy[p + 1] = y * scale;
+            dz[p + 1] = z * scale;
         }
         dx[0] = dx[GW];
         dy[0] = dy[GW];
@@ -89,11 +95,11 @@ static float square_rows(const float *restrict base, int64_t stride, const float
 
 /* The operands of one call (see treegen_ring_invert). */
 typedef struct {
-    const float *rows;
-    int64_t n_slots, sr_tree, sr_slot, sr_rc;
+    const float *t_u, *t_v, *mean_u, *mean_v, *alpha;
+    int64_t n_slots, su_tree, sv_tree;
     const float *fwd, *back, *lower, *pivot_inv, *upper;
     float u00;
-    const int64_t *slot_index;
+    int64_t first_slot;
     float *points;
     int64_t sp_tree, sp_slot;
     float *axes;
@@ -110,8 +116,11 @@ typedef struct {
 static void invert_branches(const operands *o, int64_t begin, int64_t end, float *restrict d) {
     float *rhs = d + R * 3 * DW, *spec = rhs + GH * 3 * WP, *f = spec + GH * 3 * WP;
     for (int64_t i = begin; i < end; ++i) {
-        int64_t tree = i / o->n_slots, local = i % o->n_slots, slot = o->slot_index[local];
-        float e = square_rows(o->rows + tree * o->sr_tree + local * o->sr_slot, o->sr_rc, o->weight, d);
+        int64_t tree = i / o->n_slots, local = i % o->n_slots, slot = o->first_slot + local;
+        const float *t_u = o->t_u + tree * o->su_tree + local * (GH - 1) * GW * 3;
+        const float *t_v = o->t_v + tree * o->sv_tree + local * GH * GW * 3;
+        const float *mean_u = o->mean_u + local * (GH - 1) * GW * 3, *mean_v = o->mean_v + local * GH * GW * 3;
+        float e = square_rows(t_u, t_v, mean_u, mean_v, o->alpha, o->weight, d);
         if (o->weight) o->energy[tree * o->se_tree + slot] = e;
         /* rhs_(h,c)(j) = b_h(j-1) - b_h(j) + a_(h-1)(j) - a_h(j) */
         for (int h = 0; h < GH; ++h)
@@ -177,19 +186,22 @@ int treegen_ring_openmp(void) {
 #endif
 }
 
-/* rows: branch (tree t, slot s) at rows + t * sr_tree + s * sr_slot, (R, 3, GW + 1) with row stride sr_rc.
+/* t_u, t_v: the tangent fields of branch (tree t, local slot l) at t_u + t * su_tree + l * (GH-1) GW 3 and
+ * t_v + t * sv_tree + l * GH GW 3, each (u-edges or rings, GW, 3), to which the slot's mean_u + l * (GH-1) GW 3
+ * and mean_v + l * GH GW 3 are added; alpha (R): the factor of each row's t |t|.
  * fwd (GW, WP): the ring transform, fwd[j][m]; back (GW, WP): its inverse, back[m][w].
  * lower, pivot_inv, upper (GH, WP): LU factors of every frequency's system along u.
- * Output slot of local slot s: slot_index[s]; points (t, slot) at points + t * sp_tree + slot * sp_slot,
+ * Output slot of local slot l: first_slot + l; points (t, slot) at points + t * sp_tree + slot * sp_slot,
  * axes at axes + t * sa_tree + slot * sa_slot, energy at energy[t * se_tree + slot] (when weight).
  * shift (n_trees, n_slots, 3) or NULL. Returns 0, or -1 where scratch memory could not be had. */
-int treegen_ring_invert(const float *rows, int64_t n_trees, int64_t n_slots, int64_t sr_tree, int64_t sr_slot,
-                        int64_t sr_rc, const float *fwd, const float *back, const float *lower,
-                        const float *pivot_inv, const float *upper, float u00, const int64_t *slot_index,
+int treegen_ring_invert(const float *t_u, const float *t_v, const float *mean_u, const float *mean_v,
+                        const float *alpha, int64_t n_trees, int64_t n_slots,
+                        int64_t su_tree, int64_t sv_tree, const float *fwd, const float *back, const float *lower,
+                        const float *pivot_inv, const float *upper, float u00, int64_t first_slot,
                         float *points, int64_t sp_tree, int64_t sp_slot, float *axes, int64_t sa_tree,
                         int64_t sa_slot, const float *shift, const float *weight, float *energy, int64_t se_tree,
                         int n_threads) {
-    operands o = {rows, n_slots, sr_tree, sr_slot, sr_rc, fwd, back, lower, pivot_inv, upper, u00, slot_index,
+    operands o = {t_u, t_v, mean_u, mean_v, alpha, n_slots, su_tree, sv_tree, fwd, back, lower, pivot_inv, upper, u00, first_slot,
                   points, sp_tree, sp_slot, axes, sa_tree, sa_slot, shift, weight, energy, se_tree};
     int64_t n = n_trees * n_slots;
 #ifndef _OPENMP

@@ -54,18 +54,23 @@ def _ring_columns(H: int, W: int) -> tuple[torch.Tensor, torch.Tensor, torch.Ten
     return cols[: H - 1].contiguous(), cols, alpha * weight.rsqrt(), weight / alpha.square()
 
 
-def _slot_chunks(layout: Layout, size: int) -> list[torch.Tensor]:
-    """Real slots in chunks of at most ``size`` slots of one depth, shallow chunks first.
+def _slot_chunks(layout: Layout, size: int) -> list[slice]:
+    """Real slots in runs of at most ``size`` consecutive slots of one depth, shallow runs first.
 
-    A chunk never holds a parent and its child, and every parent is in an
-    earlier chunk, so each chunk is placed on parents placed already.
+    A run never holds a parent and its child, and every parent is in an
+    earlier run, so each run is placed on parents placed already. Its
+    features are two column ranges of the components (``t_u`` and ``t_v``).
     """
     depth = branch_depth(layout.parent.cpu())
     real = layout.mask.cpu()
     chunks = []
     for d in range(int(depth[real].max()) + 1):
-        level = torch.nonzero(real & (depth == d)).flatten()
-        chunks.extend(level.split(size))
+        level = torch.nonzero(real & (depth == d)).flatten().tolist()
+        start = 0
+        for i in range(1, len(level) + 1):
+            if i == len(level) or level[i] != level[i - 1] + 1 or i - start == size:
+                chunks.append(slice(level[start], level[i - 1] + 1))
+                start = i
     return chunks
 
 
@@ -102,40 +107,38 @@ def decode_trees(
     parent = layout.parent.to(dev)
     s = torch.addmm(mean[nu + nv :][None], z, components[:, nu + nv :])
     s = s.mul_(1.0 / math.sqrt(float(lambda_p))).clamp_(0.0, 1.0).masked_fill_(parent < 0, 0.0)  # roots: s = 0
-    cols_u, cols_v, scale, energy_weight = _ring_columns(H, W)
+    cols_u, cols_v, row_scale, row_energy = _ring_columns(H, W)
     cols_u, cols_v = cols_u.to(dev), cols_v.to(dev)
-    scale = scale.to(dev, dt).repeat_interleave(3)[:, None, None]  # (R*3, 1, 1): features -> rows
-    energy_weight = energy_weight.to(dev, dt) if prune is not None else None  # (R,)
+    scale = row_scale.to(dev, dt).repeat_interleave(3)[:, None, None]  # (R*3, 1, 1): features -> rows
+    energy_weight = row_energy.to(dev, dt) if prune is not None else None  # (R,)
     points = torch.empty((B, N, H, W, 3), dtype=dt, device=dev)
     axes = torch.zeros((B, N, H, 3), dtype=dt, device=dev)  # placed medial axes
     energy = torch.zeros((B, N), dtype=dt, device=dev) if prune is not None else None
     # the mean as a last component with coordinate 1: one product, no broadcast copy of the mean
     z1 = torch.cat([z, z.new_ones(B, 1)], 1)
-    native = native_ring_inverse(H, W, dt, dev)
+    # rows of features f: (scale f) |scale f| are the solve's differences; sum_rows weight |scale f|^2 the energy
+    native = native_ring_inverse(H, W, dt, dev, row_scale.square(), None if prune is None else row_energy * row_scale.square())
     bt = max(1, min(B, TREES_PER_BLOCK))
-    for chunk in _slot_chunks(layout, SLOTS_PER_CHUNK) if B else []:
-        c = chunk.shape[0]
-        slots = chunk.to(dev)[:, None]
-        cols = torch.cat([cols_u + slots * ((H - 1) * W * 3), cols_v + nu + slots * (H * W * 3)])
-        first, last = int(chunk[0]), int(chunk[-1])
-        run = slice(first, last + 1) if last - first + 1 == c else chunk.to(dev)  # a view when contiguous
+    for run in _slot_chunks(layout, SLOTS_PER_CHUNK) if B else []:
+        c = run.stop - run.start
         par = parent[run]
         placed = par >= 0
-        shifts = None  # where every tree's branches of this chunk go: (B, c, 3), parents are placed
+        shifts = None  # where every tree's branches of this run go: (B, c, 3), parents are placed
         if bool(placed.any()):
             shifts = interpolate_axis(axes[:, par.clamp(min=0)], s[:, run]) * placed[:, None].to(dt)
-        if native is not None:  # branches outermost: one product per block, then one kernel call
-            cols = cols.permute(2, 0, 1, 3).flatten()  # (c, R, 3, W+1)
-            comp = z.new_empty((k + 1, c, R * 3, W + 1))
-            torch.mul(components[:, cols].view(k, c, R * 3, W + 1), scale[:, 0], out=comp[:k])
-            torch.mul(mean[cols].view(c, R * 3, W + 1), scale[:, 0], out=comp[k])
-            comp = comp.view(k + 1, -1)
+        if native is not None:  # the run's features are two column ranges: no gather, one kernel call per block
+            cu = slice(run.start * (H - 1) * W * 3, run.stop * (H - 1) * W * 3)
+            cv = slice(nu + run.start * H * W * 3, nu + run.stop * H * W * 3)
+            mean_u, mean_v = mean[cu].view(c, H - 1, W, 3), mean[cv].view(c, H, W, 3)
             for b0 in range(0, B, bt):
                 b1 = min(B, b0 + bt)
-                rows = torch.mm(z1[b0:b1], comp).view(b1 - b0, c, R, 3, W + 1)
+                t_u = torch.mm(z[b0:b1], components[:, cu]).view(b1 - b0, c, H - 1, W, 3)
+                t_v = torch.mm(z[b0:b1], components[:, cv]).view(b1 - b0, c, H, W, 3)
                 shift = None if shifts is None else shifts[b0:b1]
-                native(rows, chunk, points, axes, slice(b0, b1), shift, energy_weight, energy)
+                native(t_u, t_v, mean_u, mean_v, run, points, axes, slice(b0, b1), shift, energy)
             continue
+        slots = torch.arange(run.start, run.stop, device=dev)[:, None]
+        cols = torch.cat([cols_u + slots * ((H - 1) * W * 3), cols_v + nu + slots * (H * W * 3)])
         cols = cols.flatten()  # (R, 3, c, W+1): ring-major, then coordinate, slot, point
         comp = z.new_empty((R * 3, k + 1, c * (W + 1)))
         torch.mul(components[:, cols].view(k, R * 3, -1).transpose(0, 1), scale, out=comp[:, :k])
@@ -153,10 +156,7 @@ def decode_trees(
                 translate_spectrum(spec, shift)
                 axis = axis + shift.t()[:, :, None]
             axes[b0:b1, run] = axis.view(3, b1 - b0, c, H).permute(1, 2, 3, 0)
-            if isinstance(run, slice):
-                spectrum_to_surface(spec, out=points[b0:b1, run])
-            else:
-                points[b0:b1, run] = spectrum_to_surface(spec).view(b1 - b0, c, H, W, 3)
+            spectrum_to_surface(spec, out=points[b0:b1, run])
     mask = layout.mask.to(dev).expand(B, N) if prune is None else prune(energy)
     null = ~layout.mask.to(dev)
     if bool(null.any()):
