@@ -16,6 +16,9 @@
 #ifdef _OPENMP
 #include <omp.h>
 #endif
+#if defined(__x86_64__) || defined(__i386__)
+#include <immintrin.h>
+#endif
 
 #define R (2 * GH - 1)       /* rows: GH-1 u-edges, then GH rings */
 #define VL 16                /* floats per vector */
@@ -93,6 +96,28 @@ static float square_rows(const float *restrict t_u, const float *restrict t_v, c
     return energy;
 }
 
+/* One ring of a surface (GW * 3 floats) into the output. The output (1.2 GB for 1,000 trees of 100 branches)
+ * is not read again here: on x86 it is streamed past the caches, where it is aligned. */
+#if defined(__AVX512F__) && (GW * 3) % 16 == 0
+#define STREAM 16
+#elif defined(__AVX__) && (GW * 3) % 8 == 0
+#define STREAM 8
+#endif
+static inline void write_out(float *restrict q, const float *restrict ring) {
+#ifdef STREAM
+    if ((uintptr_t)q % (4 * STREAM) == 0) {
+        for (int j = 0; j < GW * 3; j += STREAM)
+#if STREAM == 16
+            _mm512_stream_ps(q + j, _mm512_load_ps(ring + j));
+#else
+            _mm256_stream_ps(q + j, _mm256_load_ps(ring + j));
+#endif
+        return;
+    }
+#endif
+    memcpy(q, ring, GW * 3 * sizeof(float));
+}
+
 /* The operands of one call (see treegen_ring_invert). */
 typedef struct {
     const float *t_u, *t_v, *mean_u, *mean_v, *alpha;
@@ -167,14 +192,18 @@ static void invert_branches(const operands *o, int64_t begin, int64_t end, float
         float *out = o->points + tree * o->sp_tree + slot * o->sp_slot;
         for (int h = 0; h < GH; ++h) {
             const float *fx = f + (h * 3) * WP, *fy = fx + WP, *fz = fy + WP;
-            float *q = out + h * GW * 3;
+            float ring[WP * 3] __attribute__((aligned(64)));
             for (int w = 0; w < GW; ++w) {
-                q[3 * w] = fx[w];
-                q[3 * w + 1] = fy[w];
-                q[3 * w + 2] = fz[w];
+                ring[3 * w] = fx[w];
+                ring[3 * w + 1] = fy[w];
+                ring[3 * w + 2] = fz[w];
             }
+            write_out(out + h * GW * 3, ring);
         }
     }
+#ifdef STREAM
+    _mm_sfence(); /* the streamed surfaces are visible before the call returns */
+#endif
 }
 
 /* 1 where the library was built with OpenMP (treegen_ring_invert then runs n_threads threads), else 0. */
