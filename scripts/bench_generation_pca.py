@@ -7,10 +7,12 @@ end to end (the fused decoder of :mod:`treegen.stats.decoding`: a few slots
 at a time decoded for a block of trees and inverted while in cache) and, for
 reference, the unfused path: all tangent fields first
 (:meth:`PCAGaussian.decode_fields`, one matrix product), then one batched
-inversion and placement (:meth:`TreeBatch.from_tangent`). ``sample`` is timed eagerly and with
-:func:`treegen.runtime.use_compiled_kernels` (the first compiled call,
-which compiles, is reported apart). Prints one table per number of
-components; the target is 1,000 trees/s for ``sample(1000)`` on 2 CPU cores.
+inversion and placement (:meth:`TreeBatch.from_tangent`). ``sample`` is
+timed on the default path and with :func:`treegen.runtime.use_compiled_kernels`
+(for float32 on the CPU, the native kernel of :mod:`treegen.geometry._native`;
+the first compiled call, which builds or loads it, is reported apart).
+Prints one table per number of components; the target is 1,000 trees/s for
+``sample(1000)`` on 2 CPU cores.
 """
 
 from __future__ import annotations

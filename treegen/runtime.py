@@ -7,8 +7,8 @@ arithmetic. :func:`tune_allocator` keeps freed memory in the process for
 reuse. The ``treegen`` command line and the benchmark scripts call it; call
 it yourself at the start of a long-running job. It changes nothing else.
 
-:func:`use_compiled_kernels` runs the sampler's elementwise steps through
-``torch.compile`` (fused kernels), for large generation jobs.
+:func:`use_compiled_kernels` compiles the sampler's hot path (a native
+kernel on the CPU, ``torch.compile`` elsewhere), for large generation jobs.
 """
 
 from __future__ import annotations
@@ -89,20 +89,24 @@ def torch_threads(n: int | None):
 
 
 def use_compiled_kernels(enabled: bool = True) -> None:
-    """Fuse the elementwise steps of tree decoding with ``torch.compile`` (``True``) or run them eagerly (``False``).
+    """Compile the hot path of tree decoding (``True``) or run it in plain torch operations (``False``).
 
-    With it, :meth:`treegen.PCAGaussian.sample` and ``decode`` square the
-    decoded tangent fields and build the normal equations' right-hand side
-    in one compiled kernel instead of eight elementwise passes over memory
-    (four more with ``min_branch_fraction``): typically 5-10% faster on
-    100-branch trees (``scripts/bench_generation_pca.py``). The first call
-    for each grid, dtype and device in a process compiles for a few seconds
-    (on the CPU it needs a C++ compiler, on CUDA Triton; compiled code is
-    cached on disk by torch), so it pays off for jobs of thousands of trees.
-    Where compiling fails, treegen warns once and stays eager. Results equal
-    the eager ones to rounding. Off by default; ``TREEGEN_COMPILE`` in the
-    environment turns it on at import for any value but empty, ``0``,
-    ``false``, ``no`` or ``off``.
+    With it, :meth:`treegen.PCAGaussian.sample` and ``decode``:
+
+    - for float32 on the CPU, invert the decoded tangent fields with a native
+      kernel (:mod:`treegen.geometry._native`), built once per grid and CPU
+      with the system C compiler (``CC``, else ``cc``) and cached in
+      ``TREEGEN_CACHE_DIR`` or ``~/.cache/treegen``: about twice the trees
+      per second on 100-branch trees (``scripts/bench_generation_pca.py``);
+    - elsewhere, square the fields and build the normal equations'
+      right-hand side in one ``torch.compile`` kernel (5-10% faster; a few
+      seconds of compiling per grid, dtype and device in each process, with
+      Triton on CUDA).
+
+    Where a compiler is missing or fails, treegen warns once and takes the
+    next path. Results equal the plain ones to rounding. Off by default;
+    ``TREEGEN_COMPILE`` in the environment turns it on at import for any
+    value but empty, ``0``, ``false``, ``no`` or ``off``.
     """
     if not isinstance(enabled, bool):
         raise TypeError(f"enabled must be a bool, got {type(enabled).__name__}")

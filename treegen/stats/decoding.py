@@ -3,12 +3,17 @@
 ``x = mean + z @ components`` followed by the least-squares inverse of the
 tangent fields and the placement of every branch. Decoding all of ``x``
 first and inverting it afterwards moves every feature through main memory
-several times; here the columns of ``components`` of a few slots of one
-depth are decoded for a block of trees straight into the ring-major layout
-of :func:`treegen.geometry.tangent.ring_spectrum`, inverted while they are
-in cache, placed on their parents (placed already: shallower slots come
-first) and written once into the output. The loops run over these chunks
-of slots and blocks of trees; each step is batched over both.
+several times; here the columns of ``components`` of a run of a few
+consecutive slots of one depth are decoded for a block of trees, inverted
+while they are in cache, placed on their parents (placed already: shallower
+slots come first) and written once into the output. The loops run over
+these runs of slots and blocks of trees; each step is batched over both.
+
+With :func:`treegen.runtime.use_compiled_kernels` on, float32 on the CPU,
+a run's two column ranges (``t_u``, ``t_v``) are decoded by one product
+each and inverted by the native kernel of :mod:`treegen.geometry._native`;
+otherwise they are gathered into the ring-major layout of
+:func:`treegen.geometry.tangent.ring_spectrum` and inverted by torch.
 """
 
 from __future__ import annotations
@@ -27,8 +32,8 @@ from .features import Layout
 
 __all__ = ["decode_trees"]
 
-# Trees per block: enough rows to reuse each chunk's columns of `components`;
-# slots per chunk: a few, so one block of one chunk stays near the caches.
+# Trees per block: enough rows to reuse each run's columns of `components`;
+# slots per run: a few, so one block of one run stays near the caches.
 TREES_PER_BLOCK = 128
 SLOTS_PER_CHUNK = 2
 
