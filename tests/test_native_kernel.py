@@ -66,8 +66,8 @@ def _random_model(parent, grid, k, seed):
     return mean, components, layout
 
 
-# W = 32: whole vectors; W = 12 and 20: a padded last vector; H = 5: a product with a partial row block
-@pytest.mark.parametrize("grid", [(8, 32), (5, 12), (7, 20)])
+# W = 32, 48: whole vectors (48: three per ring); W = 12, 20, 3: a padded last vector; H = 5, 2, 3: partial row blocks
+@pytest.mark.parametrize("grid", [(8, 32), (5, 12), (7, 20), (2, 3), (3, 48)])
 def test_native_trees_equal_the_torch_path_with_placement_pruning_and_slots_out_of_order(native, grid):
     # depth 0, 1, 2, 1, 2, 1: the slots of one depth are not contiguous, so chunks gather their slots
     parent = [-1, 0, 1, 0, 3, 0]
