@@ -53,7 +53,7 @@ def _decode(on: bool, *args, **kwargs):
     return trees
 
 
-def _random_model(parent, grid, k, seed):
+def _random_model(parent, grid, k, seed, mask=None):
     """Mean and components of a random model in ``parent``'s layout, float32 (values like tangent fields)."""
     g = torch.Generator().manual_seed(seed)
     N = len(parent)
@@ -62,19 +62,22 @@ def _random_model(parent, grid, k, seed):
     mean = torch.randn(D, generator=g) * 0.5 + 0.3
     mean[-N:] = torch.rand(N, generator=g)  # s, with lambda_p = 1
     components = torch.randn(k, D, generator=g) * 0.1
-    layout = Layout(torch.tensor(parent), torch.ones(N, dtype=torch.bool), grid)
-    return mean, components, layout
+    mask = torch.ones(N, dtype=torch.bool) if mask is None else torch.tensor(mask)
+    return mean, components, Layout(torch.tensor(parent), mask, grid)
 
 
 # W = 32, 48: whole vectors (48: three per ring); W = 12, 20, 3: a padded last vector; H = 5, 2, 3: partial row blocks
 @pytest.mark.parametrize("grid", [(8, 32), (5, 12), (7, 20), (2, 3), (3, 48)])
 def test_native_trees_equal_the_torch_path_with_placement_pruning_and_slots_out_of_order(native, grid):
-    # depth 0, 1, 2, 1, 2, 1: the slots of one depth are not contiguous, so chunks gather their slots
-    parent = [-1, 0, 1, 0, 3, 0]
-    mean, components, layout = _random_model(parent, grid, k=5, seed=sum(grid))
-    z = torch.randn(37, 5, generator=torch.Generator().manual_seed(1))
+    # depths 0 1 2 1 1 2 2 1 2: runs of one and two slots between gaps; slot 8 is in no tree
+    parent = [-1, 0, 1, 0, 0, 3, 4, 0, 7]
+    mask = [True] * 8 + [False]
+    mean, components, layout = _random_model(parent, grid, k=5, seed=sum(grid), mask=mask)
+    z = torch.randn(300, 5, generator=torch.Generator().manual_seed(1))  # three blocks of trees
+    energies = []
 
-    def prune(energy):  # keep branches of below-median energy, roots always: the energies must agree
+    def prune(energy):  # keeps branches below the median energy, and roots
+        energies.append(energy.clone())
         return (energy < energy.median()) | (layout.parent < 0)
 
     for kwargs in ({}, {"prune": prune}):
@@ -83,14 +86,29 @@ def test_native_trees_equal_the_torch_path_with_placement_pruning_and_slots_out_
         assert torch.equal(got.mask, want.mask)
         scale = float(want.points.abs().max())
         torch.testing.assert_close(got.points, want.points, rtol=0, atol=2e-6 * scale)
-        torch.testing.assert_close(got.s, want.s, rtol=0, atol=0)
+        assert bool((got.points[:, 8] == 0).all())
+    torch.testing.assert_close(energies[0], energies[1], rtol=2e-6, atol=0)
+    assert bool((energies[0][:, :8] > 0).all())
     assert {p.name.split("_")[2] for p in native.glob("*.so")} >= {f"{grid[0]}x{grid[1]}"}
+
+
+def test_a_mean_that_is_not_contiguous_is_decoded_as_well(native):
+    parent = [-1, 0, 0]
+    mean, components, layout = _random_model(parent, (5, 16), k=3, seed=2)
+    strided = torch.stack([mean, mean], 1)[:, 0]
+    z = torch.randn(9, 3, generator=torch.Generator().manual_seed(0))
+    got = _decode(True, z, strided, components, layout, 1.0)
+    want = _decode(False, z, mean, components, layout, 1.0)
+    torch.testing.assert_close(got.points, want.points, rtol=0, atol=2e-6 * float(want.points.abs().max()))
 
 
 def test_native_samples_equal_the_torch_path_and_do_not_depend_on_the_number_of_threads(native):
     trees = perturbed_copies(base_tree(dtype=torch.float32, grid=(6, 16)), 16, seed=3)
     model = PCAGaussian(n_components=0.95, min_branch_fraction=0.3).fit(trees)
-    got = model.sample(64, torch.Generator().manual_seed(2))
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # no fallback
+        got = model.sample(64, torch.Generator().manual_seed(2))
+    assert _native._libraries.get((6, 16)) is not None  # the native kernel ran
     runtime.use_compiled_kernels(False)
     want = model.sample(64, torch.Generator().manual_seed(2))
     runtime.use_compiled_kernels(True)
@@ -112,6 +130,7 @@ def test_float64_and_a_switch_that_is_off_use_the_torch_path(native):
 def test_a_built_kernel_is_loaded_from_the_cache_without_compiling(native, monkeypatch):
     path = _native._build(4, 16)
     assert path.exists() and not list(native.glob("*.tmp"))
+    assert path.stat().st_mode & 0o755 == 0o755  # loadable by other users of a shared cache
     real_run = _native.subprocess.run
 
     def version_only(cmd, **kwargs):
@@ -124,11 +143,64 @@ def test_a_built_kernel_is_loaded_from_the_cache_without_compiling(native, monke
         _native._build(4, 17)  # a new grid compiles
     assert _native._build(4, 16) == path  # a built one does not
     assert not list(native.glob("*.tmp"))
+    flag_sets = _native._flag_sets
+    monkeypatch.setattr(_native, "_flag_sets", lambda: flag_sets()[1:])
+    with pytest.raises(RuntimeError, match="no compile expected"):
+        _native._build(4, 16)  # other flags: another library
 
 
-def test_without_a_compiler_treegen_warns_once_and_samples_on_the_torch_path(native, monkeypatch, tmp_path):
-    monkeypatch.setenv("CC", str(tmp_path / "no-such-cc"))
-    monkeypatch.setenv("TREEGEN_CACHE_DIR", str(tmp_path / "empty"))
+def _fake_compiler(tmp_path, body: str) -> str:
+    """A compiler script that answers ``--version`` and runs ``body`` for a build (``$REAL``: the real compiler)."""
+    script = tmp_path / "fake-cc"
+    real = " ".join(_native._compiler())
+    script.write_text(f"#!/bin/sh\nREAL='{real}'\nif [ \"$1\" = --version ]; then echo fake-cc 1.0; exit 0; fi\n{body}\n")
+    script.chmod(0o755)
+    return str(script)
+
+
+def test_a_build_that_does_not_load_tries_the_next_flags(native, monkeypatch, tmp_path):
+    # with -fopenmp the fake compiler writes a file that is no library, and succeeds
+    body = 'case "$*" in *-fopenmp*) for a; do [ "$prev" = -o ] && echo junk > "$a"; prev=$a; done; exit 0;; esac\nexec $REAL "$@"'
+    monkeypatch.setenv("CC", _fake_compiler(tmp_path, body))
+    monkeypatch.setattr(_native, "_libraries", {})
+    lib = _native._library(4, 16)
+    assert lib is not None and lib.treegen_ring_openmp() == 0
+    assert not list(native.glob("*.tmp"))
+
+
+def test_cc_may_carry_arguments(native, monkeypatch):
+    monkeypatch.setenv("CC", " ".join(_native._compiler()) + " -w")
+    monkeypatch.setattr(_native, "_libraries", {})
+    assert _native._library(3, 16) is not None
+
+
+def test_a_forked_child_gets_worker_threads_of_its_own(native):
+    import multiprocessing
+
+    _native._pool(3).submit(int).result()
+    ctx = multiprocessing.get_context("fork")
+    queue = ctx.Queue()
+    child = ctx.Process(target=_child_uses_pool, args=(queue,))
+    child.start()
+    child.join(60)
+    alive = child.is_alive()
+    if alive:
+        child.kill()
+    assert not alive and queue.get(timeout=5) == 7
+
+
+def _child_uses_pool(queue):
+    queue.put(_native._pool(3).submit(int, "7").result(timeout=30))
+
+
+@pytest.mark.parametrize("compiler", ["missing", "failing"])
+def test_without_a_compiler_treegen_warns_once_and_samples_on_the_torch_path(native, monkeypatch, tmp_path, compiler):
+    if compiler == "missing":
+        cc, cause = str(tmp_path / "no-such-cc"), "FileNotFoundError: .*no-such-cc"
+    else:
+        cc, cause = _fake_compiler(tmp_path, "echo 'fake-cc: cannot compile' >&2; exit 1"), "RuntimeError: .*cannot compile"
+    monkeypatch.setenv("CC", cc)
+    monkeypatch.setenv("TREEGEN_CACHE_DIR", str(tmp_path / "cache"))
     monkeypatch.setattr(_native, "_libraries", {})
     parent = [-1, 0, 0]
     mean, components, layout = _random_model(parent, (5, 12), k=3, seed=0)
@@ -136,13 +208,13 @@ def test_without_a_compiler_treegen_warns_once_and_samples_on_the_torch_path(nat
     runtime.use_compiled_kernels(False)
     want = decode_trees(z, mean, components, layout, 1.0)
     runtime.use_compiled_kernels(True)
-    with pytest.warns(RuntimeWarning, match=r"native sampling kernel is unavailable \(FileNotFoundError: .*no-such-cc"):
+    with pytest.warns(RuntimeWarning, match=rf"native sampling kernel is unavailable \({cause}"):
         got = decode_trees(z, mean, components, layout, 1.0)
     torch.testing.assert_close(got.points, want.points, rtol=0, atol=1e-5)
     with warnings.catch_warnings():
         warnings.simplefilter("error")  # the failure is remembered: no second warning
         decode_trees(z, mean, components, layout, 1.0)
-    assert not list((tmp_path / "empty").glob("*"))  # nothing half-built is left
+    assert not list((tmp_path / "cache").glob("*"))  # nothing half-built is left
 
 
 def test_the_kernel_refuses_operands_it_would_write_past(native):

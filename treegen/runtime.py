@@ -104,7 +104,9 @@ def use_compiled_kernels(enabled: bool = True) -> None:
       Triton on CUDA).
 
     Where a compiler is missing or fails, treegen warns once and takes the
-    next path. Results equal the plain ones to rounding. Off by default;
+    next path. Results equal the plain ones to float rounding (so with
+    ``min_branch_fraction`` a branch whose energy lies right at the
+    threshold may be kept on one path and dropped on the other). Off by default;
     ``TREEGEN_COMPILE`` in the environment turns it on at import for any
     value but empty, ``0``, ``false``, ``no`` or ``off``.
     """

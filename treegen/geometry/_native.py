@@ -16,6 +16,7 @@ import ctypes
 import hashlib
 import os
 import platform
+import shlex
 import shutil
 import subprocess
 import tempfile
@@ -45,58 +46,81 @@ def cache_dir() -> Path:
     return Path(base) / "treegen"
 
 
-def _cpu_signature() -> str:
-    """The CPU's model and feature flags: a kernel built with ``-march=native`` runs only where they match."""
+def _cpu_signature() -> str | None:
+    """The CPU's model and feature flags (a ``-march=native`` build runs only where they match); ``None`` where unknown."""
     try:
         with open("/proc/cpuinfo") as f:
             info = [line for line in f if line.startswith(("model name", "flags", "Features", "CPU part"))]
-        return "".join(sorted(set(info)))
     except OSError:
-        return platform.processor()
+        return None
+    return "".join(sorted(set(info))) or None
 
 
-def _compiler() -> str | None:
+def _compiler() -> list[str] | None:
+    """The C compiler's command: ``CC`` (which may carry arguments, e.g. ``ccache gcc``), else ``cc``, ``gcc`` or ``clang``."""
     cc = os.environ.get("CC")
     if cc:
-        return cc
-    return next((c for c in ("cc", "gcc", "clang") if shutil.which(c)), None)
+        return shlex.split(cc)
+    found = next((c for c in ("cc", "gcc", "clang") if shutil.which(c)), None)
+    return None if found is None else [found]
 
 
 def _flag_sets() -> list[list[str]]:
-    """Compiler flags, best first: native vector width and OpenMP, then plainer builds."""
-    native = ["-march=native"] + (["-mprefer-vector-width=512"] if platform.machine() in ("x86_64", "AMD64") else [])
+    """Compiler flags, best first: native vector width and OpenMP, then plainer builds.
+
+    ``-march=native`` only where the CPU can be told apart in the cache key
+    (a build for another CPU in a shared cache could stop on an illegal instruction).
+    """
     common = ["-O3", "-fno-math-errno", "-shared", "-fPIC"]
-    return [common + native + ["-fopenmp"], common + native, common]
+    native = []
+    if _cpu_signature() is not None:
+        native = ["-march=native"] + (["-mprefer-vector-width=512"] if platform.machine() in ("x86_64", "AMD64") else [])
+    sets = [common + native + ["-fopenmp"], common + native, common]
+    return [f for i, f in enumerate(sets) if f not in sets[:i]]
 
 
 def _build(H: int, W: int) -> Path:
-    """Compile the kernel for an ``H x W`` grid into the cache (atomically); returns the library's path."""
+    """Compile the kernel for an ``H x W`` grid into the cache (atomically); returns the library's path.
+
+    The file name carries a hash of everything the build depends on (source,
+    compiler, its version, flags, CPU, grid), so a cached library is used
+    only where it was built the same way. A build that compiles but does not
+    load (say, an OpenMP runtime the loader cannot find) tries the next flags.
+    """
     cc = _compiler()
     if cc is None:
         raise RuntimeError("no C compiler found (set CC)")
-    version = subprocess.run([cc, "--version"], capture_output=True, text=True, timeout=60).stdout
-    source = _SOURCE.read_bytes()
-    key = hashlib.sha256(b"\0".join([source, cc.encode(), version.encode(), _cpu_signature().encode(), f"{H}x{W}".encode()]))
+    version = subprocess.run([*cc, "--version"], capture_output=True, text=True, timeout=60).stdout
+    flag_sets = _flag_sets()
+    parts = [_SOURCE.read_bytes(), repr(cc), version, repr(flag_sets), _cpu_signature() or platform.machine(), f"{H}x{W}"]
+    key = hashlib.sha256(b"\0".join(p if isinstance(p, bytes) else p.encode() for p in parts)).hexdigest()[:16]
     folder = cache_dir()
-    path = folder / f"ring_inverse_{H}x{W}_{key.hexdigest()[:16]}.so"
+    path = folder / f"ring_inverse_{H}x{W}_{key}.so"
     if path.exists():
         return path
     folder.mkdir(parents=True, exist_ok=True)
-    errors = []
-    for flags in _flag_sets():
+    error = ""
+    for flags in flag_sets:
         fd, tmp = tempfile.mkstemp(prefix=path.stem, suffix=".so.tmp", dir=folder)
         os.close(fd)
-        cmd = [cc, *flags, f"-DGH={H}", f"-DGW={W}", "-o", tmp, str(_SOURCE), "-lm"]
         try:
+            cmd = [*cc, *flags, f"-DGH={H}", f"-DGW={W}", "-o", tmp, str(_SOURCE), "-lm"]
             done = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
-            if done.returncode == 0:
-                os.replace(tmp, path)
-                return path
+            if done.returncode != 0:
+                error = next(iter(done.stderr.strip().splitlines()), f"exit status {done.returncode}")
+                continue
+            try:
+                ctypes.CDLL(tmp).treegen_ring_invert
+            except (OSError, AttributeError) as err:
+                error = f"the library built with {' '.join(flags)} does not load: {err}"
+                continue
+            os.chmod(tmp, 0o755)  # mkstemp's 0600 would keep other users of a shared cache out
+            os.replace(tmp, path)
+            return path
         finally:
             if os.path.exists(tmp):
                 os.unlink(tmp)
-        errors.append(next(iter(done.stderr.strip().splitlines()), f"exit status {done.returncode}"))
-    raise RuntimeError(f"{cc} failed to build the kernel: {errors[-1]}")
+    raise RuntimeError(f"{' '.join(cc)} failed to build the kernel: {error}")
 
 
 def _library(H: int, W: int) -> ctypes.CDLL | None:
@@ -234,15 +258,21 @@ def native_ring_inverse(
 
 
 _workers: list = []
+_workers_lock = threading.Lock()
 
 
 def _pool(n_threads: int):
     """Worker threads for libraries built without OpenMP (one fewer than torch's threads: the caller works too)."""
-    if not _workers or _workers[0]._max_workers < n_threads - 1:
-        from concurrent.futures import ThreadPoolExecutor
+    with _workers_lock:
+        if not _workers or _workers[0]._max_workers < n_threads - 1:
+            from concurrent.futures import ThreadPoolExecutor
 
-        _workers[:] = [ThreadPoolExecutor(max_workers=n_threads - 1, thread_name_prefix="treegen-native")]
-    return _workers[0]
+            _workers[:] = [ThreadPoolExecutor(max_workers=n_threads - 1, thread_name_prefix="treegen-native")]
+        return _workers[0]
+
+
+# a forked child has the pool object but none of its threads
+os.register_at_fork(after_in_child=_workers.clear)
 
 
 def _check_operands(H, W, t_u, t_v, mean_u, mean_v, slots, points, axes, trees, shift, with_energy, energy) -> None:
@@ -267,7 +297,7 @@ def _check_operands(H, W, t_u, t_v, mean_u, mean_v, slots, points, axes, trees, 
             raise ValueError(f"{name} must be a contiguous {shape} torch.float32 CPU tensor, got {got}")
     if with_energy != (energy is not None):
         raise ValueError("energy must be given exactly when the kernel was made with row_energy")
-    if not (0 <= slots.start and slots.stop == slots.start + c <= N and slots.step in (None, 1)):
+    if slots.start is None or not (0 <= slots.start and slots.stop == slots.start + c <= N and slots.step in (None, 1)):
         raise ValueError(f"slots must be a slice of {c} slots within 0 .. {N}, got {slots}")
-    if not (0 <= trees.start and trees.stop == trees.start + T <= B and trees.step in (None, 1)):
+    if trees.start is None or not (0 <= trees.start and trees.stop == trees.start + T <= B and trees.step in (None, 1)):
         raise ValueError(f"trees must be a slice of {T} trees within 0 .. {B}, got {trees}")

@@ -122,7 +122,8 @@ def decode_trees(
     # the mean as a last component with coordinate 1: one product, no broadcast copy of the mean
     z1 = torch.cat([z, z.new_ones(B, 1)], 1)
     # rows of features f: (scale f) |scale f| are the solve's differences; sum_rows weight |scale f|^2 the energy
-    native = native_ring_inverse(H, W, dt, dev, row_scale.square(), None if prune is None else row_energy * row_scale.square())
+    row_weight = None if prune is None else row_energy * row_scale.square()
+    native = native_ring_inverse(H, W, dt, dev, row_scale.square(), row_weight) if B else None
     bt = max(1, min(B, TREES_PER_BLOCK))
     for run in _slot_chunks(layout, SLOTS_PER_CHUNK) if B else []:
         c = run.stop - run.start
@@ -134,7 +135,7 @@ def decode_trees(
         if native is not None:  # the run's features are two column ranges: no gather, one kernel call per block
             cu = slice(run.start * (H - 1) * W * 3, run.stop * (H - 1) * W * 3)
             cv = slice(nu + run.start * H * W * 3, nu + run.stop * H * W * 3)
-            mean_u, mean_v = mean[cu].view(c, H - 1, W, 3), mean[cv].view(c, H, W, 3)
+            mean_u, mean_v = mean[cu].reshape(c, H - 1, W, 3).contiguous(), mean[cv].reshape(c, H, W, 3).contiguous()
             for b0 in range(0, B, bt):
                 b1 = min(B, b0 + bt)
                 t_u = torch.mm(z[b0:b1], components[:, cu]).view(b1 - b0, c, H - 1, W, 3)
