@@ -95,6 +95,8 @@ def main():
         help="components kept (an int, or a fraction of the variance); several give one table each",
     )
     ap.add_argument("--truncation", type=float, default=None)
+    ap.add_argument("--min-branch-fraction", type=float, default=0.0,
+                    help="prune sampled branches below this share of the mean's tangent energy (the configs use 0.05)")
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--dtype", default="float32", choices=["float32", "float64"])
@@ -114,7 +116,7 @@ def main():
 def table(args, train: TreeBatch, source: str, nc) -> None:
     H, W = train.grid_size
     t0 = time.perf_counter()
-    model = PCAGaussian(n_components=nc, truncation=args.truncation).fit(train)
+    model = PCAGaussian(n_components=nc, truncation=args.truncation, min_branch_fraction=args.min_branch_fraction).fit(train)
     fit_s = time.perf_counter() - t0
     n = args.samples
     sync = torch.cuda.synchronize if args.device.startswith("cuda") else (lambda: None)
@@ -168,7 +170,7 @@ def table(args, train: TreeBatch, source: str, nc) -> None:
     real = int(model.mask_.sum())
     print(
         f"device={args.device} threads={torch.get_num_threads()} allocator={args.allocator} dtype={args.dtype} base={source} "
-        f"slots={N} real={real} grid={H}x{W} train={train.batch_size} k={model.n_components_} "
+        f"slots={N} real={real} grid={H}x{W} train={train.batch_size} k={model.n_components_} min_branch_fraction={args.min_branch_fraction:g} "
         f"D={model.mean_.shape[0]:,} fit={fit_s:.2f}s compiled first call={first:.2f}s"
     )
     print(f"{'path':<28}{'s/call':>9}{'trees/s':>11}{'branches/s':>13}{'target':>9}{'ok':>5}")
