@@ -1,14 +1,13 @@
 """The sampler's inversion as a native kernel, built on first use with the system's C compiler.
 
 With :func:`treegen.runtime.use_compiled_kernels` on, float32 trees on the
-CPU are inverted by ``_ring_inverse.c``: one branch at a time in cache,
-where the eager and ``torch.compile`` paths pass each block of branches
-through memory a dozen times. The library is built once per grid and CPU
-(``cc -O3 -march=native``, OpenMP when the compiler has it) into a cache
-folder, ``TREEGEN_CACHE_DIR`` or ``~/.cache/treegen``, written atomically,
-and loaded with ``ctypes``; later processes load it at once. Where no
-compiler works, treegen warns once and the caller runs its other path.
-"""
+CPU are inverted by ``_ring_inverse.c``: each branch's decoded tangent
+fields are squared, solved, placed and written while in cache, where the
+torch path passes each block of branches through memory a dozen times. The
+library is built once per grid and CPU (``cc -O3 -march=native``, OpenMP
+where the compiler has it) into a cache folder (:func:`cache_dir`), written
+atomically, and loaded with ``ctypes``; later processes load it at once.
+Where no compiler works, treegen warns once and the caller runs its torch path."""
 
 from __future__ import annotations
 

@@ -1,13 +1,14 @@
-/* The sampler's inversion of decoded tangent-field rows, one branch at a time in cache.
+/* The sampler's inversion of decoded tangent fields, one branch at a time in cache.
  *
  * Built by treegen/geometry/_native.py for one grid: GH rings of GW points.
- * For every branch it squares the rows (t |t|), forms the right-hand side of
- * the normal equations, transforms it around the rings, solves one
- * tridiagonal system per frequency along u, moves the branch into place,
- * transforms back and writes the surface (GH, GW, 3), its ring centroids
- * (GH, 3) and, optionally, its tangent energy. It is the same arithmetic as
- * tangent_ring_rhs + rhs_spectrum + translate_spectrum + spectrum_to_surface,
- * with the dense per-frequency inverse replaced by its LU factors.
+ * For every branch it adds the mean to the decoded fields, squares them
+ * (t |t|, times each row's factor), forms the right-hand side of the normal
+ * equations, transforms it around the rings, solves one tridiagonal system
+ * per frequency along u, moves the branch into place, transforms back and
+ * writes the surface (GH, GW, 3), its ring centroids (GH, 3) and, optionally,
+ * its tangent energy. It is the arithmetic of tangent_ring_rhs +
+ * rhs_spectrum + translate_spectrum + spectrum_to_surface, with the dense
+ * per-frequency inverses replaced by their LU factors.
  */
 #include <math.h>
 #include <stdint.h>
@@ -224,14 +225,16 @@ int treegen_ring_openmp(void) {
  * axes at axes + t * sa_tree + slot * sa_slot, energy at energy[t * se_tree + slot] (when weight).
  * shift (n_trees, n_slots, 3) or NULL. Returns 0, or -1 where scratch memory could not be had. */
 int treegen_ring_invert(const float *t_u, const float *t_v, const float *mean_u, const float *mean_v,
-                        const float *alpha, int64_t n_trees, int64_t n_slots,
-                        int64_t su_tree, int64_t sv_tree, const float *fwd, const float *back, const float *lower,
+                        const float *alpha, int64_t n_trees, int64_t n_slots, int64_t su_tree, int64_t sv_tree,
+                        const float *fwd, const float *back, const float *lower,
                         const float *pivot_inv, const float *upper, float u00, int64_t first_slot,
                         float *points, int64_t sp_tree, int64_t sp_slot, float *axes, int64_t sa_tree,
                         int64_t sa_slot, const float *shift, const float *weight, float *energy, int64_t se_tree,
                         int n_threads) {
-    operands o = {t_u, t_v, mean_u, mean_v, alpha, n_slots, su_tree, sv_tree, fwd, back, lower, pivot_inv, upper, u00, first_slot,
-                  points, sp_tree, sp_slot, axes, sa_tree, sa_slot, shift, weight, energy, se_tree};
+    operands o = {t_u, t_v, mean_u, mean_v, alpha, n_slots, su_tree, sv_tree,
+                  fwd, back, lower, pivot_inv, upper, u00,
+                  first_slot, points, sp_tree, sp_slot, axes, sa_tree, sa_slot,
+                  shift, weight, energy, se_tree};
     int64_t n = n_trees * n_slots;
 #ifndef _OPENMP
     n_threads = 1;

@@ -35,7 +35,7 @@ __all__ = ["decode_trees"]
 # Trees per block: enough rows to reuse each run's columns of `components`;
 # slots per run: a few, so one block of one run stays near the caches.
 TREES_PER_BLOCK = 128
-SLOTS_PER_CHUNK = 2
+SLOTS_PER_RUN = 2
 
 
 @tensor_cache(8)
@@ -59,7 +59,7 @@ def _ring_columns(H: int, W: int) -> tuple[torch.Tensor, torch.Tensor, torch.Ten
     return cols[: H - 1].contiguous(), cols, alpha * weight.rsqrt(), weight / alpha.square()
 
 
-def _slot_chunks(layout: Layout, size: int) -> list[slice]:
+def _slot_runs(layout: Layout, size: int) -> list[slice]:
     """Real slots in runs of at most ``size`` consecutive slots of one depth, shallow runs first.
 
     A run never holds a parent and its child, and every parent is in an
@@ -68,15 +68,15 @@ def _slot_chunks(layout: Layout, size: int) -> list[slice]:
     """
     depth = branch_depth(layout.parent.cpu())
     real = layout.mask.cpu()
-    chunks = []
+    runs = []
     for d in range(int(depth[real].max()) + 1):
         level = torch.nonzero(real & (depth == d)).flatten().tolist()
         start = 0
         for i in range(1, len(level) + 1):
             if i == len(level) or level[i] != level[i - 1] + 1 or i - start == size:
-                chunks.append(slice(level[start], level[i - 1] + 1))
+                runs.append(slice(level[start], level[i - 1] + 1))
                 start = i
-    return chunks
+    return runs
 
 
 def decode_trees(
@@ -125,7 +125,7 @@ def decode_trees(
     row_weight = None if prune is None else row_energy * row_scale.square()
     native = native_ring_inverse(H, W, dt, dev, row_scale.square(), row_weight) if B else None
     bt = max(1, min(B, TREES_PER_BLOCK))
-    for run in _slot_chunks(layout, SLOTS_PER_CHUNK) if B else []:
+    for run in _slot_runs(layout, SLOTS_PER_RUN) if B else []:
         c = run.stop - run.start
         par = parent[run]
         placed = par >= 0
