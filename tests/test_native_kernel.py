@@ -66,8 +66,9 @@ def _random_model(parent, grid, k, seed, mask=None):
     return mean, components, Layout(torch.tensor(parent), mask, grid)
 
 
-# W = 32, 48: whole vectors (48: three per ring); W = 12, 20, 3: a padded last vector; H = 5, 2, 3: partial row blocks
-@pytest.mark.parametrize("grid", [(8, 32), (5, 12), (7, 20), (2, 3), (3, 48)])
+# W = 32, 48, 64: whole vectors (two, three, four per ring); W = 12, 20, 3, 5: a padded last vector;
+# H = 5, 2, 3: partial row blocks
+@pytest.mark.parametrize("grid", [(8, 32), (5, 12), (7, 20), (2, 3), (3, 48), (4, 64), (3, 5)])
 def test_native_trees_equal_the_torch_path_with_placement_pruning_and_slots_out_of_order(native, grid):
     # depths 0 1 2 1 1 2 2 1 2: runs of one and two slots between gaps; slot 8 is in no tree
     parent = [-1, 0, 1, 0, 0, 3, 4, 0, 7]
