@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import warnings
 
 import pytest
@@ -11,6 +12,7 @@ from test_pca import base_tree, perturbed_copies
 from treegen import runtime
 from treegen.geometry import _native
 from treegen.models import PCAGaussian
+from treegen.stats import decoding
 from treegen.stats.decoding import decode_trees
 from treegen.stats.features import Layout, feature_dim
 
@@ -40,16 +42,43 @@ def native(cache):
         runtime.use_compiled_kernels(before)
 
 
+@contextlib.contextmanager
+def kernel_calls():
+    """Count the native kernel's calls from :func:`decode_trees` (a list that grows by one per call)."""
+    calls = []
+    made = decoding.native_ring_inverse
+
+    def counting(*args):
+        invert = made(*args)
+        if invert is None:
+            return None
+
+        def counted(*operands):
+            calls.append(operands[0].shape[:2])  # (trees, slots) of the call
+            invert(*operands)
+
+        return counted
+
+    decoding.native_ring_inverse = counting
+    try:
+        yield calls
+    finally:
+        decoding.native_ring_inverse = made
+
+
 def _decode(on: bool, *args, **kwargs):
+    """``decode_trees`` with compiled kernels on or off; on, the native kernel must have made every branch."""
     runtime.use_compiled_kernels(on)
     try:
-        with warnings.catch_warnings(record=True) as caught:
+        with warnings.catch_warnings(record=True) as caught, kernel_calls() as calls:
             warnings.simplefilter("always")
             trees = decode_trees(*args, **kwargs)
     finally:
         runtime.use_compiled_kernels(True)
     fallbacks = [str(w.message) for w in caught if UNAVAILABLE in str(w.message)]
     assert not fallbacks, fallbacks
+    real = int(args[3].mask.sum())
+    assert sum(t * c for t, c in calls) == (args[0].shape[0] * real if on else 0)
     return trees
 
 
@@ -106,10 +135,10 @@ def test_a_mean_that_is_not_contiguous_is_decoded_as_well(native):
 def test_native_samples_equal_the_torch_path_and_do_not_depend_on_the_number_of_threads(native):
     trees = perturbed_copies(base_tree(dtype=torch.float32, grid=(6, 16)), 16, seed=3)
     model = PCAGaussian(n_components=0.95, min_branch_fraction=0.3).fit(trees)
-    with warnings.catch_warnings():
+    with warnings.catch_warnings(), kernel_calls() as calls:
         warnings.simplefilter("error")  # no fallback
         got = model.sample(64, torch.Generator().manual_seed(2))
-    assert _native._libraries.get((6, 16)) is not None  # the native kernel ran
+    assert sum(t * c for t, c in calls) == 64 * int(model.mask_.sum())  # every branch by the native kernel
     runtime.use_compiled_kernels(False)
     want = model.sample(64, torch.Generator().manual_seed(2))
     runtime.use_compiled_kernels(True)
@@ -169,29 +198,49 @@ def test_a_build_that_does_not_load_tries_the_next_flags(native, monkeypatch, tm
     assert not list(native.glob("*.tmp"))
 
 
-def test_cc_may_carry_arguments(native, monkeypatch):
-    monkeypatch.setenv("CC", " ".join(_native._compiler()) + " -w")
+def test_cc_may_carry_arguments_and_a_blank_one_is_unset(native, monkeypatch):
+    default = _native._compiler()
+    monkeypatch.setenv("CC", " ".join(default) + " -w")
     monkeypatch.setattr(_native, "_libraries", {})
     assert _native._library(3, 16) is not None
+    monkeypatch.setenv("CC", "  ")
+    assert _native._compiler() == default
 
 
-def test_a_forked_child_gets_worker_threads_of_its_own(native):
+def test_a_cached_library_that_does_not_load_here_is_built_again(native, monkeypatch):
+    path = _native._build(3, 17)
+    path.write_bytes(b"not a library")
+    monkeypatch.setattr(_native, "_libraries", {})
+    lib = _native._library(3, 17)
+    assert lib is not None and path.read_bytes()[:4] == b"\x7fELF"
+
+
+def test_an_empty_batch_builds_nothing(native):
+    parent = [-1, 0]
+    mean, components, layout = _random_model(parent, (3, 19), k=2, seed=1)
+    trees = decode_trees(torch.zeros(0, 2), mean, components, layout, 1.0)
+    assert trees.points.shape == (0, 2, 3, 19, 3) and (3, 19) not in _native._libraries
+
+
+def test_a_forked_child_gets_worker_threads_and_locks_of_its_own(native):
     import multiprocessing
 
     _native._pool(3).submit(int).result()
     ctx = multiprocessing.get_context("fork")
     queue = ctx.Queue()
-    child = ctx.Process(target=_child_uses_pool, args=(queue,))
-    child.start()
+    child = ctx.Process(target=_child_uses_pool_and_locks, args=(queue,))
+    with _native._building:  # held by a thread of the parent while it forks
+        child.start()
     child.join(60)
     alive = child.is_alive()
     if alive:
         child.kill()
-    assert not alive and queue.get(timeout=5) == 7
+    assert not alive and queue.get(timeout=5) == (7, True)
 
 
-def _child_uses_pool(queue):
-    queue.put(_native._pool(3).submit(int, "7").result(timeout=30))
+def _child_uses_pool_and_locks(queue):
+    free = _native._building.acquire(timeout=10)
+    queue.put((_native._pool(3).submit(int, "7").result(timeout=30), free))
 
 
 @pytest.mark.parametrize("compiler", ["missing", "failing"])

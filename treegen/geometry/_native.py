@@ -57,9 +57,9 @@ def _cpu_signature() -> str | None:
 
 def _compiler() -> list[str] | None:
     """The C compiler's command: ``CC`` (which may carry arguments, e.g. ``ccache gcc``), else ``cc``, ``gcc`` or ``clang``."""
-    cc = os.environ.get("CC")
+    cc = shlex.split(os.environ.get("CC") or "")
     if cc:
-        return shlex.split(cc)
+        return cc
     found = next((c for c in ("cc", "gcc", "clang") if shutil.which(c)), None)
     return None if found is None else [found]
 
@@ -78,13 +78,24 @@ def _flag_sets() -> list[list[str]]:
     return [f for i, f in enumerate(sets) if f not in sets[:i]]
 
 
-def _build(H: int, W: int) -> Path:
+def _umask() -> int:
+    """The process's umask, read without changing it (Linux); 0o022 where it cannot be read."""
+    try:
+        with open("/proc/self/status") as f:
+            return next(int(line.split()[1], 8) for line in f if line.startswith("Umask:"))
+    except (OSError, StopIteration, ValueError, IndexError):
+        return 0o022
+
+
+def _build(H: int, W: int, reuse: bool = True) -> Path:
     """Compile the kernel for an ``H x W`` grid into the cache (atomically); returns the library's path.
 
     The file name carries a hash of everything the build depends on (source,
     compiler, its version, flags, CPU, grid), so a cached library is used
     only where it was built the same way. A build that compiles but does not
-    load (say, an OpenMP runtime the loader cannot find) tries the next flags.
+    load (say, an OpenMP runtime the loader cannot find) tries the next
+    flags; ``reuse=False`` builds again over a cached library that does not
+    load in this process.
     """
     cc = _compiler()
     if cc is None:
@@ -95,7 +106,7 @@ def _build(H: int, W: int) -> Path:
     key = hashlib.sha256(b"\0".join(p if isinstance(p, bytes) else p.encode() for p in parts)).hexdigest()[:16]
     folder = cache_dir()
     path = folder / f"ring_inverse_{H}x{W}_{key}.so"
-    if path.exists():
+    if reuse and path.exists():
         return path
     folder.mkdir(parents=True, exist_ok=True)
     error = ""
@@ -113,7 +124,7 @@ def _build(H: int, W: int) -> Path:
             except (OSError, AttributeError) as err:
                 error = f"the library built with {' '.join(flags)} does not load: {err}"
                 continue
-            os.chmod(tmp, 0o755)  # mkstemp's 0600 would keep other users of a shared cache out
+            os.chmod(tmp, 0o755 & ~_umask())  # mkstemp's 0600 would keep other users of a shared cache out
             os.replace(tmp, path)
             return path
         finally:
@@ -130,7 +141,10 @@ def _library(H: int, W: int) -> ctypes.CDLL | None:
     with _building:
         if key not in _libraries:
             try:
-                lib = ctypes.CDLL(str(_build(H, W)))
+                try:
+                    lib = ctypes.CDLL(str(_build(H, W)))
+                except OSError:  # cached by a process that could load it: build again for this one
+                    lib = ctypes.CDLL(str(_build(H, W, reuse=False)))
                 lib.treegen_ring_invert.argtypes = _ARGTYPES
                 lib.treegen_ring_invert.restype = ctypes.c_int
             except Exception as err:  # no compiler, a failed build, an unloadable library: all mean "not here"
@@ -236,10 +250,11 @@ def native_ring_inverse(
         _check_operands(H, W, t_u, t_v, mean_u, mean_v, slots, points, axes, trees, shift, weight is not None, energy)
         n_threads = torch.get_num_threads()
         T = t_u.shape[0]
-        if openmp or n_threads == 1 or T < 2:
+        if (openmp and not _forked) or n_threads == 1 or T < 2:
             run(t_u, t_v, mean_u, mean_v, slots, points, axes, trees, shift, energy, n_threads)
             return
-        # built without OpenMP: the trees in parts on threads of our own (ctypes releases the GIL)
+        # built without OpenMP, or in a forked child (whose copy of OpenMP's threads is gone):
+        # the trees in parts on threads of our own (ctypes releases the GIL)
         bounds = [T * p // n_threads for p in range(n_threads + 1)]
         parts = [(a, b) for a, b in zip(bounds, bounds[1:]) if b > a]
 
@@ -270,8 +285,17 @@ def _pool(n_threads: int):
         return _workers[0]
 
 
-# a forked child has the pool object but none of its threads
-os.register_at_fork(after_in_child=_workers.clear)
+_forked = False
+
+
+def _after_fork_in_child() -> None:
+    """A forked child has the pool and the locks as they were, but none of the threads that held them."""
+    global _building, _workers_lock, _forked
+    _workers.clear()
+    _building, _workers_lock, _forked = threading.Lock(), threading.Lock(), True
+
+
+os.register_at_fork(after_in_child=_after_fork_in_child)
 
 
 def _check_operands(H, W, t_u, t_v, mean_u, mean_v, slots, points, axes, trees, shift, with_energy, energy) -> None:
