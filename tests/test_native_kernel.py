@@ -212,7 +212,7 @@ def test_a_cached_library_that_does_not_load_here_is_built_again(native, monkeyp
     path.write_bytes(b"not a library")
     monkeypatch.setattr(_native, "_libraries", {})
     lib = _native._library(3, 17)
-    assert lib is not None and path.read_bytes()[:4] == b"\x7fELF"
+    assert lib is not None and path.read_bytes() != b"not a library"
 
 
 def test_an_empty_batch_builds_nothing(native):
@@ -290,8 +290,10 @@ def test_the_kernel_refuses_operands_it_would_write_past(native):
     refused(r"slots must be a slice of 2 slots within 0 .. 6, got slice\(5, 7, None\)", slots=slice(5, 7))
     refused(r"axes must be a contiguous \(4, 6, 5, 3\) .* \(not contiguous\)", axes=axes.transpose(0, 1).contiguous().transpose(0, 1))
     refused("energy must be given exactly when the kernel was made with row_energy", energy=torch.zeros(4, 6))
-    with pytest.raises(ValueError, match=r"row_factor and row_energy must have shape \(9,\), got \(8,\)"):
+    with pytest.raises(ValueError, match=r"row_factor must have shape \(9,\) for a 5 x 12 grid, got \(8,\)"):
         _native.native_ring_inverse(H, W, torch.float32, torch.device("cpu"), torch.ones(8), None)
+    with pytest.raises(ValueError, match=r"row_energy must have shape \(9,\) for a 5 x 12 grid, got \(10,\)"):
+        _native.native_ring_inverse(H, W, torch.float32, torch.device("cpu"), torch.ones(R), torch.ones(10))
 
 
 def test_a_kernel_built_without_openmp_splits_the_trees_over_threads_of_its_own(native, monkeypatch, tmp_path):

@@ -231,8 +231,9 @@ def native_ring_inverse(
     openmp = bool(lib.treegen_ring_openmp())
     alpha = row_factor.to(torch.float32).contiguous()
     weight = None if row_energy is None else row_energy.to(torch.float32).contiguous()
-    if alpha.shape != (2 * H - 1,) or (weight is not None and weight.shape != (2 * H - 1,)):
-        raise ValueError(f"row_factor and row_energy must have shape ({2 * H - 1},), got {tuple(row_factor.shape)}")
+    for name, x in (("row_factor", alpha), ("row_energy", weight)):
+        if x is not None and x.shape != (2 * H - 1,):
+            raise ValueError(f"{name} must have shape ({2 * H - 1},) for a {H} x {W} grid, got {tuple(x.shape)}")
 
     def run(t_u, t_v, mean_u, mean_v, slots, points, axes, trees, shift, energy, n_threads) -> None:
         N = points.shape[1]
