@@ -181,13 +181,6 @@ def _check_fn(fn) -> None:
         raise TypeError(f"fn must be a callable (a picklable top-level function), got {type(fn).__name__}")
 
 
-def _check_positive(name: str, value, allow_none: bool = False) -> None:
-    if allow_none and value is None:
-        return
-    if not isinstance(value, int) or isinstance(value, bool) or value < 1:
-        raise ValueError(f"{name} must be an integer >= 1{' or None' if allow_none else ''}, got {value!r}")
-
-
 def _chunks(items: Iterable, chunksize: int) -> Iterator[tuple[int, list]]:
     """``(index of the first item, list of up to chunksize items)``, lazily."""
     it = iter(items)
@@ -257,11 +250,12 @@ class Backend:
         yielded, so a generator of large items is never materialised.
         """
         _check_fn(fn)
-        _check_positive("chunksize", chunksize)
-        _check_positive("window", window, allow_none=True)
+        check_int("chunksize", chunksize, 1)
+        check_int("window", window, 1, allow_none=True)
+        chunksize = int(chunksize)
         if self._closed:
             raise RuntimeError(f"the {self.name} backend is closed; make a new one with get_backend({self.name!r})")
-        window = window or 2 * self.workers
+        window = int(window or 2 * self.workers)
         for start, results in self._submit_chunks(fn, _chunks(items, chunksize), window):
             for k, r in enumerate(results):
                 yield start + k, r
@@ -429,7 +423,7 @@ def check_backend_options(name: str, **options) -> None:
     string) naming the option; the backends' constructors check the same way.
     """
     if "workers" in options:
-        _check_positive("workers", options["workers"], allow_none=True)
+        check_int("workers", options["workers"], 1, allow_none=True)
     check_int("retries", options.get("retries", 0), 0)
     if name == "processes" and options.get("context", "spawn") not in ("spawn", "forkserver"):
         raise ValueError(f"context must be 'spawn' or 'forkserver' (torch and fork do not mix), got {options['context']!r}")

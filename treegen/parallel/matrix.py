@@ -36,6 +36,7 @@ import numpy as np
 import torch
 
 from .._atomic import atomic_path, atomic_write, exclusive, temp_prefix
+from .._checks import check_int
 from ..registration.register import register_pairs, settled_options
 from ..structures import TreeBatch
 from .backends import split_trees, using_backend
@@ -343,8 +344,8 @@ def distance_matrix(
 
     One process works on a given ``out`` at a time (a lock file ``out + ".lock"`` enforces it).
     """
-    if not isinstance(block, int) or isinstance(block, bool) or block < 1:
-        raise ValueError(f"block must be an integer >= 1, got {block!r}")
+    check_int("block", block, 1)
+    block = int(block)  # recorded in the JSON sidecar
     _check_options(register_options, pairs_per_batch)
     source = _Source(trees)
     out = Path(out)

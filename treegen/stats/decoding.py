@@ -119,11 +119,11 @@ def decode_trees(
     points = torch.empty((B, N, H, W, 3), dtype=dt, device=dev)
     axes = torch.zeros((B, N, H, 3), dtype=dt, device=dev)  # placed medial axes
     energy = torch.zeros((B, N), dtype=dt, device=dev) if prune is not None else None
-    # the mean as a last component with coordinate 1: one product, no broadcast copy of the mean
-    z1 = torch.cat([z, z.new_ones(B, 1)], 1)
     # rows of features f: (scale f) |scale f| are the solve's differences; sum_rows weight |scale f|^2 the energy
     row_weight = None if prune is None else row_energy * row_scale.square()
     native = native_ring_inverse(H, W, dt, dev, row_scale.square(), row_weight) if B else None
+    # torch path: the mean as a last component with coordinate 1 (one product, no broadcast copy of the mean)
+    z1 = torch.cat([z, z.new_ones(B, 1)], 1) if native is None else None
     bt = max(1, min(B, TREES_PER_BLOCK))
     for run in _slot_runs(layout, SLOTS_PER_RUN) if B else []:
         c = run.stop - run.start
