@@ -208,8 +208,11 @@ def test_cc_may_carry_arguments_and_a_blank_one_is_unset(native, monkeypatch):
 
 
 def test_a_cached_library_that_does_not_load_here_is_built_again(native, monkeypatch):
-    path = _native._build(3, 17)
-    path.write_bytes(b"not a library")
+    path = _native._build(3, 17)  # loaded once here, by the build's own check
+    # replaced, not rewritten: truncating a file this process has mapped kills it with SIGBUS at exit
+    junk = path.with_name(path.name + ".junk")
+    junk.write_bytes(b"not a library")
+    junk.replace(path)
     monkeypatch.setattr(_native, "_libraries", {})
     lib = _native._library(3, 17)
     assert lib is not None and path.read_bytes() != b"not a library"
