@@ -221,6 +221,33 @@ def test_inverse_and_placement_reject_bad_structure(batch):
         treegen.from_tangent(t_u[..., :2, :], t_v[..., :2, :], parent, s, mask)
 
 
+def test_inner_products_axes_origins_and_rotations_refuse_what_they_cannot_use(batch):
+    t_u, t_v = batch.tangent()
+    q = batch.srnf()
+    with pytest.raises(ValueError, match=r"t1 must be a pair of tangent fields \(t_u, t_v\), got Tensor"):
+        G.tangent_inner(t_u, t_v)
+    with pytest.raises(ValueError, match=r"t1 must be a pair of tangent fields"):
+        G.tangent_norm(t_u)
+    with pytest.raises(ValueError, match=r"t_u1 and t_u2 must share a grid \(\.\.\., H-1, W, 3\)"):
+        G.tangent_inner((t_u, t_v), (t_u[..., :2, :], t_v[..., :2, :]))
+    with pytest.raises(ValueError, match=r"q1 and q2 must share a grid \(\.\.\., H-1, W, 3\).*got \(\d+, \d+, 11, 10, 3\) and \(\d+, \d+, 12, 10, 3\)"):
+        G.srnf_inner(t_u, t_v)
+    # broadcasting over leading dimensions stays: one tree's fields against a batch
+    assert G.tangent_inner((t_u, t_v), (t_u[:1], t_v[:1])).shape == t_u.shape[:2]
+    with pytest.raises(ValueError, match=r"points must have shape \(\.\.\., H, W, 3\).*got \(4, 4\)"):
+        G.medial_axis(torch.zeros(4, 4))
+    with pytest.raises(TypeError, match="points must be a torch.Tensor of grids .*got TreeBatch"):
+        G.medial_axis(batch)
+    B = batch.batch_size
+    with pytest.raises(ValueError, match=rf"origin must be a tensor of shape \(\.\.\., 3\) = \({B}, 3\) .*got \(5,\)"):
+        G.from_tangent(t_u, t_v, batch.parent, batch.s, batch.mask, origin=torch.zeros(5))
+    moved = G.from_tangent(t_u, t_v, batch.parent, batch.s, batch.mask, origin=torch.ones(3))  # one origin for all
+    torch.testing.assert_close(moved[:, 0, 0].mean(-2), torch.ones(B, 3, dtype=moved.dtype), atol=1e-5, rtol=0)  # root base centroids
+    for n in (-1, 2.0, True):
+        with pytest.raises(ValueError, match=rf"n must be an integer >= 0 or None, got {n!r}"):
+            G.random_rotation(n)
+
+
 @pytest.mark.parametrize("fn", [G.srnf, G.tangent])
 def test_fields_refuse_what_is_not_a_grid(fn):
     with pytest.raises(ValueError, match=r"points must have shape \(\.\.\., H, W, 3\) with H >= 2 and W >= 3, got \(8, 3\)"):

@@ -53,6 +53,15 @@ def test_malformed_files_are_rejected_naming_the_file(tmp_path, edit, message):
     assert str(path) in str(info.value)
 
 
+def test_a_folder_or_a_bad_dtype_is_refused_by_name(tmp_path):
+    path = treegen.save(tmp_path / "t.npz", treegen.example_tree(depth=1, grid=(5, 6)))
+    with pytest.raises(IsADirectoryError, match=r": a folder, not a tree file \(treegen.TreeFolderDataset reads"):
+        treegen.load(tmp_path)
+    with pytest.raises(ValueError, match=r"dtype must be a floating-point torch dtype \(e.g. torch.float64\), got 'float64'"):
+        treegen.load(path, dtype="float64")
+    assert treegen.load(path, dtype=torch.float64).dtype == torch.float64
+
+
 def test_pickled_content_is_refused(tmp_path):
     arrays = _arrays(make_batch(1, dtype=torch.float32))
     arrays["points"] = np.array([{"evil": 1}], dtype=object)

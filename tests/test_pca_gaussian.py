@@ -104,8 +104,20 @@ def test_hyper_parameter_errors(kwargs, message):
 
 
 def test_not_fitted():
+    unfitted = PCAGaussian()
     with pytest.raises(NotFittedError, match=r"this PCAGaussian is not fitted yet: call fit\(X\) first"):
-        PCAGaussian().sample(3)
+        unfitted.sample(3)
+    for name in ("n_components_", "layout_"):  # fitted properties say so too (nn.Module would say "no attribute")
+        with pytest.raises(NotFittedError, match=r"not fitted yet: call fit\(X\) first"):
+            getattr(unfitted, name)
+        assert not hasattr(unfitted, name)  # scikit-learn's test of fitted attributes
+    with pytest.raises(AttributeError, match="'PCAGaussian' object has no attribute 'no_such_thing'"):
+        unfitted.no_such_thing
+
+
+def test_a_seed_is_not_a_generator(model):
+    with pytest.raises(TypeError, match=r"generator must be a torch.Generator or None, got int .*manual_seed"):
+        model.sample(2, generator=0)
 
 
 def test_registry_and_params(model):

@@ -285,6 +285,46 @@ def test_bad_input_is_rejected():
     assert as_pair.distance == as_basis.distance
 
 
+def test_callers_of_registration_name_their_own_arguments_and_options(pair):
+    tree = treegen.example_tree(depth=2, grid=(8, 8))
+    other = treegen.example_tree(depth=2, grid=(8, 8), seed=3)
+    for fn, name in ((treegen.geodesic, "geodesic"), (treegen.distance, "distance")):
+        with pytest.raises(TypeError, match="t1 must be a TreeBatch, got Tensor"):
+            fn(tree.points, tree)
+        with pytest.raises(ValueError, match=r"t2 must hold one tree \(B = 1\), got B = 2; index it, e.g. t2\[0\]"):
+            fn(tree, TreeBatch.cat([tree, tree]))
+        with pytest.raises(TypeError, match=rf"{name}\(\) got unexpected keyword argument\(s\) 'foo'; the registration options are lambda_m, "):
+            fn(tree, tree, foo=1)
+    with pytest.raises(TypeError, match=r"register\(\) got unexpected keyword argument\(s\) 'rotations'"):
+        register(tree, tree, rotations="so3")
+    with pytest.raises(TypeError, match=r"karcher_mean\(\) got unexpected keyword argument\(s\) 'foo'"):
+        treegen.karcher_mean([tree, other], foo=1, progress=False)
+    with pytest.raises(TypeError, match=r"geodesic\(\) of a layout takes only the weights .*got 'rotation'"):
+        treegen.geodesic(register(tree, other).layout, rotation="none")
+    with pytest.raises(ValueError, match=r"trees must share a grid \(H, W\), dtype and device: tree 0 is \(8, 8\) torch.float32 on cpu, "
+                                         r"tree 2 is \(9, 8\) torch.float32 on cpu"):
+        treegen.karcher_mean([tree, other, treegen.example_tree(depth=2, grid=(9, 8))], progress=False)
+    # a bad batch size gave an all-zero matrix; a string flag was taken as true
+    for value in (-1, 0, 1.5):
+        with pytest.raises(ValueError, match=rf"pairs_per_batch must be an integer >= 1, got {value!r}"):
+            treegen.pairwise_distances([tree, other], pairs_per_batch=value, progress=False)
+    with pytest.raises(ValueError, match=r"symmetric must be True or False, got 'no'"):
+        treegen.pairwise_distances([tree, other], symmetric="no", progress=False)
+    # map_points: source slots, u in [0, 1] and finite v, or an error naming the first bad one
+    r = pair[3]
+    n = pair[1].num_slots
+    with pytest.raises(ValueError, match=r"branch must hold integer source slots, got dtype torch.float32"):
+        r.map_points(torch.tensor([0.7]), [0.5], [0.0])
+    with pytest.raises(IndexError, match=rf"branch must lie in 0 \.\. {n - 1} \(the source's slots\), got branch\[1\] = {n}"):
+        r.map_points([0, n], [0.5, 0.5], [0.0, 0.0])
+    for u, v, message in ((2.0, 0.0, r"u must be finite, in \[0, 1\], got u\[0\] = 2.0"),
+                          (math.nan, 0.0, r"u must be finite, in \[0, 1\], got u\[0\] = nan"),
+                          (0.5, math.inf, r"v must be finite \(radians\), got v\[0\] = inf")):
+        with pytest.raises(ValueError, match=message):
+            r.map_points([0], [u], [v])
+    assert bool(r.map_points([n - 1], [1.0], [-7.0])[3].all())  # the last slot, the end ring and any angle are fine
+
+
 def test_one_computation_has_one_record_however_its_options_are_spelled():
     from treegen.registration.register import settled_options
 

@@ -88,7 +88,7 @@ def test_to_clone_detach(batch):
     p = batch.points.clone().requires_grad_(True)
     t = TreeBatch(p, batch.parent, batch.s, batch.mask)
     assert not t.detach().points.requires_grad
-    with pytest.raises(ValueError, match="floating-point dtype"):
+    with pytest.raises(ValueError, match="dtype must be a floating-point torch dtype"):
         batch.to(dtype=torch.int32)
     moved = batch.to("cpu", torch.float64, non_blocking=True)  # the DataLoader / training-loop spelling
     assert moved.points.dtype == torch.float64 and torch.equal(moved.mask, batch.mask)
@@ -159,6 +159,25 @@ def test_trees_with_different_grids_in_one_list_are_rejected():
         TreeBatch([a[0], a[0].double()], [a[1], a[1]], [a[2], a[2]])
     with pytest.raises(ValueError, match=r"mask must be None or a list of 2 tensors to match points, got a list of 1"):
         TreeBatch([a[0], a[0]], [a[1], a[1]], [a[2], a[2]], [torch.ones(2, dtype=torch.bool)])
+
+
+def test_lists_with_float_parents_or_mask_are_refused_not_truncated():
+    p, par, s = _tree(4)
+    with pytest.raises(ValueError, match=r"parent\[0\] must hold integers, got dtype torch.float32"):
+        TreeBatch([p], [par.float() * 0.9], [s])
+    with pytest.raises(ValueError, match=r"mask\[0\] must hold bools, got dtype torch.float32"):
+        TreeBatch([p], [par], [s], [torch.full((4,), 0.5)])
+    plain = TreeBatch([p], [par.tolist()], [s.tolist()], [[True] * 4])  # python lists stay welcome
+    assert torch.equal(plain.parent[0], par) and plain.mask.all()
+
+
+def test_indices_that_select_no_trees_are_refused_by_name():
+    batch = TreeBatch([_tree(2)[0]] * 3, [_tree(2)[1]] * 3, [_tree(2)[2]] * 3)
+    with pytest.raises(IndexError, match=r"slice must have a positive step, got slice\(None, None, -1\)"):
+        batch[::-1]
+    with pytest.raises(IndexError, match=r"selects trees only \(one axis\), got the tuple \(slice\(None, None, None\), 0\)"):
+        batch[:, 0]
+    assert batch[(0, 2)].batch_size == 2 and batch[::2].batch_size == 2
 
 
 def test_cat_rejects_mixed_grids():

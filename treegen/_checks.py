@@ -12,3 +12,19 @@ def check_int(name: str, value, low: int, allow_none: bool = False) -> None:
     if isinstance(value, bool) or not isinstance(value, numbers.Integral) or value < low:
         none = " or None" if allow_none else ""
         raise ValueError(f"{name} must be an integer >= {low}{none}, got {value!r}")
+
+
+def check_bool(name: str, value) -> None:
+    """Refuse anything but ``True`` or ``False`` (``"no"`` is truthy, so it is not taken as a flag)."""
+    import numpy as np
+
+    if not isinstance(value, (bool, np.bool_)):
+        raise ValueError(f"{name} must be True or False, got {value!r}")
+
+
+def check_float_dtype(name: str, dtype) -> None:
+    """Refuse anything but a real floating-point ``torch.dtype``."""
+    import torch
+
+    if not (isinstance(dtype, torch.dtype) and dtype.is_floating_point and not dtype.is_complex):
+        raise ValueError(f"{name} must be a floating-point torch dtype (e.g. torch.float64), got {dtype!r}")

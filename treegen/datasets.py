@@ -21,6 +21,7 @@ import numpy as np
 import torch
 from torch.utils.data import Dataset
 
+from ._checks import check_float_dtype
 from .data.species import (
     SpeciesParams,
     check_options,
@@ -114,8 +115,7 @@ class TreeFolderDataset(Dataset):
         folder = Path(folder)
         if not folder.is_dir():
             raise FileNotFoundError(f"folder {str(folder)!r} is not a folder")
-        if not (isinstance(dtype, torch.dtype) and dtype.is_floating_point):
-            raise ValueError(f"dtype must be a floating-point torch dtype, got {dtype!r}")
+        check_float_dtype("dtype", dtype)
         self.folder = folder
         self.pattern = pattern
         self.dtype = dtype

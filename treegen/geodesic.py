@@ -87,10 +87,18 @@ def geodesic(t1: TreeBatch, t2: TreeBatch | None = None, steps: int = 7, **optio
     if t2 is None:
         if not isinstance(t1, TreeBatch) or t1.batch_size != 2 or not torch.equal(t1.parent[0], t1.parent[1]):
             raise ValueError("with one argument, t1 must be a TreeBatch of 2 trees in one common layout (same parent rows)")
+        extra = sorted(set(options) - {"lambda_m", "lambda_p", "lambda_s"})
+        if extra:
+            raise TypeError(f"geodesic() of a layout takes only the weights lambda_m, lambda_p, lambda_s as options "
+                            f"(it registers nothing), got {', '.join(map(repr, extra))}")
         layout = t1
     else:
         from .registration import register
+        from .registration.register import check_one_tree, check_registration_options
 
+        check_one_tree(t1, "t1")
+        check_one_tree(t2, "t2")
+        check_registration_options(options, "geodesic")
         registration = register(t1, t2, **options)
         layout = registration.layout
     tau = torch.linspace(0.0, 1.0, steps, dtype=layout.dtype, device=layout.device)

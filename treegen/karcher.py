@@ -23,7 +23,7 @@ import torch
 
 from ._checks import check_int
 from .geometry import from_tangent, tangent_inner
-from .structures import TreeBatch, tree_items
+from .structures import TreeBatch, check_same_kind, tree_items
 
 __all__ = ["CheckpointMismatch", "KarcherResult", "karcher_mean", "sequential_mean", "common_layout", "initial_mean"]
 
@@ -192,6 +192,9 @@ def karcher_mean(
         a :class:`KarcherResult`. The result does not depend on the order of the trees.
     """
     _check_arguments(iterations, tol, max_halvings, backend, checkpoint)
+    from .registration.register import check_registration_options
+
+    check_registration_options(options, "karcher_mean")
     if isinstance(backend, (str, dict)):  # a name or config: made, and closed, here
         from .parallel import using_backend
 
@@ -200,6 +203,7 @@ def karcher_mean(
                                 checkpoint=checkpoint, progress=progress, **options)
     t0 = time.perf_counter()
     items = tree_items(trees)
+    check_same_kind(items)
     # worked on in an order given by the trees' content: a batched float32 registration can depend on
     # a pair's position in the batch (seen with AVX2 kernels), and the mean must not depend on the order
     prints = [_compact(t).fingerprint() for t in items]
@@ -365,8 +369,11 @@ def sequential_mean(trees, **options) -> TreeBatch:
     :func:`karcher_mean` improves on).
     """
     from .registration import register
+    from .registration.register import check_registration_options
 
+    check_registration_options(options, "sequential_mean")
     items = tree_items(trees)
+    check_same_kind(items)
     mean = items[0]
     for i, tree in enumerate(items[1:], start=2):
         r = register(mean, tree, **options)

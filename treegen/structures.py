@@ -21,6 +21,8 @@ from typing import Sequence
 import numpy as np
 import torch
 
+from ._checks import check_float_dtype
+
 __all__ = ["TreeBatch", "tree_items", "branch_depth"]
 
 MIN_GRID = 3
@@ -258,6 +260,9 @@ class TreeBatch:
             if not -B <= index < B:
                 raise IndexError(f"tree index {index} out of range for a batch of {B}")
             index = slice(index, index + 1 if index != -1 else None)
+        elif isinstance(index, tuple) and any(isinstance(i, (slice, type(Ellipsis), type(None))) for i in index):
+            raise IndexError(f"a TreeBatch index selects trees only (one axis), got the tuple {index!r}; "
+                             "index slots through the tensors, e.g. batch.points[:, 0]")
         elif isinstance(index, (list, tuple, np.ndarray, torch.Tensor)):
             empty = len(index) == 0 if not isinstance(index, torch.Tensor) else index.numel() == 0 and index.dtype != torch.bool
             index = torch.as_tensor(index, dtype=torch.int64 if empty else None, device=self.device)
@@ -271,6 +276,9 @@ class TreeBatch:
             index = index.to(torch.int64) if index.dtype != torch.bool else index
         elif not isinstance(index, slice):
             raise TypeError(f"TreeBatch index must be int, slice, list or tensor, got {type(index).__name__}")
+        elif index.step is not None and index.step <= 0:  # torch tensors cannot be sliced backwards
+            raise IndexError(f"a TreeBatch slice must have a positive step, got {index!r}; "
+                             "to reverse, index with a list, e.g. batch[list(range(len(batch)))[::-1]]")
         out = TreeBatch(self.points[index], self.parent[index], self.s[index], self.mask[index], validate=False)
         if self._depth is not None:
             out._depth = self._depth[index]
@@ -289,8 +297,8 @@ class TreeBatch:
         """
         if isinstance(device, torch.dtype):
             device, dtype = None, device if dtype is None else dtype
-        if dtype is not None and not dtype.is_floating_point:
-            raise ValueError(f"dtype must be a floating-point dtype, got {dtype}")
+        if dtype is not None:
+            check_float_dtype("dtype", dtype)
         nb = bool(non_blocking)
         out = TreeBatch(
             self.points.to(device=device, dtype=dtype, non_blocking=nb),
@@ -431,6 +439,18 @@ def tree_items(trees, name: str = "trees") -> list["TreeBatch"]:
     return out
 
 
+def check_same_kind(items: list["TreeBatch"], name: str = "trees") -> None:
+    """Refuse trees (from :func:`tree_items`) that do not share a grid, dtype and device, naming the first misfit."""
+    def kind(t):
+        return f"{tuple(t.grid_size)} {t.dtype} on {t.device}"
+
+    first = kind(items[0])
+    for i, t in enumerate(items[1:], 1):
+        if kind(t) != first:
+            raise ValueError(f"{name} must share a grid (H, W), dtype and device: tree 0 is {first}, "
+                             f"tree {i} is {kind(t)} (trees counted across the inputs)")
+
+
 def branch_depth(parent: torch.Tensor) -> torch.Tensor:
     """Depth of every slot from its parent chain: ``parent (..., N) int64`` -> ``(..., N) int64``.
 
@@ -445,6 +465,14 @@ def branch_depth(parent: torch.Tensor) -> torch.Tensor:
         depth = depth + torch.where(has, torch.gather(depth, -1, safe), 0)
         ptr = torch.where(has, torch.gather(ptr, -1, safe), ptr)
     return depth
+
+
+def _is_integer(dtype: torch.dtype) -> bool:
+    return not dtype.is_floating_point and not dtype.is_complex and dtype != torch.bool
+
+
+def _is_bool(dtype: torch.dtype) -> bool:
+    return dtype == torch.bool
 
 
 def _pad_lists(points, parent, s, mask):
@@ -489,6 +517,10 @@ def _pad_lists(points, parent, s, mask):
                 raise ValueError(
                     f"{name}[{i}] must have shape ({k},) to match points[{i}], got {tuple(torch.as_tensor(value).shape)}"
                 )
+        for name, value, ok in (("parent", parent[i], _is_integer), ("mask", None if mask is None else mask[i], _is_bool)):
+            if value is not None and not ok(torch.as_tensor(value).dtype):  # a cast would truncate or round silently
+                raise ValueError(f"{name}[{i}] must hold {'integers' if name == 'parent' else 'bools'}, "
+                                 f"got dtype {torch.as_tensor(value).dtype}")
         P[i, :k] = points[i]
         PAR[i, :k] = torch.as_tensor(parent[i], device=ref.device)
         S[i, :k] = torch.as_tensor(s[i], dtype=ref.dtype, device=ref.device)

@@ -30,6 +30,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import torch
 
+from .._checks import check_float_dtype
 from ..structures import MIN_GRID, TreeBatch
 from .growth import grow
 
@@ -518,8 +519,7 @@ def _check_grid(grid) -> tuple[int, int]:
 def check_options(params: SpeciesParams, grid, dtype, max_branches) -> tuple[int, int, int]:
     """``(H, W, branch cap)`` of generation options, or a ValueError naming the bad one."""
     H, W = _check_grid(grid)
-    if not (isinstance(dtype, torch.dtype) and dtype.is_floating_point and not dtype.is_complex):
-        raise ValueError(f"dtype must be a floating-point torch dtype, got {dtype!r}")
+    check_float_dtype("dtype", dtype)
     if max_branches is None:
         return H, W, params.max_branches
     if isinstance(max_branches, (int, np.integer)) and not isinstance(max_branches, bool) and max_branches >= 1:

@@ -88,6 +88,7 @@ def v_edge_weights(H: int, W: int, dtype=torch.float32, device="cpu") -> torch.T
 
 def medial_axis(points: torch.Tensor) -> torch.Tensor:
     """Ring centroids ``f(u_i) = mean_j F(u_i, v_j)``: ``(..., H, W, 3)`` -> ``(..., H, 3)``."""
+    check_grids(points)
     return points.mean(-2)
 
 

@@ -200,8 +200,8 @@ def _placement_shift(
     return shift
 
 
-def _check_structure(lead: tuple, parent: torch.Tensor, s: torch.Tensor, mask: torch.Tensor | None) -> None:
-    """``parent``, ``s`` and ``mask`` of branches with leading shape ``lead = (..., N)``, or a ValueError."""
+def _check_structure(lead: tuple, parent: torch.Tensor, s: torch.Tensor, mask: torch.Tensor | None, origin=None) -> None:
+    """``parent``, ``s``, ``mask`` and ``origin`` of branches with leading shape ``lead = (..., N)``, or a ValueError."""
     if len(lead) == 0:
         raise ValueError(
             "the fields must have a branch dimension, (..., N, H-1, W, 3) and (..., N, H, W, 3), and parent (..., N); "
@@ -218,6 +218,16 @@ def _check_structure(lead: tuple, parent: torch.Tensor, s: torch.Tensor, mask: t
             raise ValueError(f"{name} must have dtype {dtype}, got {value.dtype}")
     if not s.is_floating_point():
         raise ValueError(f"s must be a floating-point tensor, got dtype {s.dtype}")
+    if origin is not None:
+        trees = tuple(lead[:-1])
+        fits = isinstance(origin, torch.Tensor) and origin.dim() >= 1 and origin.shape[-1] == 3
+        try:
+            fits = fits and torch.broadcast_shapes(tuple(origin.shape[:-1]), trees) == trees
+        except RuntimeError:
+            fits = False
+        if not fits:
+            got = tuple(origin.shape) if isinstance(origin, torch.Tensor) else type(origin).__name__
+            raise ValueError(f"origin must be a tensor of shape (..., 3) = {(*trees, 3)} (or broadcastable to it), got {got}")
     outside = ~((s >= 0) & (s <= 1)) & (parent >= 0)  # NaN too; a root's s is not used
     if mask is not None:
         outside &= mask
@@ -266,7 +276,7 @@ def place_branches(
     """
     if local.dim() < 4 or local.shape[-1] != 3:
         raise ValueError(f"local must have shape (..., N, H, W, 3), got {tuple(local.shape)}")
-    _check_structure(local.shape[:-3], parent, s, mask)
+    _check_structure(local.shape[:-3], parent, s, mask, origin)
     shift = _placement_shift(medial_axis(local), parent, s, mask, origin)
     return _apply_shift(local.clone(), shift, mask)
 
@@ -292,7 +302,7 @@ def from_tangent(
         ``s``; zeros on null branches.
     """
     _check_pair(t_u, t_v)
-    _check_structure(t_v.shape[:-3], parent, s, mask)
+    _check_structure(t_v.shape[:-3], parent, s, mask, origin)
     local, axis = blockwise(lambda a, b: _surface_kernel(a, b, True), t_u, t_v)
     return _apply_shift(local, _placement_shift(axis, parent, s, mask, origin), mask)
 

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import torch
 
+from .._checks import check_int
+
 __all__ = ["normalization", "normalize", "rotate", "random_rotation"]
 
 
@@ -63,7 +65,8 @@ def random_rotation(n: int | None = None, generator: torch.Generator | None = No
 
     Drawn on the ``generator``'s device (a CUDA generator draws on the GPU), then moved to ``device``.
     """
-    m = 1 if n is None else n
+    check_int("n", n, 0, allow_none=True)
+    m = 1 if n is None else int(n)
     a = torch.randn(m, 3, 3, generator=generator, dtype=torch.float64, device=None if generator is None else generator.device)
     q, r = torch.linalg.qr(a)
     q = q * torch.sign(torch.diagonal(r, dim1=-2, dim2=-1))[:, None, :]

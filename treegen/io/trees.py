@@ -14,6 +14,7 @@ import numpy as np
 import torch
 
 from .._atomic import atomic_write
+from .._checks import check_float_dtype
 from ..structures import TreeBatch
 
 __all__ = ["save", "load", "TreeFileError", "FORMAT", "VERSION"]
@@ -74,7 +75,10 @@ def read_arrays(archive, path, error: type[Exception]) -> dict[str, np.ndarray]:
 
 def load(path, device=None, dtype: torch.dtype = torch.float32) -> TreeBatch:
     """Read a tree file written by :func:`save`; checks everything and names the file on error."""
+    check_float_dtype("dtype", dtype)
     path = Path(path)
+    if path.is_dir():
+        raise IsADirectoryError(f"{path}: a folder, not a tree file (treegen.TreeFolderDataset reads a folder of them)")
     if not path.is_file():
         raise FileNotFoundError(f"{path}: no such tree file")
     try:

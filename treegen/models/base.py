@@ -145,6 +145,17 @@ class TreeGenerator(torch.nn.Module):
     def is_fitted(self) -> bool:
         return all(getattr(self, name, None) is not None for name in self._buffer_names)
 
+    def __getattr__(self, name: str):
+        try:
+            return super().__getattr__(name)
+        except AttributeError:
+            # a property that raised AttributeError (NotFittedError is one) lands here, and
+            # nn.Module would replace its message with "no attribute": raise the property's own
+            attr = getattr(type(self), name, None)
+            if isinstance(attr, property):
+                return attr.fget(self)
+            raise
+
     def __sklearn_is_fitted__(self) -> bool:
         # learned state lives in buffers, which scikit-learn's check_is_fitted does not see
         return self.is_fitted

@@ -258,6 +258,9 @@ class PCAGaussian(TreeGenerator):
         self._check_fitted()
         if isinstance(n, bool) or not isinstance(n, numbers.Integral) or n < 0:
             raise ValueError(f"n must be a number of trees >= 0, got {n!r}")
+        if generator is not None and not isinstance(generator, torch.Generator):
+            raise TypeError(f"generator must be a torch.Generator or None, got {type(generator).__name__} "
+                            f"(a seed? pass torch.Generator().manual_seed(seed))")
         c = _check_truncation(self.truncation if truncation is None else truncation)
         k = self.n_components_
         dev, dt = self.mean_.device, self.mean_.dtype

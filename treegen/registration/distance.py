@@ -4,14 +4,18 @@ from __future__ import annotations
 
 import torch
 
-from ..structures import TreeBatch, tree_items
-from .register import register, register_pairs
+from .._checks import check_bool, check_int
+from ..structures import TreeBatch, check_same_kind, tree_items
+from .register import check_one_tree, check_registration_options, register, register_pairs
 
 __all__ = ["distance", "pairwise_distances"]
 
 
 def distance(t1: TreeBatch, t2: TreeBatch, **options) -> float:
     """Registered elastic distance between two trees (``B = 1`` each); options as :func:`~treegen.register`."""
+    check_one_tree(t1, "t1")
+    check_one_tree(t2, "t2")
+    check_registration_options(options, "distance")
     return register(t1, t2, **options).distance
 
 
@@ -33,7 +37,12 @@ def pairwise_distances(trees, *, pairs_per_batch: int = 16, progress: bool = Tru
     workers; the batches are the same, so the result is too. For collections
     that do not fit in memory, see :func:`treegen.parallel.distance_matrix`.
     """
+    check_int("pairs_per_batch", pairs_per_batch, 1)
+    check_bool("symmetric", symmetric)
+    check_bool("progress", progress)
+    check_registration_options(options, "pairwise_distances")
     items = tree_items(trees)
+    check_same_kind(items)
     n = len(items)
     D = torch.zeros(n, n, dtype=torch.float64)
     todo = [(i, j) for i in range(n) for j in range(n) if (i < j if symmetric else i != j)]

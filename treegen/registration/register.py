@@ -35,7 +35,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import torch
 
-from .._checks import check_int
+from .._checks import check_bool, check_int
 from ..geometry import place_branches, srnf
 from ..metrics.registration import layout_tangent_distance
 from ..runtime import torch_threads
@@ -89,6 +89,7 @@ class RegistrationResult:
     seconds: float = 0.0
     energy_terms: dict = field(default_factory=dict)
     _grid: tuple = (0, 0)
+    _source_slots: int = 0  # N of the source as given (map_points refuses slots beyond it)
 
     @property
     def target(self) -> TreeBatch:
@@ -117,7 +118,10 @@ class RegistrationResult:
             source branch has no counterpart, ``target_branch`` is ``-1``.
         """
         dev = self.coef.device
-        branch = torch.as_tensor(branch, dtype=torch.int64, device=dev)
+        branch = torch.as_tensor(branch, device=dev)
+        if branch.dtype.is_floating_point or branch.dtype.is_complex or branch.dtype == torch.bool:
+            raise ValueError(f"branch must hold integer source slots, got dtype {branch.dtype}")
+        branch = branch.to(torch.int64)
         u = torch.as_tensor(u, dtype=self.coef.dtype, device=dev)
         v = torch.as_tensor(v, dtype=self.coef.dtype, device=dev)
         if branch.dim() != 1 or u.shape != branch.shape or v.shape != branch.shape:
@@ -125,6 +129,18 @@ class RegistrationResult:
                 f"branch, u and v must be 1-D of one length M, got shapes "
                 f"{tuple(branch.shape)}, {tuple(u.shape)}, {tuple(v.shape)}"
             )
+        n = self._source_slots
+        outside = (branch < 0) | (branch >= n) if n else branch < 0
+        if bool(outside.any()):
+            i = int(torch.nonzero(outside)[0])
+            within = f"0 .. {n - 1} (the source's slots)" if n else ">= 0"
+            raise IndexError(f"branch must lie in {within}, got branch[{i}] = {int(branch[i])}")
+        for name, x, low, high in (("u", u, 0.0, 1.0), ("v", v, -math.inf, math.inf)):
+            bad = ~torch.isfinite(x) | (x < low) | (x > high)
+            if bool(bad.any()):
+                i = int(torch.nonzero(bad)[0])
+                where = "finite, in [0, 1]" if name == "u" else "finite (radians)"
+                raise ValueError(f"{name} must be {where}, got {name}[{i}] = {float(x[i])}")
         pairs = torch.as_tensor(self.pairs, dtype=torch.int64, device=dev).reshape(-1, 2)
         pair_of = torch.full((int(pairs[:, 1].max()) + 1 if len(pairs) else 1,), -1, dtype=torch.int64, device=dev)
         pair_of[pairs[:, 1]] = torch.arange(len(pairs), device=dev)
@@ -150,7 +166,7 @@ class RegistrationResult:
         }
 
 
-def _check_pair_input(trees, name: str) -> None:
+def check_one_tree(trees, name: str) -> None:
     if not isinstance(trees, TreeBatch):
         raise TypeError(f"{name} must be a TreeBatch, got {type(trees).__name__}")
     if trees.batch_size != 1:
@@ -255,8 +271,8 @@ class _Stage:
 
 def _prepare(target, source, w, rotation, strategy, scale, rotation_iterations, max_exhaustive_pairs, rotation_depth) -> _Stage:
     t0 = time.perf_counter()
-    _check_pair_input(target, "target")
-    _check_pair_input(source, "source")
+    check_one_tree(target, "target")
+    check_one_tree(source, "source")
     if target.grid_size != source.grid_size:
         raise ValueError(f"target and source must share a grid (H, W), got {target.grid_size} and {source.grid_size}")
     if (target.dtype, target.device) != (source.dtype, source.device):
@@ -435,6 +451,7 @@ def _layout_result(st: _Stage, O: torch.Tensor, coef: torch.Tensor, s2: torch.Te
         seconds=time.perf_counter() - st.t0,
         energy_terms=terms,
         _grid=(H, W),
+        _source_slots=t2.num_input_slots,
     )
 
 
@@ -495,10 +512,20 @@ def settled_options(options: dict) -> dict:
             for k, v in bound.arguments.items() if k not in ("targets", "sources")}
 
 
+def check_registration_options(options: dict, caller: str) -> None:
+    """Refuse keywords that :func:`register_pairs` does not take, in the words of ``caller``, the function called."""
+    import inspect
+
+    known = [p for p in inspect.signature(register_pairs).parameters if p not in ("targets", "sources")]
+    unknown = sorted(set(options) - set(known))
+    if unknown:
+        raise TypeError(f"{caller}() got unexpected keyword argument(s) {', '.join(map(repr, unknown))}; "
+                        f"the registration options are {', '.join(known)}")
+
+
 def _check_options(reparam, scale, rotation_depth, max_exhaustive_pairs) -> None:
-    for name, value in (("reparam", reparam), ("scale", scale)):
-        if not isinstance(value, (bool, np.bool_)):  # ("no" is truthy)
-            raise ValueError(f"{name} must be True or False, got {value!r}")
+    check_bool("reparam", reparam)
+    check_bool("scale", scale)
     check_int("rotation_depth", rotation_depth, 0, allow_none=True)
     check_int("max_exhaustive_pairs", max_exhaustive_pairs, 0)
 
@@ -571,8 +598,8 @@ def unregistered_layout(target: TreeBatch, source: TreeBatch, scale: bool = Fals
     branch with the ``i``-th child of its counterpart: what "before
     registration" means in the paper's tables.
     """
-    _check_pair_input(target, "target")
-    _check_pair_input(source, "source")
+    check_one_tree(target, "target")
+    check_one_tree(source, "source")
     t1, t2 = Tree(target, scale=scale), Tree(source, scale=scale)
     pairs = match_in_order(t1, t2)
     eye = torch.eye(3, dtype=t1.q.dtype, device=t1.q.device)
@@ -603,4 +630,5 @@ def register(target: TreeBatch, source: TreeBatch, **options) -> RegistrationRes
     Returns:
         a :class:`RegistrationResult`.
     """
+    check_registration_options(options, "register")
     return register_pairs([target], [source], **options)[0]

@@ -50,7 +50,7 @@ class Tree:
         points: ``(N, H, W, 3)``; q: ``(N, H-1, W, 3)`` SRNFs; sq: ``(N,)`` ``||q||^2``.
         parent: ``(N,) int64 numpy``; s: ``(N,)`` tensor; depth: ``(N,) numpy``.
         children: ``(N, C) int64 numpy``, children slots padded with ``-1``; n_children ``(N,)``.
-        slots: ``(N,)`` slot of each branch in the input batch.
+        slots: ``(N,)`` slot of each branch in the input batch; num_input_slots: that batch's ``N``, null slots included.
     """
 
     def __init__(self, trees, index: int = 0, scale: bool = False):
@@ -58,6 +58,7 @@ class Tree:
         keep = torch.nonzero(one.mask[0]).flatten()
         compact = one.tree_list()[0]
         self.slots = keep.cpu().numpy()
+        self.num_input_slots = one.num_slots  # null ones included
         self.points = compact.points[0]
         self.s = compact.s[0]
         self.parent = compact.parent[0].cpu().numpy()
