@@ -83,12 +83,47 @@ def test_register_and_geodesic_commands(tmp_path, capsys):
         (["export", "T", "--out", "t.xyz"], "argument --out: expected a mesh file name ending in .obj or .ply or .glb or .stl or .off"),
         (["convert", "A.swc", "--out", "x.npz", "--grid", "2", "2"], "argument --grid: expected an integer >= 3, got '2'"),
         (["convert", "A.swc", "--out", "x.npz", "--min-branch-nodes", "0"], "argument --min-branch-nodes: expected an integer >= 1"),
+        (["demo", "--depth", "41"], "argument --depth: expected an integer in [1, 40], got '41'"),
+        (["demo", "--depth", "0"], "argument --depth: expected an integer in [1, 40], got '0'"),
     ],
 )
 def test_bad_flags_are_refused_by_name(argv, message, capsys):
     with pytest.raises(SystemExit):
         main(argv)
     assert message in capsys.readouterr().err
+
+
+def test_convert_names_what_its_input_is_and_which_options_go_with_it(tmp_path, capsys):
+    swc = tmp_path / "n.swc"
+    swc.write_text("1 1 0 0 0 1 -1\n2 3 0 0 5 0.5 1\n")
+    out = str(tmp_path / "x.npz")
+    notes = tmp_path / "notes.txt"
+    notes.write_text("hello")
+    tree = treegen.save(tmp_path / "t.npz", treegen.example_tree(depth=1, grid=(5, 6)))
+    binary = tmp_path / "zip.swc"
+    binary.write_bytes(tree.read_bytes())
+    cases = [
+        ([str(notes), "--out", out], "must be an .swc skeleton or a mesh (.obj, .ply, .glb, .stl, .off), got a .txt file"),
+        ([str(tree), "--out", out], "got a .npz file (a treegen tree file needs no conversion)"),
+        ([str(tmp_path), "--out", out], ": a folder, not an input file"),
+        ([str(swc), "--root", "lowest", "--out", out], "--root chooses the root part of a part mesh: it goes with --parts"),
+        ([str(binary), "--out", out], "zip.swc: not an SWC text file (it holds binary data)"),
+    ]
+    for argv, message in cases:
+        assert main(["convert", *argv]) == 2
+        assert message in capsys.readouterr().err
+    assert not (tmp_path / "x.npz").exists()
+    assert main(["convert", str(swc), "--out", out, "--grid", "5", "6"]) == 0  # the same SWC, without --root, converts
+
+
+def test_an_out_folder_that_is_a_file_is_named(tmp_path, capsys):
+    path = treegen.save(tmp_path / "t.npz", treegen.example_tree(depth=2, children=2, grid=(8, 8)))
+    (tmp_path / "afile").write_text("mine")
+    assert main(["geodesic", str(path), str(path), "--steps", "2", "--out", str(tmp_path / "afile"), "--no-render"]) == 2
+    assert f"error: {tmp_path / 'afile'} exists and is not a folder" in capsys.readouterr().err
+    assert main(["generate", "--species", "herb", "--out", str(tmp_path / "afile"), "--max-branches", "3"]) == 2
+    assert f"{tmp_path / 'afile'} exists and is not a folder" in capsys.readouterr().err
+    assert (tmp_path / "afile").read_text() == "mine"
 
 
 def test_the_mesh_suffixes_of_the_command_line_are_the_exporter_s():

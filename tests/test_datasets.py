@@ -101,8 +101,12 @@ def test_folder_dataset_in_dataloader_workers(folder):
 
 
 def test_folder_dataset_errors_name_the_folder_or_the_file(tmp_path):
-    with pytest.raises(FileNotFoundError, match="is not a folder"):
+    with pytest.raises(FileNotFoundError, match="missing' does not exist"):
         TreeFolderDataset(tmp_path / "missing")
+    (tmp_path / "plain").write_text("a file")
+    with pytest.raises(FileNotFoundError, match="plain' is not a folder"):
+        TreeFolderDataset(tmp_path / "plain")
+    (tmp_path / "plain").unlink()
     with pytest.raises(ValueError, match=r"no tree files match '\*.npz' in folder .*" + tmp_path.name):
         TreeFolderDataset(tmp_path)
     (tmp_path / "bad.npz").write_text("not a zip archive")

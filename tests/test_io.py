@@ -174,6 +174,9 @@ def test_long_names_and_unwritable_targets(tmp_path):
     with pytest.raises(OSError, match=rf"cannot write {tmp_path / 'folder.npz'}: "):
         treegen.save(tmp_path / "folder.npz", batch)
     (tmp_path / "file").write_text("x")
-    with pytest.raises(OSError, match=rf"cannot write {tmp_path / 'file' / 'trees.npz'}: "):
+    with pytest.raises(OSError, match=rf"cannot write {tmp_path / 'file' / 'trees.npz'}: {tmp_path / 'file'} exists and is not a folder$"):
         treegen.save(tmp_path / "file" / "trees.npz", batch)
+    with pytest.raises(OSError, match=rf"cannot write {tmp_path / 'file' / 'a' / 't.npz'}: {tmp_path / 'file'} exists and is not "
+                                      rf"a folder \(wanted the folder {tmp_path / 'file' / 'a'}\)"):
+        treegen.save(tmp_path / "file" / "a" / "t.npz", batch)
     assert sorted(p.name for p in tmp_path.iterdir()) == sorted([long.name, "folder.npz", "file"])

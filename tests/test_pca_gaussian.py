@@ -495,8 +495,10 @@ def test_load_rejects_bad_files(model, trees, tmp_path):
         PCAGaussian.load(tmp_path / "pickled.npz")
     # a foreign .npz: a tree file, and an arbitrary archive
     treegen.save(tmp_path / "trees.npz", trees)
-    with pytest.raises(ModelFileError, match=r"trees\.npz: format must be 'treegen-model', got"):
+    with pytest.raises(ModelFileError, match=r"trees\.npz: a treegen tree file \(trees, not a model: .*\), not a model file"):
         PCAGaussian.load(tmp_path / "trees.npz")
+    with pytest.raises(treegen.io.trees.TreeFileError, match=r"model\.npz: a treegen model file \(read it with .*\), not a tree file"):
+        treegen.load(model.save(tmp_path / "model.npz"))
     np.savez(tmp_path / "foreign.npz", a=np.zeros(3))
     with pytest.raises(ModelFileError, match=r"foreign\.npz: not a treegen model file \(no 'format' key"):
         PCAGaussian.load(tmp_path / "foreign.npz")

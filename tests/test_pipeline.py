@@ -169,6 +169,12 @@ def test_backend_options_in_a_config_are_those_of_the_backend():
         ("backend: {name: processes, context: fork}\n", r"backend.context must be 'spawn' or 'forkserver'"),
         ("model: {truncation: -1}\n", r"model.truncation must be"),
         ("render: maybe\n", r"render must be true or false, got 'maybe'"),
+        ("output: 5\n", r"output must be a folder path \(a string\), got 5"),
+        ("output: null\n", r"output must be a folder path \(a string\), got None"),
+        ("seed: 1\nseed: 2\n", r"bad.yaml line 2: not valid YAML \(key 'seed' is given twice in one mapping"),
+        ("data:\n  species: herb\n  species: shrub\n", r"line 3: .*key 'species' is given twice"),
+        ("", r"bad.yaml: the config is empty"),
+        ("# only a comment\n", r"bad.yaml: the config is empty"),
     ],
 )
 def test_bad_configs_name_the_key(tmp_path, text, message):
@@ -177,6 +183,20 @@ def test_bad_configs_name_the_key(tmp_path, text, message):
     with pytest.raises(ValueError, match=message) as info:
         load_config(path)
     assert "bad.yaml" in str(info.value)
+
+
+def test_a_fit_that_fails_on_its_data_leaves_no_folder_behind(tmp_path):
+    from treegen.pipeline import run_fit
+
+    out = tmp_path / "runs" / "nothing"
+    with pytest.raises(FileNotFoundError, match=r"data.folder: folder '.*nosuch' does not exist"):
+        run_fit({"data": {"folder": str(tmp_path / "nosuch")}, "render": False}, out=out, progress=False)
+    assert not (tmp_path / "runs").exists()  # neither the run folder nor the parent it made
+    (tmp_path / "plain").write_text("a file")
+    with pytest.raises(NotADirectoryError, match=r"plain exists and is not a folder \(wanted the folder .*plain/run\)"):
+        run_fit({"data": {"species": "herb", "n": 2}, "render": False}, out=tmp_path / "plain" / "run", progress=False)
+    with pytest.raises(IsADirectoryError, match=r": a folder, not a config file"):
+        load_config(tmp_path)
 
 
 def test_a_config_that_is_not_utf8_is_named(tmp_path):

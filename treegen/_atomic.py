@@ -10,7 +10,28 @@ import shutil
 from pathlib import Path
 from typing import Callable
 
-__all__ = ["atomic_path", "atomic_write", "exclusive", "staged_outputs", "temp_name"]
+__all__ = ["atomic_path", "atomic_write", "exclusive", "make_folder", "staged_outputs", "temp_name"]
+
+
+def make_folder(path) -> list[Path]:
+    """Make the folder ``path`` and its parents; returns the folders made, innermost first.
+
+    A file where a folder must go is named as such (``mkdir`` says only "File exists").
+    """
+    path = Path(path)
+    made, p = [], path
+    while not p.exists() and not p.is_symlink() and p != p.parent:
+        made.append(p)
+        p = p.parent
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+    except (FileExistsError, NotADirectoryError) as exc:
+        blocker = next((q for q in (path, *path.parents) if q.exists() and not q.is_dir()), None)
+        if blocker is None:
+            raise
+        wanted = "" if blocker == path else f" (wanted the folder {path})"
+        raise NotADirectoryError(f"{blocker} exists and is not a folder{wanted}") from exc
+    return made
 
 
 def _new_file_mode(path: Path) -> int:
@@ -58,10 +79,14 @@ def atomic_path(path):
     fd = None
     try:
         try:
-            path.parent.mkdir(parents=True, exist_ok=True)
+            make_folder(path.parent)
             fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL | getattr(os, "O_BINARY", 0), 0o600)
         except FileExistsError as exc:  # another writer's file (64 random bits): not ours to remove
             tmp = None
+            raise _naming(exc, path) from exc
+        except NotADirectoryError as exc:
+            if exc.errno is None:  # make_folder's own message, which names the file in the way
+                raise NotADirectoryError(f"cannot write {path}: {exc}") from exc
             raise _naming(exc, path) from exc
         except OSError as exc:
             raise _naming(exc, path) from exc
@@ -110,11 +135,12 @@ def staged_outputs(out: Path, owned: Callable[[str], bool]):
     Yields the staging folder. Entries of ``out`` that ``owned(name)`` claims
     (outputs of an earlier run) and that this run did not write are removed,
     so the folder holds one run's outputs. A failure while the outputs are
-    written leaves ``out`` as it was; the move itself goes entry by entry
-    (each one atomic), so a kill during it can leave a mix.
+    written leaves ``out`` as it was (folders it made are removed again while
+    empty); the move itself goes entry by entry (each one atomic), so a kill
+    during it can leave a mix.
     """
     out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
+    made = make_folder(out)
     stage = temp_name(out, ".stage-")
     try:
         stage.mkdir()
@@ -129,6 +155,14 @@ def staged_outputs(out: Path, owned: Callable[[str], bool]):
                 if target.is_dir() and not target.is_symlink():
                     _set_aside(target, stage)
                 os.replace(item, target)
+    except BaseException:
+        shutil.rmtree(stage, ignore_errors=True)
+        for folder in made:  # what this run made and left empty
+            try:
+                folder.rmdir()
+            except OSError:
+                break
+        raise
     finally:
         shutil.rmtree(stage, ignore_errors=True)
 

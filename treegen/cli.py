@@ -205,15 +205,15 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("demo", help="run the main job on the built-in example tree")
     p.add_argument("--out", type=Path, default=Path("runs/demo"), help="output folder (default runs/demo)")
-    p.add_argument("--depth", type=int, default=3)
+    p.add_argument("--depth", type=at_least(1, 40), default=3, help="levels of the example tree, 1 to 40 (default 3)")
     p.add_argument("--seed", type=seed, default=0)
     p.add_argument("--no-render", action="store_true", help="skip the PNG preview")
-    p.add_argument("--json", action="store_true")
+    p.add_argument("--json", action="store_true", help="print the result as JSON")
     p.set_defaults(func=cmd_demo)
 
     p = sub.add_parser("info", help="summarise a tree file")
     p.add_argument("tree", type=Path)
-    p.add_argument("--json", action="store_true")
+    p.add_argument("--json", action="store_true", help="print the result as JSON")
     p.set_defaults(func=cmd_info)
 
     p = sub.add_parser("export", help="export one tree of a file as a mesh (OBJ, PLY, GLB, STL, OFF)")
@@ -221,7 +221,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", type=mesh_path, required=True, help="mesh file; the suffix picks the format")
     p.add_argument("--index", type=int, default=0, help="which tree of the file (default 0)")
     p.add_argument("--color-by", choices=["depth", "branch"], default=None, help="vertex colours")
-    p.add_argument("--json", action="store_true")
+    p.add_argument("--json", action="store_true", help="print the result as JSON")
     p.set_defaults(func=cmd_export)
 
     p = sub.add_parser("render", help="render trees offscreen to a PNG")
@@ -232,7 +232,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--layout", choices=["grid", "strip"], default="grid")
     p.add_argument("--columns", type=count, default=None)
     p.add_argument("--color-by", choices=["depth", "branch", "none"], default="depth")
-    p.add_argument("--json", action="store_true")
+    p.add_argument("--json", action="store_true", help="print the result as JSON")
     p.set_defaults(func=cmd_render)
 
     from .commands import command_modules

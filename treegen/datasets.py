@@ -114,7 +114,8 @@ class TreeFolderDataset(Dataset):
     def __init__(self, folder, pattern: str = "*.npz", dtype: torch.dtype = torch.float32, compact: bool = False):
         folder = Path(folder)
         if not folder.is_dir():
-            raise FileNotFoundError(f"folder {str(folder)!r} is not a folder")
+            what = "is not a folder" if folder.exists() else "does not exist"
+            raise FileNotFoundError(f"folder {str(folder)!r} {what}")
         check_float_dtype("dtype", dtype)
         self.folder = folder
         self.pattern = pattern

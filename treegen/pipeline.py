@@ -134,6 +134,8 @@ def validate_config(cfg: dict, source: str = "config") -> dict:
     for key in ("samples", "seed"):
         if isinstance(cfg[key], bool) or not isinstance(cfg[key], int) or cfg[key] < 0:
             raise ValueError(f"{source}: {key} must be an integer >= 0, got {cfg[key]!r}")
+    if not isinstance(cfg["output"], str) or not cfg["output"].strip():
+        raise ValueError(f"{source}: output must be a folder path (a string), got {cfg['output']!r}")
     for key, value in (("registration.reparam", reg["reparam"]), ("render", cfg["render"])):
         if not isinstance(value, bool):
             raise ValueError(f"{source}: {key} must be true or false, got {value!r}")
@@ -180,6 +182,8 @@ def load_config(path) -> dict:
     import yaml
 
     path = Path(path)
+    if path.is_dir():
+        raise IsADirectoryError(f"{path}: a folder, not a config file")
     if not path.is_file():
         raise FileNotFoundError(f"{path}: no such config file")
     try:
@@ -187,14 +191,40 @@ def load_config(path) -> dict:
     except UnicodeDecodeError as exc:
         raise ValueError(f"{path}: not a UTF-8 text file ({exc})") from None
     try:
-        raw = yaml.safe_load(text) or {}
+        raw = yaml.load(text, Loader=_unique_key_loader())
     except yaml.YAMLError as exc:
         mark = getattr(exc, "problem_mark", None)
         where = f" line {mark.line + 1}" if mark is not None else ""
         raise ValueError(f"{path}{where}: not valid YAML ({exc})") from exc
+    if raw is None:  # an empty or truncated file must not start the default job
+        raise ValueError(f"{path}: the config is empty; write at least the keys that differ from the defaults "
+                         "(e.g. data: {species: shrub}), as in configs/")
     if not isinstance(raw, dict):
         raise ValueError(f"{path}: a config must be a mapping of keys, got {type(raw).__name__}")
     return validate_config(raw, str(path))
+
+
+def _unique_key_loader():
+    import collections.abc
+
+    import yaml
+
+    class UniqueKeyLoader(yaml.SafeLoader):
+        """A safe loader that refuses a key given twice in one mapping (YAML would keep the last silently)."""
+
+        def construct_mapping(self, node, deep=False):
+            seen = set()
+            for key_node, _ in node.value:
+                key = self.construct_object(key_node, deep=deep)
+                if not isinstance(key, collections.abc.Hashable):
+                    continue  # SafeLoader's own error follows
+                if key in seen:
+                    raise yaml.constructor.ConstructorError(
+                        None, None, f"key {key!r} is given twice in one mapping", key_node.start_mark)
+                seen.add(key)
+            return super().construct_mapping(node, deep)
+
+    return UniqueKeyLoader
 
 
 def load_trees(cfg: dict) -> TreeBatch:
@@ -209,7 +239,10 @@ def load_trees(cfg: dict) -> TreeBatch:
         return TreeBatch.cat(trees)
     from .datasets import TreeFolderDataset
 
-    ds = TreeFolderDataset(data["folder"])
+    try:
+        ds = TreeFolderDataset(data["folder"])
+    except FileNotFoundError as exc:
+        raise FileNotFoundError(f"data.folder: {exc}") from None
     count = len(ds) if data["n"] is None else min(len(ds), data["n"])
     if count < 2:  # before the Karcher mean, not after it
         raise ValueError(f"data.folder {data['folder']} holds {len(ds)} tree(s); a fit needs at least 2")

@@ -36,9 +36,9 @@ def add_commands(subparsers) -> None:
     p.add_argument("--smooth", type=nonnegative, default=1.0, help="axis smoothing, in branch radii (default 1; 0 = none)")
     p.add_argument("--min-branch-nodes", type=at_least(1), default=2, help="drop side branches with fewer skeleton nodes (default 2)")
     p.add_argument("--forest", choices=["error", "largest", "join"], default="error", help="several roots in the SWC file")
-    p.add_argument("--root", choices=["thickest", "lowest"], default="thickest", help="root part with --parts")
+    p.add_argument("--root", choices=["thickest", "lowest"], default=None, help="root part with --parts (default thickest)")
     p.add_argument("--error", action="store_true", help="also measure the representation error against the mesh")
-    p.add_argument("--json", action="store_true")
+    p.add_argument("--json", action="store_true", help="print the result as JSON")
     p.set_defaults(func=cmd_convert)
 
 
@@ -51,11 +51,21 @@ def cmd_convert(args) -> int:
     from ..io.trees import save
 
     t0 = time.perf_counter()
+    from ..io.mesh import MESH_FORMATS
+
     src = args.input
+    if src.is_dir():
+        raise IsADirectoryError(f"{src}: a folder, not an input file")
     if not src.is_file():
         raise FileNotFoundError(f"{src}: no such input file")
     grid = tuple(args.grid)
     swc_input = _is_skeleton(src)
+    if not swc_input and src.suffix.lower() not in MESH_FORMATS:
+        hint = " (a treegen tree file needs no conversion)" if src.suffix.lower() == ".npz" else ""
+        raise ValueError(f"INPUT {src} must be an .swc skeleton or a mesh ({', '.join(MESH_FORMATS)}), "
+                         f"got a {src.suffix or 'suffix-less'!s} file{hint}")
+    if args.root is not None and not args.parts:
+        raise ValueError("--root chooses the root part of a part mesh: it goes with --parts")
     representation = args.representation or ("skeleton" if swc_input else "surface")
     if swc_input and (args.skeleton is not None or args.parts):
         raise ValueError(f"INPUT {src} is a skeleton: --skeleton and --parts go with a mesh INPUT")
@@ -83,7 +93,7 @@ def cmd_convert(args) -> int:
         elif args.parts:
             from ..io.mesh_import import parts_to_tree
 
-            tree, report = parts_to_tree(src, grid=grid, root=args.root, progress=not args.json)
+            tree, report = parts_to_tree(src, grid=grid, root=args.root or "thickest", progress=not args.json)
         else:
             from ..io.mesh_import import mesh_to_tree
 

@@ -15,15 +15,15 @@ def add_commands(subparsers) -> None:
         description="Write DIR/NAME_0000.npz, ... : sample i uses the seed derived from (--seed, i), "
         "so it is the same whatever -n is. --list names the species.",
     )
-    p.add_argument("--species", metavar="NAME", help="species preset (see --list)")
+    p.add_argument("--species", metavar="NAME", help="species preset (see --list); required unless --list")
     p.add_argument("-n", type=count, default=1, help="number of trees (default 1)")
     p.add_argument("--seed", type=seed, default=0, help="seed, an integer >= 0 (default 0)")
-    p.add_argument("--out", type=Path, metavar="DIR", help="output folder (created if missing)")
+    p.add_argument("--out", type=Path, metavar="DIR", help="output folder (created if missing); required unless --list")
     p.add_argument("--grid", type=int, nargs=2, default=(32, 32), metavar=("H", "W"),
                    help="rings along each branch and points around each ring (default 32 32)")
     p.add_argument("--max-branches", type=int, default=None, metavar="K", help="cap of the branch count per tree")
     p.add_argument("--list", action="store_true", help="list the species presets and exit")
-    p.add_argument("--json", action="store_true")
+    p.add_argument("--json", action="store_true", help="print the written files and seeds as JSON")
     p.set_defaults(func=cmd_generate)
 
 

@@ -80,5 +80,5 @@ def add_commands(sub) -> None:
     p.add_argument("--size", type=tile_size, nargs=2, default=(240, 320), metavar=("WIDTH", "HEIGHT"), help="tile size")
     p.add_argument("--no-render", action="store_true")
     p.add_argument("--float64", action="store_true")
-    p.add_argument("--json", action="store_true")
+    p.add_argument("--json", action="store_true", help="print the result as JSON")
     p.set_defaults(func=cmd_geodesic)

@@ -57,5 +57,5 @@ def add_commands(sub) -> None:
     p.add_argument("--no-reparam", action="store_true", help="shifts only, no local reparameterisation")
     p.add_argument("--scale", action="store_true", help="scale both trees into the unit sphere first")
     p.add_argument("--float64", action="store_true", help="compute in float64")
-    p.add_argument("--json", action="store_true")
+    p.add_argument("--json", action="store_true", help="print the result as JSON")
     p.set_defaults(func=cmd_register)

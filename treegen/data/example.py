@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import numbers
+
 import numpy as np
 import torch
 
@@ -21,6 +23,9 @@ def _bent_axis(start, direction, length, bend, H):
     return pts
 
 
+MAX_DEPTH = 40
+
+
 def example_tree(
     depth: int = 3,
     children: int = 3,
@@ -32,7 +37,7 @@ def example_tree(
     """A deterministic example tree (one tree, ``B = 1``).
 
     Args:
-        depth: number of levels (1 = a trunk only).
+        depth: number of levels (1 = a trunk only, at most ``MAX_DEPTH`` = 40).
         children: side branches per branch at the first level (one fewer per level below, at least 1).
         grid: ``(H, W)`` grid of every branch.
         seed: seed of the random choices (positions, angles, bends, section shapes).
@@ -42,8 +47,9 @@ def example_tree(
         a ``TreeBatch`` with ``+z`` up, the trunk's base centroid at the origin,
         every child's base centroid on its parent's medial axis.
     """
-    if depth < 1:
-        raise ValueError(f"depth must be >= 1, got {depth}")
+    if isinstance(depth, bool) or not isinstance(depth, numbers.Integral) or not 1 <= depth <= MAX_DEPTH:
+        raise ValueError(f"depth must be an integer in [1, {MAX_DEPTH}] (each level is about half as long as the one "
+                         f"above, so deeper twigs shrink below float precision), got {depth!r}")
     H, W = grid
     rng = np.random.default_rng(seed)
     v = 2.0 * np.pi * np.arange(W) / W

@@ -207,12 +207,16 @@ def read_swc(path, *, forest: str = "error") -> Skeleton:
     if forest not in FOREST_MODES:
         raise ValueError(f"forest must be one of {FOREST_MODES}, got {forest!r}")
     path = Path(path)
+    if path.is_dir():
+        raise IsADirectoryError(f"{path}: a folder, not an SWC file")
     if not path.is_file():
         raise FileNotFoundError(f"{path}: no such SWC file")
     try:
         text = path.read_text(encoding="utf-8-sig", errors="replace")
     except OSError as exc:
         raise SWCError(f"{path}: cannot read ({exc})") from exc
+    if "\x00" in text:  # (a text file has no NUL bytes; its lines would be quoted as garbage)
+        raise SWCError(f"{path}: not an SWC text file (it holds binary data)")
     rows, lines = [], []
     n_lines = 0
     for n_lines, raw in enumerate(text.splitlines(), start=1):

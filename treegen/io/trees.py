@@ -54,14 +54,35 @@ def save(path, trees: TreeBatch) -> Path:
     return path
 
 
+_OTHER_KINDS = {  # format -> what the file is, for a reader of the other kind
+    "treegen-tree": "a treegen tree file (trees, not a model: a model comes from treegen fit)",
+    "treegen-model": "a treegen model file (read it with PCAGaussian.load or treegen sample --model)",
+}
+
+
+def format_problem(found: np.ndarray, wanted: str) -> str | None:
+    """Why a file's ``format`` entry is not ``wanted`` (``None`` when it is), naming a treegen file of another kind."""
+    text = str(found) if found.dtype.kind == "U" and found.shape == () else None
+    if text == wanted:
+        return None
+    if text in _OTHER_KINDS:
+        return f"{_OTHER_KINDS[text]}, not a {wanted.removeprefix('treegen-')} file"
+    return f"format must be {wanted!r}, got {text if text is not None else found.dtype.str + ' ' + str(found.shape)!r}"
+
+
 def read_arrays(archive, path, error: type[Exception]) -> dict[str, np.ndarray]:
     """Every array of an open ``.npz`` archive; ``error`` names the file and key of a pickled or damaged one.
 
     numpy unpacks (and checks) each member only when it is read, so a
     corrupted file fails here, not when it is opened.
     """
+    return read_arrays_of(archive, sorted(archive.files), path, error)
+
+
+def read_arrays_of(archive, keys, path, error: type[Exception]) -> dict[str, np.ndarray]:
+    """The arrays ``keys`` of an open ``.npz`` archive, read as :func:`read_arrays` reads them."""
     data = {}
-    for key in sorted(archive.files):
+    for key in keys:
         try:
             data[key] = archive[key]
         except ValueError as exc:
@@ -90,13 +111,14 @@ def load(path, device=None, dtype: torch.dtype = torch.float32) -> TreeBatch:
         raise TreeFileError(f"{path}: not a treegen .npz tree file (a single .npy array)")
     with archive:
         keys = set(archive.files)
+        if "format" in keys:  # a file of another kind is named as such, before its missing keys
+            problem = format_problem(read_arrays_of(archive, ["format"], path, TreeFileError)["format"], FORMAT)
+            if problem is not None:
+                raise TreeFileError(f"{path}: {problem}")
         for key in ("format", "version", *_KEYS):
             if key not in keys:
                 raise TreeFileError(f"{path}: missing key {key!r} (has {sorted(keys)})")
         data = read_arrays(archive, path, TreeFileError)
-    fmt = data["format"]
-    if fmt.dtype.kind != "U" or fmt.shape != () or str(fmt) != FORMAT:
-        raise TreeFileError(f"{path}: format must be {FORMAT!r}, got {fmt!r}")
     version = data["version"]
     if version.dtype.kind not in "iu" or version.shape != ():
         raise TreeFileError(f"{path}: version must be an integer scalar, got {version!r}")

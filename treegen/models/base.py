@@ -56,7 +56,7 @@ import numpy as np
 import torch
 
 from .._atomic import atomic_write
-from ..io.trees import read_arrays
+from ..io.trees import format_problem, read_arrays
 from ..stats.features import as_tree_batch
 from ..structures import TreeBatch
 
@@ -259,9 +259,9 @@ class TreeGenerator(torch.nn.Module):
             if "format" not in keys:
                 raise ModelFileError(f"{path}: not a treegen model file (no 'format' key; has {sorted(keys)})")
             data = read_arrays(archive, path, ModelFileError)
-        fmt = data["format"]
-        if fmt.dtype.kind != "U" or fmt.shape != () or str(fmt) != FORMAT:
-            raise ModelFileError(f"{path}: format must be {FORMAT!r}, got {fmt!r}")
+        problem = format_problem(data["format"], FORMAT)
+        if problem is not None:
+            raise ModelFileError(f"{path}: {problem}")
         for key in _META_KEYS:
             if key not in data:
                 raise ModelFileError(f"{path}: missing key {key!r} (has {sorted(data)})")
