@@ -20,7 +20,11 @@ Prints:
    error against the true correspondence is printed too. Target: under 1%
    at eps = 0.01 on the synthetic pairs;
 4. the geodesic length after / before registration, as the paper's ratio
-   of mean lengths (0.49) and as the mean of the per-pair ratios;
+   of mean lengths (0.49) and as the mean of the per-pair ratios, with the
+   mean lengths; for the random pairs as generated and for the same pairs
+   with each source stored as a scan would store it (random sibling order,
+   ring starts and turn about z: the same shapes), which shows how much the
+   generator's stored order helps "before";
 5. the loss of the pruned (large-tree) matching against the exhaustive one.
 """
 
@@ -149,6 +153,29 @@ def _pairs(species: str, n: int, grid):
     return [(generate_tree(species, 100 + 2 * i, grid=grid), generate_tree(species, 101 + 2 * i, grid=grid)) for i in range(n)]
 
 
+def _as_scanned(pairs, seed: int = 0):
+    """The pairs with each source as a scan would store it: its siblings in a random order, each ring
+    starting at a random point and the tree turned about ``z`` by a random angle (the same shape)."""
+    import math
+
+    import torch
+    from conftest import permute_siblings
+
+    g = torch.Generator().manual_seed(seed)
+    out = []
+    for t1, t2 in pairs:
+        t2, _ = permute_siblings(t2, seed=int(torch.randint(0, 2**31, (1,), generator=g)))
+        N, H, W = t2.num_slots, *t2.grid_size
+        start = torch.randint(0, W, (N,), generator=g)
+        cols = torch.remainder(torch.arange(W)[None, :] + start[:, None], W)
+        rolled = torch.gather(t2.points[0], 2, cols[:, None, :, None].expand(-1, H, -1, 3))
+        a = 2 * math.pi * float(torch.rand((), generator=g))
+        turn = torch.tensor([[math.cos(a), -math.sin(a), 0.0], [math.sin(a), math.cos(a), 0.0], [0.0, 0.0, 1.0]],
+                            dtype=rolled.dtype)
+        out.append((t1, t2.with_points((rolled @ turn.T)[None])))
+    return out
+
+
 def _synthetic_pairs(n: int, amplitude: float):
 
     from conftest import smooth_pair
@@ -214,7 +241,8 @@ def _quality(pairs, label: str, truth: bool = False) -> None:
     ratio_of_means = statistics.mean(after) / statistics.mean(before)
     ratios = [a / b for a, b in zip(after, before)]
     print(f"geodesic length after / before registration: {ratio_of_means:.3f} as a ratio of mean lengths "
-          f"(paper: {PAPER_RATIO}; lower: {_verdict(ratio_of_means < PAPER_RATIO)}); per pair: mean "
+          f"({statistics.mean(after):.4g} / {statistics.mean(before):.4g}; "
+          f"paper: {PAPER_RATIO}; lower: {_verdict(ratio_of_means < PAPER_RATIO)}); per pair: mean "
           f"{statistics.mean(ratios):.3f}, median {statistics.median(ratios):.3f}, std {statistics.pstdev(ratios):.3f}")
 
 
@@ -261,7 +289,10 @@ def main() -> None:
     if args.reparam_pairs:
         _reparam_speed(args.reparam_pairs, 3)
     if args.pairs:
-        _quality(_pairs(args.species, args.pairs, (32, 32)), f"random pairs of '{args.species}'")
+        pairs = _pairs(args.species, args.pairs, (32, 32))
+        _quality(pairs, f"random pairs of '{args.species}'")
+        _quality(_as_scanned(pairs), f"the same pairs, each source stored as a scan would store it "
+                                     f"(random sibling order, ring starts and turn about z)")
         for amplitude in args.amplitudes:
             _quality(_synthetic_pairs(args.pairs, amplitude),
                      f"synthetic ground truth, warp amplitude {amplitude:g} (tree vs rotated, permuted, warped copy)",

@@ -103,7 +103,8 @@ def test_convert_names_what_its_input_is_and_which_options_go_with_it(tmp_path, 
     binary = tmp_path / "zip.swc"
     binary.write_bytes(tree.read_bytes())
     cases = [
-        ([str(notes), "--out", out], "must be an .swc skeleton or a mesh (.obj, .ply, .glb, .stl, .off), got a .txt file"),
+        ([str(notes), "--out", out], "must be an .swc skeleton or a mesh that trimesh reads (bz2, dxf, glb, gltf, "),
+        ([str(notes), "--out", out], "got a .txt file"),
         ([str(tree), "--out", out], "got a .npz file (a treegen tree file needs no conversion)"),
         ([str(tmp_path), "--out", out], ": a folder, not an input file"),
         ([str(swc), "--root", "lowest", "--out", out], "--root chooses the root part of a part mesh: it goes with --parts"),
@@ -114,6 +115,13 @@ def test_convert_names_what_its_input_is_and_which_options_go_with_it(tmp_path, 
         assert message in capsys.readouterr().err
     assert not (tmp_path / "x.npz").exists()
     assert main(["convert", str(swc), "--out", out, "--grid", "5", "6"]) == 0  # the same SWC, without --root, converts
+    # any mesh trimesh reads is taken: glTF (a .gltf beside its buffers) too
+    from treegen.io.mesh import export_mesh
+
+    capsys.readouterr()
+    trimesh.load(export_mesh(treegen.example_tree(depth=2, children=2, grid=(8, 8)), tmp_path / "e.glb")).export(tmp_path / "e.gltf")
+    assert main(["convert", str(tmp_path / "e.gltf"), "--parts", "--grid", "8", "8", "--out", str(tmp_path / "e.npz"), "--json"]) == 0
+    assert json.loads(capsys.readouterr().out)["branches"] == 3
 
 
 def test_an_out_folder_that_is_a_file_is_named(tmp_path, capsys):

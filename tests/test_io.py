@@ -1,4 +1,5 @@
 import os
+import re
 
 import numpy as np
 import pytest
@@ -60,6 +61,7 @@ def test_a_folder_or_a_bad_dtype_is_refused_by_name(tmp_path):
     with pytest.raises(ValueError, match=r"dtype must be a floating-point torch dtype \(e.g. torch.float64\), got 'float64'"):
         treegen.load(path, dtype="float64")
     assert treegen.load(path, dtype=torch.float64).dtype == torch.float64
+    assert treegen.load(path, dtype=None).dtype == torch.float32  # as stored
 
 
 def test_pickled_content_is_refused(tmp_path):
@@ -171,12 +173,12 @@ def test_long_names_and_unwritable_targets(tmp_path):
     assert not a.startswith(b) and not b.startswith(a) and len(a) < 100
     assert torch.equal(treegen.load(long).points, batch.points)
     (tmp_path / "folder.npz").mkdir()
-    with pytest.raises(OSError, match=rf"cannot write {tmp_path / 'folder.npz'}: "):
+    with pytest.raises(OSError, match=rf"cannot write {re.escape(str(tmp_path / 'folder.npz'))}: "):
         treegen.save(tmp_path / "folder.npz", batch)
     (tmp_path / "file").write_text("x")
-    with pytest.raises(OSError, match=rf"cannot write {tmp_path / 'file' / 'trees.npz'}: {tmp_path / 'file'} exists and is not a folder$"):
+    file = re.escape(str(tmp_path / "file"))
+    with pytest.raises(OSError, match=rf"cannot write {file}/trees.npz: {file} exists and is not a folder$"):
         treegen.save(tmp_path / "file" / "trees.npz", batch)
-    with pytest.raises(OSError, match=rf"cannot write {tmp_path / 'file' / 'a' / 't.npz'}: {tmp_path / 'file'} exists and is not "
-                                      rf"a folder \(wanted the folder {tmp_path / 'file' / 'a'}\)"):
+    with pytest.raises(OSError, match=rf"cannot write {file}/a/t.npz: {file} exists and is not a folder \(wanted the folder {file}/a\)"):
         treegen.save(tmp_path / "file" / "a" / "t.npz", batch)
     assert sorted(p.name for p in tmp_path.iterdir()) == sorted([long.name, "folder.npz", "file"])

@@ -169,8 +169,8 @@ def test_backend_options_in_a_config_are_those_of_the_backend():
         ("backend: {name: processes, context: fork}\n", r"backend.context must be 'spawn' or 'forkserver'"),
         ("model: {truncation: -1}\n", r"model.truncation must be"),
         ("render: maybe\n", r"render must be true or false, got 'maybe'"),
-        ("output: 5\n", r"output must be a folder path \(a string\), got 5"),
-        ("output: null\n", r"output must be a folder path \(a string\), got None"),
+        ("output: 5\n", r"output must be a folder path \(a string\) or null .*got 5"),
+        ("output: [a, b]\n", r"output must be a folder path \(a string\) or null \(given by --out\), got \['a', 'b'\]"),
         ("seed: 1\nseed: 2\n", r"bad.yaml line 2: not valid YAML \(key 'seed' is given twice in one mapping"),
         ("data:\n  species: herb\n  species: shrub\n", r"line 3: .*key 'species' is given twice"),
         ("", r"bad.yaml: the config is empty"),
@@ -183,6 +183,17 @@ def test_bad_configs_name_the_key(tmp_path, text, message):
     with pytest.raises(ValueError, match=message) as info:
         load_config(path)
     assert "bad.yaml" in str(info.value)
+
+
+def test_merge_keys_still_load_and_a_null_output_needs_out(tmp_path):
+    from treegen.pipeline import run_fit
+
+    path = tmp_path / "merge.yaml"
+    path.write_text("data:\n  <<: {species: herb, n: 4}\n  n: 3\noutput: null\n")  # a merge key, then an override
+    cfg = load_config(path)
+    assert cfg["data"]["species"] == "herb" and cfg["data"]["n"] == 3 and cfg["output"] is None
+    with pytest.raises(ValueError, match=r"no output folder: the config's output is null, so give one \(--out"):
+        run_fit(cfg, progress=False)
 
 
 def test_a_fit_that_fails_on_its_data_leaves_no_folder_behind(tmp_path):

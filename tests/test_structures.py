@@ -165,10 +165,12 @@ def test_lists_with_float_parents_or_mask_are_refused_not_truncated():
     p, par, s = _tree(4)
     with pytest.raises(ValueError, match=r"parent\[0\] must hold integers, got dtype torch.float32"):
         TreeBatch([p], [par.float() * 0.9], [s])
-    with pytest.raises(ValueError, match=r"mask\[0\] must hold bools, got dtype torch.float32"):
+    with pytest.raises(ValueError, match=r"mask\[0\] must hold bools \(or 0 and 1\), got torch.float32 values \[0.5, "):
         TreeBatch([p], [par], [s], [torch.full((4,), 0.5)])
-    plain = TreeBatch([p], [par.tolist()], [s.tolist()], [[True] * 4])  # python lists stay welcome
-    assert torch.equal(plain.parent[0], par) and plain.mask.all()
+    with pytest.raises(ValueError, match=r"mask\[0\] must hold bools \(or 0 and 1\), got torch.int64 values \[1, 2, 1, 1\]"):
+        TreeBatch([p], [par], [s], [[1, 2, 1, 1]])
+    plain = TreeBatch([p], [par.tolist()], [s.tolist()], [[1] * 4])  # python lists, and 0/1 masks, stay welcome
+    assert torch.equal(plain.parent[0], par) and plain.mask.all() and plain.mask.dtype == torch.bool
 
 
 def test_indices_that_select_no_trees_are_refused_by_name():
@@ -177,7 +179,7 @@ def test_indices_that_select_no_trees_are_refused_by_name():
         batch[::-1]
     with pytest.raises(IndexError, match=r"selects trees only \(one axis\), got the tuple \(slice\(None, None, None\), 0\)"):
         batch[:, 0]
-    assert batch[(0, 2)].batch_size == 2 and batch[::2].batch_size == 2
+    assert batch[(0, 2)].batch_size == 2 and batch[::2].batch_size == 2 and batch[(slice(1, 3),)].batch_size == 2
 
 
 def test_cat_rejects_mixed_grids():

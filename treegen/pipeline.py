@@ -134,8 +134,8 @@ def validate_config(cfg: dict, source: str = "config") -> dict:
     for key in ("samples", "seed"):
         if isinstance(cfg[key], bool) or not isinstance(cfg[key], int) or cfg[key] < 0:
             raise ValueError(f"{source}: {key} must be an integer >= 0, got {cfg[key]!r}")
-    if not isinstance(cfg["output"], str) or not cfg["output"].strip():
-        raise ValueError(f"{source}: output must be a folder path (a string), got {cfg['output']!r}")
+    if cfg["output"] is not None and (not isinstance(cfg["output"], str) or not cfg["output"].strip()):
+        raise ValueError(f"{source}: output must be a folder path (a string) or null (given by --out), got {cfg['output']!r}")
     for key, value in (("registration.reparam", reg["reparam"]), ("render", cfg["render"])):
         if not isinstance(value, bool):
             raise ValueError(f"{source}: {key} must be true or false, got {value!r}")
@@ -215,6 +215,8 @@ def _unique_key_loader():
         def construct_mapping(self, node, deep=False):
             seen = set()
             for key_node, _ in node.value:
+                if key_node.tag == "tag:yaml.org,2002:merge":  # "<<: *defaults", which keys may override
+                    continue
                 key = self.construct_object(key_node, deep=deep)
                 if not isinstance(key, collections.abc.Hashable):
                     continue  # SafeLoader's own error follows
@@ -268,6 +270,8 @@ def _render(trees, path, **kw):
 def run_fit(cfg: dict, out: Path | None = None, progress: bool = True) -> dict:
     """Fit a model as a validated config says; returns the summary written to ``summary.json``."""
     cfg = validate_config(cfg)
+    if out is None and cfg["output"] is None:
+        raise ValueError("no output folder: the config's output is null, so give one (--out on the command line)")
     out = Path(out if out is not None else cfg["output"])
     if cfg["render"]:
         from .render import check_renderer

@@ -250,6 +250,8 @@ class TreeBatch:
         Every result keeps the batch dimension (``batch[0]`` is a batch of one tree).
         """
         B = self.batch_size
+        if isinstance(index, tuple) and len(index) == 1 and isinstance(index[0], slice):  # batch[(a:b,)] is batch[a:b]
+            index = index[0]
         integer_tensor = isinstance(index, torch.Tensor) and index.dim() == 0 and not index.is_floating_point() \
             and index.dtype != torch.bool
         if integer_tensor or isinstance(index, np.integer):  # one tree, as an int would select
@@ -260,7 +262,7 @@ class TreeBatch:
             if not -B <= index < B:
                 raise IndexError(f"tree index {index} out of range for a batch of {B}")
             index = slice(index, index + 1 if index != -1 else None)
-        elif isinstance(index, tuple) and any(isinstance(i, (slice, type(Ellipsis), type(None))) for i in index):
+        if isinstance(index, tuple) and any(isinstance(i, (slice, type(Ellipsis), type(None))) for i in index):
             raise IndexError(f"a TreeBatch index selects trees only (one axis), got the tuple {index!r}; "
                              "index slots through the tensors, e.g. batch.points[:, 0]")
         elif isinstance(index, (list, tuple, np.ndarray, torch.Tensor)):
@@ -471,10 +473,6 @@ def _is_integer(dtype: torch.dtype) -> bool:
     return not dtype.is_floating_point and not dtype.is_complex and dtype != torch.bool
 
 
-def _is_bool(dtype: torch.dtype) -> bool:
-    return dtype == torch.bool
-
-
 def _pad_lists(points, parent, s, mask):
     n = len(points)
     if n == 0:
@@ -517,10 +515,14 @@ def _pad_lists(points, parent, s, mask):
                 raise ValueError(
                     f"{name}[{i}] must have shape ({k},) to match points[{i}], got {tuple(torch.as_tensor(value).shape)}"
                 )
-        for name, value, ok in (("parent", parent[i], _is_integer), ("mask", None if mask is None else mask[i], _is_bool)):
-            if value is not None and not ok(torch.as_tensor(value).dtype):  # a cast would truncate or round silently
-                raise ValueError(f"{name}[{i}] must hold {'integers' if name == 'parent' else 'bools'}, "
-                                 f"got dtype {torch.as_tensor(value).dtype}")
+        for name, value in (("parent", parent[i]), ("mask", None if mask is None else mask[i])):
+            value = None if value is None else torch.as_tensor(value)
+            if value is None or value.numel() == 0:
+                continue
+            if name == "parent" and not _is_integer(value.dtype):  # a cast would truncate silently
+                raise ValueError(f"parent[{i}] must hold integers, got dtype {value.dtype}")
+            if name == "mask" and value.dtype != torch.bool and not (_is_integer(value.dtype) and bool(((value == 0) | (value == 1)).all())):
+                raise ValueError(f"mask[{i}] must hold bools (or 0 and 1), got {value.dtype} values {value.tolist()[:8]}")
         P[i, :k] = points[i]
         PAR[i, :k] = torch.as_tensor(parent[i], device=ref.device)
         S[i, :k] = torch.as_tensor(s[i], dtype=ref.dtype, device=ref.device)

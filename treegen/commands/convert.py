@@ -51,7 +51,7 @@ def cmd_convert(args) -> int:
     from ..io.trees import save
 
     t0 = time.perf_counter()
-    from ..io.mesh import MESH_FORMATS
+    import trimesh
 
     src = args.input
     if src.is_dir():
@@ -60,9 +60,10 @@ def cmd_convert(args) -> int:
         raise FileNotFoundError(f"{src}: no such input file")
     grid = tuple(args.grid)
     swc_input = _is_skeleton(src)
-    if not swc_input and src.suffix.lower() not in MESH_FORMATS:
+    readable = sorted(trimesh.available_formats())
+    if not swc_input and not any(src.name.lower().endswith("." + f) for f in readable):
         hint = " (a treegen tree file needs no conversion)" if src.suffix.lower() == ".npz" else ""
-        raise ValueError(f"INPUT {src} must be an .swc skeleton or a mesh ({', '.join(MESH_FORMATS)}), "
+        raise ValueError(f"INPUT {src} must be an .swc skeleton or a mesh that trimesh reads ({', '.join(readable)}), "
                          f"got a {src.suffix or 'suffix-less'!s} file{hint}")
     if args.root is not None and not args.parts:
         raise ValueError("--root chooses the root part of a part mesh: it goes with --parts")

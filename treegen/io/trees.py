@@ -96,7 +96,8 @@ def read_arrays_of(archive, keys, path, error: type[Exception]) -> dict[str, np.
 
 def load(path, device=None, dtype: torch.dtype = torch.float32) -> TreeBatch:
     """Read a tree file written by :func:`save`; checks everything and names the file on error."""
-    check_float_dtype("dtype", dtype)
+    if dtype is not None:  # None: as stored
+        check_float_dtype("dtype", dtype)
     path = Path(path)
     if path.is_dir():
         raise IsADirectoryError(f"{path}: a folder, not a tree file (treegen.TreeFolderDataset reads a folder of them)")
