@@ -262,7 +262,7 @@ class TreeBatch:
             if not -B <= index < B:
                 raise IndexError(f"tree index {index} out of range for a batch of {B}")
             index = slice(index, index + 1 if index != -1 else None)
-        if isinstance(index, tuple) and any(isinstance(i, (slice, type(Ellipsis), type(None))) for i in index):
+        elif isinstance(index, tuple) and any(isinstance(i, (slice, type(Ellipsis), type(None))) for i in index):
             raise IndexError(f"a TreeBatch index selects trees only (one axis), got the tuple {index!r}; "
                              "index slots through the tensors, e.g. batch.points[:, 0]")
         elif isinstance(index, (list, tuple, np.ndarray, torch.Tensor)):
