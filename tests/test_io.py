@@ -181,4 +181,8 @@ def test_long_names_and_unwritable_targets(tmp_path):
         treegen.save(tmp_path / "file" / "trees.npz", batch)
     with pytest.raises(OSError, match=rf"cannot write {file}/a/t.npz: {file} exists and is not a folder \(wanted the folder {file}/a\)"):
         treegen.save(tmp_path / "file" / "a" / "t.npz", batch)
+    (tmp_path / "gone").symlink_to(tmp_path / "nowhere")
+    with pytest.raises(OSError, match=rf"cannot write {re.escape(str(tmp_path / 'gone'))}/t.npz: .*gone is a link to nothing$"):
+        treegen.save(tmp_path / "gone" / "t.npz", batch)
+    (tmp_path / "gone").unlink()
     assert sorted(p.name for p in tmp_path.iterdir()) == sorted([long.name, "folder.npz", "file"])

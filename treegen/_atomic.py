@@ -26,11 +26,12 @@ def make_folder(path) -> list[Path]:
     try:
         path.mkdir(parents=True, exist_ok=True)
     except (FileExistsError, NotADirectoryError) as exc:
-        blocker = next((q for q in (path, *path.parents) if q.exists() and not q.is_dir()), None)
+        blocker = next((q for q in (path, *path.parents) if (q.exists() or q.is_symlink()) and not q.is_dir()), None)
         if blocker is None:
             raise
+        what = "is a link to nothing" if blocker.is_symlink() and not blocker.exists() else "exists and is not a folder"
         wanted = "" if blocker == path else f" (wanted the folder {path})"
-        raise NotADirectoryError(f"{blocker} exists and is not a folder{wanted}") from exc
+        raise NotADirectoryError(f"{blocker} {what}{wanted}") from exc
     return made
 
 
