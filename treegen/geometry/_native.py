@@ -25,6 +25,7 @@ from pathlib import Path
 
 import torch
 
+from .._atomic import make_folder
 from ._cache import tensor_cache
 from .grid import grid_steps
 
@@ -108,7 +109,7 @@ def _build(H: int, W: int, reuse: bool = True) -> Path:
     path = folder / f"ring_inverse_{H}x{W}_{key}.so"
     if reuse and path.exists():
         return path
-    folder.mkdir(parents=True, exist_ok=True)
+    make_folder(folder)  # (a file in the way is named in the warning)
     error = ""
     for flags in flag_sets:
         fd, tmp = tempfile.mkstemp(prefix=path.stem, suffix=".so.tmp", dir=folder)
