@@ -80,9 +80,9 @@ def test_matrix_equals_pair_loop(folder, tmp_path):
     assert isinstance(D, np.memmap) and D.shape == (n, n) and D.dtype == np.float64
     np.testing.assert_allclose(np.asarray(D), loop, rtol=0, atol=1e-12)
     assert np.array_equal(D, D.T) and not np.diag(D).any()
-    # batches of pairs (register_pairs) agree with it to float32 rounding of the optimiser
+    # batches of pairs (register_pairs): a pair's result does not depend on its batch-mates
     batched = distance_matrix(items, tmp_path / "b.npy", block=4, progress=False)
-    np.testing.assert_allclose(np.asarray(batched), loop, rtol=1e-4, atol=1e-6)
+    np.testing.assert_array_equal(np.asarray(batched), loop)
 
 
 def test_processes_reads_folder_and_matches(folder, reference, tmp_path):

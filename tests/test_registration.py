@@ -154,6 +154,29 @@ def test_a_small_pair_registers_the_same_alone_or_batched_with_a_large_one():
         assert register_pairs([a, big1], [b, big2], rotation="none")[0].distance == alone
 
 
+def test_a_float32_pair_registers_alike_alone_in_any_batch_and_on_any_thread_count(monkeypatch):
+    """No pair's result depends on its batch-mates or the thread count (float32, where rounding is coarse)."""
+    import sys
+
+    from treegen.data import generate_trees
+
+    register_module = sys.modules["treegen.registration.register"]
+    trees = generate_trees("herb", n=6, seed=3, grid=(8, 8), max_branches=5)
+    trees = [trees[i] for i in range(6)]
+    pairs = [(0, 1), (2, 4), (3, 5), (1, 4), (0, 5)]
+    with torch_threads(1):
+        alone = [register(trees[i], trees[j]).distance for i, j in pairs]
+    runs = {"forward": pairs, "reversed": pairs[::-1], "with copies": pairs + pairs[:2]}
+    for name, batch in runs.items():
+        got = register_pairs([trees[i] for i, _ in batch], [trees[j] for _, j in batch])
+        for (i, j), r in zip(batch, got):
+            assert r.distance == alone[pairs.index((i, j))], (name, i, j)
+    monkeypatch.setattr(register_module, "LARGE_BATCH", 0)  # every pair batch on every thread
+    with torch_threads(2):
+        got = register_pairs([trees[i] for i, _ in pairs], [trees[j] for _, j in pairs])
+    assert [r.distance for r in got] == alone
+
+
 def test_batched_registration_equals_per_pair_loop():
     trees = [make_batch(1, seed=s, grid=(12, 12), nulls=False) for s in (21, 22, 23)]
     targets, sources = [trees[0], trees[1], trees[2]], [trees[1], trees[2], trees[0]]

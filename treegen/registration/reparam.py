@@ -91,7 +91,11 @@ def basis_at(basis: ReparamBasis, u: torch.Tensor, v: torch.Tensor) -> dict[str,
 
 @tensor_cache(64)
 def _grid_tables(basis: ReparamBasis, kind: str, H: int, W: int, dtype: torch.dtype, device: torch.device):
-    """``(u (P,), v (P,), tables)`` at the cells or nodes of an ``H x W`` grid; each table ``(C_part, P)``."""
+    """``(u (P,), v (P,), tables)`` at the cells or nodes of an ``H x W`` grid.
+
+    ``tables["du"] (C_du, 3 P)`` holds the ``du``, ``du_u`` and ``du_v`` tables side
+    by side, ``tables["dv"] (C_dv, 3 P)`` the ``dv``, ``dv_u`` and ``dv_v`` ones.
+    """
     if kind == "cell":
         u = (torch.arange(H - 1, dtype=torch.float64) + 0.5) / (H - 1)
         v = (torch.arange(W, dtype=torch.float64) + 0.5) * (2 * math.pi / W)
@@ -99,8 +103,25 @@ def _grid_tables(basis: ReparamBasis, kind: str, H: int, W: int, dtype: torch.dt
         u = torch.arange(H, dtype=torch.float64) / (H - 1)
         v = torch.arange(W, dtype=torch.float64) * (2 * math.pi / W)
     uu, vv = (x.flatten() for x in torch.meshgrid(u, v, indexing="ij"))
-    tables = {k: x.T.contiguous().to(dtype=dtype, device=device) for k, x in basis_at(basis, uu, vv).items()}
+    t = basis_at(basis, uu, vv)
+    tables = {part: torch.cat([t[part + d].T for d in ("", "_u", "_v")], 1).contiguous().to(dtype=dtype, device=device)
+              for part in ("du", "dv")}
     return uu.to(dtype=dtype, device=device), vv.to(dtype=dtype, device=device), tables
+
+
+def _fields(coef: torch.Tensor, basis: ReparamBasis, tables: dict) -> tuple[torch.Tensor, ...]:
+    """``(du, du_u, du_v, dv, dv_u, dv_v)`` at the tables' points, each ``(P, points)``.
+
+    One product per pair: a matrix product of all pairs at once picks its
+    kernel (and so its rounding) by the number of rows, so a pair's result,
+    and the optimiser's steps taken on it, would depend on the other pairs in
+    the batch; the products of a batched product are each computed alike.
+    """
+    P = coef.shape[0]
+    out = []
+    for x, table in zip(_split(coef, basis), (tables["du"], tables["dv"])):
+        out += torch.bmm(x[:, None, :], table.expand(P, *table.shape))[:, 0].chunk(3, 1)
+    return tuple(out)
 
 
 def invert_gamma(coef: torch.Tensor, shift: torch.Tensor, basis: ReparamBasis, W: int, u: torch.Tensor, v: torch.Tensor, steps: int = 12):
@@ -147,19 +168,19 @@ def gamma_at(coef: torch.Tensor, shift: torch.Tensor, basis: ReparamBasis, kind:
     Args:
         coef: ``(P, C)`` coefficients; shift: ``(P,)`` global shift in grid steps around ``v``.
     """
-    u, v, tab = _grid_tables(basis, kind, H, W, coef.dtype, coef.device)
-    a, b = _split(coef, basis)
-    gu = u + a @ tab["du"]
-    gv = v + 2.0 * math.pi * (shift.to(coef.dtype)[:, None] / W + b @ tab["dv"])
-    det = (1.0 + a @ tab["du_u"]) * (1.0 + b @ tab["dv_v"]) - (a @ tab["du_v"]) * (b @ tab["dv_u"])
+    u, v, tables = _grid_tables(basis, kind, H, W, coef.dtype, coef.device)
+    du, du_u, du_v, dv, dv_u, dv_v = _fields(coef, basis, tables)
+    gu = u + du
+    gv = v + 2.0 * math.pi * (shift.to(coef.dtype)[:, None] / W + dv)
+    det = (1.0 + du_u) * (1.0 + dv_v) - du_v * dv_u
     shape = (coef.shape[0], H - 1 if kind == "cell" else H, W)
     return gu.reshape(shape), gv.reshape(shape), det.reshape(shape)
 
 
 def _node_det_min(coef: torch.Tensor, basis: ReparamBasis, H: int, W: int) -> torch.Tensor:
-    _, _, tab = _grid_tables(basis, "node", H, W, coef.dtype, coef.device)
-    a, b = _split(coef, basis)
-    return ((1.0 + a @ tab["du_u"]) * (1.0 + b @ tab["dv_v"]) - (a @ tab["du_v"]) * (b @ tab["dv_u"])).amin(1)
+    _, _, tables = _grid_tables(basis, "node", H, W, coef.dtype, coef.device)
+    _, du_u, du_v, _, dv_u, dv_v = _fields(coef, basis, tables)
+    return ((1.0 + du_u) * (1.0 + dv_v) - du_v * dv_u).amin(1)
 
 
 def jacobian_det(coef: torch.Tensor, basis: ReparamBasis, H: int, W: int) -> torch.Tensor:
