@@ -27,6 +27,15 @@ def test_info_export_and_errors(tmp_path, capsys):
     assert main(["info", str(path), "--json"]) == 0
     info = json.loads(capsys.readouterr().out)
     assert info["trees"] == 2 and info["grid"] == [8, 8]
+    assert info["validity"]["invalid"] == 0 and info["faults"] == ["valid", "valid"]
+    # a tree with a branch inside out (its rings reversed): info names it
+    t = treegen.load(path)
+    points = t.points.clone()
+    points[1, 1] = points[1, 1].flip(-2)
+    bad = treegen.save(tmp_path / "inverted.npz", treegen.TreeBatch(points, t.parent, t.s, t.mask))
+    assert main(["info", str(bad), "--ground"]) == 0
+    wrote = capsys.readouterr().out
+    assert "1 valid, 1 invalid (ground checked)" in wrote and "tree 1: " in wrote and "1 inverted" in wrote
     assert main(["export", str(path), "--out", str(tmp_path / "t.ply"), "--index", "1", "--json"]) == 0
     assert json.loads(capsys.readouterr().out)["tree"] == 1
     assert (tmp_path / "t.ply").is_file()

@@ -88,7 +88,7 @@ def test_damaged_files_are_refused_naming_the_file_and_key(tmp_path, offset):
         raw[offset] ^= 0xFF  # a flipped byte inside one member: its CRC check fails when it is read
         bad = tmp_path / f"flipped_{src.name}"
         bad.write_bytes(bytes(raw))
-        with pytest.raises(error, match=rf"flipped_{src.stem}\.npz: (key '\w+' is damaged|not a treegen \.npz)"):
+        with pytest.raises(error, match=rf"flipped_{src.stem}\.npz: (key '[^']+' is damaged|not a treegen \.npz)"):
             load(bad)
 
 

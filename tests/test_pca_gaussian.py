@@ -28,7 +28,8 @@ def trees() -> TreeBatch:
 
 @pytest.fixture(scope="module")
 def model(trees) -> PCAGaussian:
-    return PCAGaussian(n_components=0.95).fit(trees)
+    """The paper's model (every slot of the union mask), whose samples are the decoded Gaussian itself."""
+    return PCAGaussian(n_components=0.95, presence="continuous").fit(trees)
 
 
 def gen(seed=0):
@@ -72,7 +73,7 @@ def test_fit_accepts_a_dataset(trees, model):
         def __getitem__(self, i):
             return trees[i]
 
-    other = PCAGaussian(n_components=0.95).fit(Items())
+    other = PCAGaussian(**model.get_params()).fit(Items())
     for name in PCAGaussian._buffer_names:
         torch.testing.assert_close(getattr(other, name), getattr(model, name))
 
@@ -83,7 +84,7 @@ def test_fit_accepts_a_dataset(trees, model):
         def __len__(self):
             return trees.batch_size
 
-    streamed = PCAGaussian(n_components=0.95).fit(Stream())
+    streamed = PCAGaussian(**model.get_params()).fit(Stream())
     torch.testing.assert_close(streamed.components_, model.components_)
 
 
@@ -122,7 +123,8 @@ def test_a_seed_is_not_a_generator(model):
 
 def test_registry_and_params(model):
     assert generator_class("PCAGaussian") is PCAGaussian
-    assert model.get_params() == dict(n_components=0.95, lambda_p=1.0, truncation=None, min_branch_fraction=0.0)
+    assert model.get_params() == dict(n_components=0.95, lambda_p=1.0, truncation=None, min_branch_fraction=0.0,
+                                      presence="continuous")
 
     class Constant(TreeGenerator):  # another generator plugs in by subclassing
         _buffer_names = ("points_",)
@@ -253,7 +255,7 @@ def test_truncation_default_from_init_and_extreme_bounds(trees):
 
 
 def test_min_branch_fraction_drops_weak_branches_with_descendants(trees):
-    m = PCAGaussian(n_components=0.95, min_branch_fraction=0.5).fit(trees)
+    m = PCAGaussian(n_components=0.95, min_branch_fraction=0.5, presence="continuous").fit(trees)
     out = m.sample(300, gen(5))
     TreeBatch(out.points, out.parent, out.s, out.mask)  # no real branch under a null one
     assert not bool(out.mask.all())
@@ -273,7 +275,7 @@ def test_min_branch_fraction_drops_weak_branches_with_descendants(trees):
                 alive &= bool(ok[b, j]) and bool(m.mask_[j])
                 j = parent[j]
             assert bool(out.mask[b, k]) == alive
-    everything = PCAGaussian(n_components=0.95, min_branch_fraction=1e9).fit(trees).sample(5, gen(0))
+    everything = PCAGaussian(n_components=0.95, min_branch_fraction=1e9, presence="continuous").fit(trees).sample(5, gen(0))
     assert everything.mask.sum(1).tolist() == [1] * 5
 
 
@@ -365,14 +367,14 @@ def test_save_load_round_trip(model, tmp_path):
 
 def test_state_dict_loads_into_a_fresh_or_differently_fitted_model(model, trees):
     state = model.state_dict()
-    fresh = PCAGaussian(n_components=0.95)
+    fresh = PCAGaussian(**model.get_params())
     assert fresh.__sklearn_is_fitted__() is False
     assert not fresh.load_state_dict(state).missing_keys
     assert fresh.__sklearn_is_fitted__() is True
     for name in PCAGaussian._buffer_names:
         assert torch.equal(getattr(fresh, name), getattr(model, name)), name
     assert torch.equal(fresh.sample(5, gen(3)).points, model.sample(5, gen(3)).points)
-    other = PCAGaussian(n_components=2).fit(trees)  # another k: buffers take the incoming shapes
+    other = PCAGaussian(n_components=2, presence="continuous").fit(trees)  # another k: buffers take the incoming shapes
     other.load_state_dict(state)
     assert other.n_components_ == model.n_components_
     torch.testing.assert_close(other.encode(trees[:3]), model.encode(trees[:3]))
@@ -527,7 +529,7 @@ def test_load_rejects_another_generator_class(model, tmp_path):
 
 @pytest.mark.parametrize("fraction", [0.0, 0.4])
 def test_fast_decode_equals_the_feature_path(trees, fraction):
-    m = PCAGaussian(n_components=0.95, lambda_p=2.0, min_branch_fraction=fraction).fit(trees)
+    m = PCAGaussian(n_components=0.95, lambda_p=2.0, min_branch_fraction=fraction, presence="continuous").fit(trees)
     z = m.sample_latent(40, gen(12))
     fast = m.decode(z)
     slow = m.features_to_trees(m.decode_features(z))
@@ -556,7 +558,7 @@ def test_fused_decode_equals_the_feature_path_on_a_depth_first_layout():
     depth = treegen.structures.branch_depth(base.parent[0])
     assert bool((depth[1:].diff() < 0).any())  # a deep slot before a shallower one
     trees = perturbed_copies(base, 12, seed=2)
-    m = PCAGaussian(n_components=0.95, min_branch_fraction=0.9).fit(trees)
+    m = PCAGaussian(n_components=0.95, min_branch_fraction=0.9, presence="continuous").fit(trees)
     z = m.sample_latent(9, gen(1))
     fast = m.decode(z)
     slow = m.features_to_trees(m.decode_features(z))

@@ -38,6 +38,13 @@ def test_fit_writes_a_run_and_sample_reads_it(tmp_path, capsys):
     assert "summary.json, tensorboard/" in wrote and "previews" not in wrote  # render: false writes none
     e = summary["karcher_energies"]
     assert all(b <= a + 1e-9 for a, b in zip(e, e[1:]))
+    # the template, the samples' validity and fidelity, as the fit printed them
+    t = summary["template"]
+    assert t["min_support"] == 0.2 and t["slots"] == summary["layout_slots"] <= 6 / 0.2
+    assert len(t["support"]) == t["slots"] and min(t["support"]) >= 0.2 and len(t["coverage"]) == 5
+    assert summary["validity"]["invalid"] == 0 and summary["validity"]["samples"] == 1000
+    assert set(summary["fidelity"]["ks"]) == {"branches", "depth", "height", "crown_width", "total_length", "mean_radius"}
+    assert "template:" in wrote and "coverage of the trees' area" in wrote and "0 invalid" in wrote
     registered = treegen.load(run / "registered.npz")
     model = PCAGaussian.load(run / "model.npz")
     assert registered.batch_size == 5 and model.n_components_ == 3
@@ -168,6 +175,8 @@ def test_backend_options_in_a_config_are_those_of_the_backend():
         ("backend: {name: processes, retries: -1}\n", r"backend.retries must be an integer >= 0, got -1"),
         ("backend: {name: processes, context: fork}\n", r"backend.context must be 'spawn' or 'forkserver'"),
         ("model: {truncation: -1}\n", r"model.truncation must be"),
+        ("model: {presence: maybe}\n", r"model.presence must be one of \('sampled', 'continuous'\), got 'maybe'"),
+        ("karcher: {min_support: 2}\n", r"karcher.min_support must be a number in \[0, 1\]"),
         ("render: maybe\n", r"render must be true or false, got 'maybe'"),
         ("output: 5\n", r"output must be a folder path \(a string\) or null .*got 5"),
         ("output: [a, b]\n", r"output must be a folder path \(a string\) or null \(given by --out\), got \['a', 'b'\]"),

@@ -111,9 +111,12 @@ tile_size = at_least(1, 8192)  # render.MAX_TILE, without importing the renderer
 
 
 def cmd_info(args) -> int:
+    from .metrics import tree_validity
+
     trees = _load(args.tree)
     H, W = trees.grid_size
     lo, hi = trees.extent()
+    report = tree_validity(trees, ground=args.ground)
     payload = {
         "file": str(args.tree),
         "trees": len(trees),
@@ -122,10 +125,15 @@ def cmd_info(args) -> int:
         "branches": trees.num_branches_per_tree().tolist(),
         "depth": [int(d.max()) for d in (trees.depth() * trees.mask)],
         "extent": (hi - lo).tolist(),
+        "validity": report.counts(),
+        "faults": [report.describe(b) for b in range(len(trees))],
     }
-    lines = [f"{args.tree}: {len(trees)} tree(s), {trees.num_slots} slots, grid {H}x{W}"]
+    invalid = payload["validity"]["invalid"]
+    checks = "ground checked" if args.ground is not None else "no ground check (--ground for plants)"
+    lines = [f"{args.tree}: {len(trees)} tree(s), {trees.num_slots} slots, grid {H}x{W}; "
+             f"{len(trees) - invalid} valid, {invalid} invalid ({checks})"]
     for b in range(len(trees)):
-        lines.append(f"  tree {b}: {payload['branches'][b]} branches, depth {payload['depth'][b]}")
+        lines.append(f"  tree {b}: {payload['branches'][b]} branches, depth {payload['depth'][b]}, {payload['faults'][b]}")
     emit(args, payload, lines)
     return 0
 
@@ -211,8 +219,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", action="store_true", help="print the result as JSON")
     p.set_defaults(func=cmd_demo)
 
-    p = sub.add_parser("info", help="summarise a tree file")
+    p = sub.add_parser("info", help="summarise a tree file and check every tree's validity")
     p.add_argument("tree", type=Path)
+    p.add_argument("--ground", type=nonnegative, nargs="?", const=0.02, default=None,
+                   help="plants: also flag branches reaching below the root base by more than this share of the "
+                        "tree's size (0.02 when given without a value; default: no ground check)")
     p.add_argument("--json", action="store_true", help="print the result as JSON")
     p.set_defaults(func=cmd_info)
 

@@ -1,12 +1,15 @@
 """The iterative Karcher mean of a collection of trees, and the paper's one-pass mean for comparison.
 
 Each iteration registers every tree onto the current mean, puts all of them
-into one common layout (the mean's branches, then every branch that some
-tree could not match, each as a new slot: the layout grows to the union of
-the structures), averages the tangent fields and bifurcation parameters,
-and inverts the average. The energy ``sum_i d(mean, tree_i)^2`` never rises:
-a step that would raise it is halved (at most ``max_halvings`` times), and
-the iteration stops when the mean stops moving.
+into one common layout (:func:`treegen.template.common_layout`): by default
+the bounded template, whose slots are the mean's and the unmatched
+branches that at least ``min_support`` of the trees share; with
+``min_support=0`` the paper's union of every structure), averages the
+tangent fields and bifurcation parameters (on the template, each slot over
+the trees that have a branch there), and inverts the average. The energy
+``sum_i d(mean, tree_i)^2`` never rises: a step that would raise it is
+halved (at most ``max_halvings`` times), and the iteration stops when the
+mean stops moving.
 """
 
 from __future__ import annotations
@@ -24,8 +27,9 @@ import torch
 from ._checks import check_int
 from .geometry import from_tangent, tangent_inner
 from .structures import TreeBatch, check_same_kind, tree_items
+from .template import DEFAULT_MIN_SUPPORT, TemplateLayout, check_min_support, common_layout
 
-__all__ = ["CheckpointMismatch", "KarcherResult", "karcher_mean", "sequential_mean", "common_layout", "initial_mean"]
+__all__ = ["CheckpointMismatch", "KarcherResult", "karcher_mean", "sequential_mean", "initial_mean"]
 
 
 class CheckpointMismatch(ValueError):
@@ -37,8 +41,10 @@ class KarcherResult:
     """Result of :func:`karcher_mean`.
 
     Attributes:
-        mean: the mean tree (``B = 1``).
+        mean: the mean tree (``B = 1``); on a bounded template its slots are the template's.
         registered: every input tree registered onto the mean, ``(n, N, H, W, 3)`` in one common layout with it.
+        template: the :class:`~treegen.template.TemplateLayout` of ``registered``: the support of
+            every slot and the coverage of every tree.
         energies: ``sum_i d(mean, tree_i)^2`` of the starting mean, then after each
             accepted step (never rising; an iteration that takes no step adds none).
         iterations: iterations run, those resumed from a checkpoint included.
@@ -59,59 +65,16 @@ class KarcherResult:
     seconds: float = 0.0
     history: list[dict] = field(default_factory=list)
     stalled: bool = False
+    template: TemplateLayout | None = None
 
 
-def common_layout(mean: TreeBatch, results) -> TreeBatch:
-    """All registered trees in one layout: the mean's slots, then each tree's unmatched branches.
-
-    Row ``i`` is tree ``i``; the trees' extra slots follow in an order given
-    by the registered trees' content, so the slots do not depend on the
-    order of ``results``.
-
-    Args:
-        mean: ``B = 1``, ``N`` slots (all of ``results`` registered onto it).
-        results: ``RegistrationResult`` per tree; each ``layout`` has the mean's
-            ``N`` slots first and that tree's extra branches after.
-
-    Returns:
-        ``TreeBatch (n, N + sum U_i, H, W, 3)``; slot ``k < N`` is the mean's slot ``k``.
-    """
-    N = mean.num_slots
-    n = len(results)
-    extras = [r.layout.num_slots - N for r in results]
-    # extra slots in an order given by the trees' content, not their position: the layout (and the
-    # mean made from it) is then the same, slot for slot, however the trees are ordered
-    order = sorted(range(n), key=lambda i: results[i].layout[1].fingerprint()) if any(extras) else range(n)
-    offsets = np.zeros(n, dtype=np.int64)
-    offsets[list(order)] = np.concatenate([[0], np.cumsum([extras[i] for i in order])[:-1]])
-    total = N + sum(extras)
-    H, W = mean.grid_size
-    ref = results[0].layout
-    points = ref.points.new_zeros(n, total, H, W, 3)
-    s = ref.s.new_zeros(n, total)
-    mask = torch.zeros(n, total, dtype=torch.bool, device=ref.device)
-    parent = torch.full((total,), -1, dtype=torch.int64, device=ref.device)
-    parent[:N] = mean.parent[0]
-    s_default = torch.zeros(total, dtype=ref.dtype, device=ref.device)
-    s_default[:N] = mean.s[0]
-    for i, r in enumerate(results):  # one block copy per tree, not per branch
-        lay = r.layout
-        U = extras[i]
-        idx = torch.cat([torch.arange(N), N + offsets[i] + torch.arange(U)]).to(ref.device)
-        points[i, idx] = lay.points[1]
-        s[i, idx] = lay.s[1]
-        mask[i, idx] = lay.mask[1]
-        if U:
-            local_parent = lay.parent[0, N:]
-            parent[N + offsets[i] : N + offsets[i] + U] = torch.where(local_parent < N, local_parent, local_parent - N + N + offsets[i])
-            s_default[N + offsets[i] : N + offsets[i] + U] = lay.s[1, N:]
-    # a tree without a branch in a slot borrows the slot's s (from the mean or from its owner)
-    s = torch.where(mask, s, s_default)
-    return TreeBatch(points, parent.expand(n, total).contiguous(), s, mask)
-
-
-def _mean_of(layout: TreeBatch, weights: torch.Tensor | None = None) -> TreeBatch:
+def _mean_of(layout: TreeBatch, weights: torch.Tensor | None = None, conditional: bool = False) -> TreeBatch:
     """Tangent-space average of a common layout: ``(n, N, ...)`` -> ``B = 1``.
+
+    ``conditional``: each slot averaged over the trees with a branch there
+    (the template's shape of a slot when present), not over all trees with
+    zeros for the others (the paper's, which shrinks a slot that few trees
+    have into a sliver).
 
     Summed in row order: in float32 the order of a sum moves it by rounding,
     and the registrations that follow magnify that (means 5e-3 apart were
@@ -121,9 +84,15 @@ def _mean_of(layout: TreeBatch, weights: torch.Tensor | None = None) -> TreeBatc
     n = layout.batch_size
     t_u, t_v = layout.tangent()
     w = torch.full((n,), 1.0 / n, dtype=layout.dtype, device=layout.device) if weights is None else weights
-    f_u = torch.einsum("i,i...->...", w, t_u)[None]
-    f_v = torch.einsum("i,i...->...", w, t_v)[None]
-    s = torch.einsum("i,in->n", w, layout.s)[None].clamp(0, 1)
+    w = w[:, None].expand(n, layout.num_slots)
+    if conditional:
+        w = w * layout.mask.to(w.dtype)
+        w = w / w.sum(0, keepdim=True).clamp(min=torch.finfo(w.dtype).tiny)
+    f_u = torch.einsum("in,in...->n...", w, t_u)[None]
+    f_v = torch.einsum("in,in...->n...", w, t_v)[None]
+    s = torch.einsum("in,in->n", w, layout.s)[None].clamp(0, 1)
+    if conditional:  # a slot no tree has keeps the s it borrowed
+        s = torch.where(layout.mask.any(0, keepdim=True), s, layout.s[:1])
     mask = layout.mask.any(0, keepdim=True)
     parent = layout.parent[:1]
     return TreeBatch(from_tangent(f_u, f_v, parent, s, mask), parent, s, mask)
@@ -168,6 +137,7 @@ def karcher_mean(
     iterations: int = 10,
     tol: float = 1e-3,
     max_halvings: int = 3,
+    min_support: float = DEFAULT_MIN_SUPPORT,
     backend=None,
     checkpoint=None,
     progress: bool = True,
@@ -180,18 +150,22 @@ def karcher_mean(
             ``tol`` times the mean's norm (tangent space).
         max_halvings: how often a step that would raise the energy is halved before
             stopping (``stalled`` in the result, not ``converged``).
+        min_support: the share of the trees a slot of the template must be
+            present in (:mod:`treegen.template`); ``0`` for the paper's union of
+            every structure, which grows with the trees.
         backend: a :mod:`treegen.parallel` backend, or its name or config, to register the trees with
             (default: in-process, batched).
         checkpoint: a :class:`treegen.parallel.Checkpoint` (or folder): state saved after
             every iteration and resumed from when present (a converged or stalled run runs no
             iteration again; it registers the trees onto the saved mean once, for ``registered``);
-            a checkpoint of other trees, ``tol``, ``max_halvings`` or options is refused.
+            a checkpoint of other trees, ``tol``, ``max_halvings``, ``min_support`` or options is refused.
         options: passed on to :func:`treegen.register` (weights, rotation, ...).
 
     Returns:
         a :class:`KarcherResult`. The result does not depend on the order of the trees.
     """
     _check_arguments(iterations, tol, max_halvings, backend, checkpoint)
+    min_support = check_min_support(min_support)
     from .registration.register import check_registration_options
 
     check_registration_options(options, "karcher_mean")
@@ -199,13 +173,13 @@ def karcher_mean(
         from .parallel import using_backend
 
         with using_backend(backend) as made:
-            return karcher_mean(trees, iterations=iterations, tol=tol, max_halvings=max_halvings, backend=made,
-                                checkpoint=checkpoint, progress=progress, **options)
+            return karcher_mean(trees, iterations=iterations, tol=tol, max_halvings=max_halvings,
+                                min_support=min_support, backend=made, checkpoint=checkpoint, progress=progress,
+                                **options)
     t0 = time.perf_counter()
     items = tree_items(trees)
     check_same_kind(items)
-    # worked on in an order given by the trees' content: a batched float32 registration can depend on
-    # a pair's position in the batch (seen with AVX2 kernels), and the mean must not depend on the order
+    # worked on in an order given by the trees' content: the mean must not depend on the order
     prints = [_compact(t).fingerprint() for t in items]
     order = sorted(range(len(items)), key=prints.__getitem__)
     items = [items[i] for i in order]
@@ -214,12 +188,13 @@ def karcher_mean(
 
         checkpoint = Checkpoint(checkpoint)
     back = np.argsort(order, kind="stable").tolist()  # registered row i is input tree i again
+    rule = {"iterations": iterations, "tol": tol, "max_halvings": max_halvings, "min_support": min_support}
     if checkpoint is None:
-        return _karcher(items, back, iterations, tol, max_halvings, backend, None, progress, options, t0)
+        return _karcher(items, back, rule, backend, None, progress, options, t0)
     from ._atomic import exclusive
 
     with exclusive(checkpoint.folder / "lock", "this Karcher checkpoint"):
-        return _karcher(items, back, iterations, tol, max_halvings, backend, checkpoint, progress, options, t0)
+        return _karcher(items, back, rule, backend, checkpoint, progress, options, t0)
 
 
 def _check_arguments(iterations, tol, max_halvings, backend, checkpoint) -> None:
@@ -235,17 +210,31 @@ def _check_arguments(iterations, tol, max_halvings, backend, checkpoint) -> None
         raise TypeError(f"checkpoint must be None, a folder or a Checkpoint, got {type(checkpoint).__name__}")
 
 
-def _karcher(items, back, iterations, tol, max_halvings, backend, checkpoint, progress, options, t0) -> KarcherResult:
+def _in_layout(mean: TreeBatch, layout: TemplateLayout) -> TreeBatch:
+    """The current mean (``B = 1``) in the slots of a layout made on it; its branches where they came from."""
+    src = layout.mean_slot.to(mean.device)
+    from_mean = src >= 0
+    idx = src.clamp(min=0)
+    points = torch.where(from_mean[:, None, None, None], mean.points[0, idx], 0.0)[None]
+    mask = (from_mean & mean.mask[0, idx])[None]
+    s = torch.where(mask, mean.s[:, idx], layout.trees.s[:1])
+    return TreeBatch(points, layout.trees.parent[:1], s, mask, validate=False)
+
+
+def _karcher(items, back, rule, backend, checkpoint, progress, options, t0) -> KarcherResult:
     """The iterations of :func:`karcher_mean` (the checkpoint, if any, locked by the caller).
 
     ``items`` in the order the work uses; ``back[i]`` is the position of input tree ``i`` among them.
     """
+    iterations, tol, max_halvings, min_support = (rule[k] for k in ("iterations", "tol", "max_halvings", "min_support"))
+    bounded = min_support > 0
+    lambda_p = float(options.get("lambda_p", 1.0))
     mean = _compact(items[initial_mean(items)])  # without its padding: registration layouts drop null slots
     energies: list[float] = []
     start = 0
     converged = stalled = False
     history: list[dict] = []
-    run_key = _run_key(items, tol, max_halvings, options) if checkpoint is not None else None
+    run_key = _run_key(items, rule, options) if checkpoint is not None else None
     if checkpoint is not None:
         state = checkpoint.load_latest()
         if state is not None:
@@ -260,24 +249,21 @@ def _karcher(items, back, iterations, tol, max_halvings, backend, checkpoint, pr
 
         bar = tqdm(total=iterations, initial=start, desc="karcher mean", unit="it")
     results = _register_all(mean, items, backend, options)
-    energy = float(sum(r.distance**2 for r in results))
+    energy = _energy(results, bounded)
     if not energies:
         energies.append(energy)
     ran = 0  # iterations run by this call (after ``start`` resumed ones)
     for it in range(start, start if converged or stalled else iterations):
         ran += 1
-        layout = common_layout(mean, results)
-        target = _mean_of(layout)
-        # the current mean in the same layout (its slots come first)
-        current = mean.pad_to(layout.num_slots)
-        current = TreeBatch(current.points, layout.parent[:1], torch.where(current.mask, current.s, layout.s[:1]),
-                            current.mask, validate=False)
+        layout = common_layout(mean, results, min_support, lambda_p)
+        target = _mean_of(layout.trees, conditional=bounded)
+        current = _in_layout(mean, layout)  # the current mean in the same layout
         step = 1.0
         accepted = False
         for _ in range(max_halvings + 1):
-            candidate = target if step == 1.0 else _blend(current, target, step)
+            candidate = target if step == 1.0 else _blend(current, target, step, bounded)
             cand_results = _register_all(_compact(candidate), items, backend, options)
-            cand_energy = float(sum(r.distance**2 for r in cand_results))
+            cand_energy = _energy(cand_results, bounded)
             if cand_energy <= energy:
                 accepted = True
                 break
@@ -285,7 +271,7 @@ def _karcher(items, back, iterations, tol, max_halvings, backend, checkpoint, pr
         movement = _movement(current, candidate)
         full = movement if step == 1.0 else _movement(current, target)
         history.append({"iteration": it, "energy": energy, "step": step if accepted else 0.0, "movement": movement,
-                        "full_movement": full})
+                        "full_movement": full, "slots": layout.num_slots})
         if accepted:
             mean, results, energy = _compact(candidate), cand_results, cand_energy
             energies.append(energy)
@@ -297,23 +283,46 @@ def _karcher(items, back, iterations, tol, max_halvings, backend, checkpoint, pr
                                      "converged": converged, "stalled": stalled, **run_key})
         if bar is not None:
             bar.update(1)
-            bar.set_postfix(energy=f"{energy:.4g}")
+            bar.set_postfix(energy=f"{energy:.4g}", slots=mean.num_slots)
         if converged or stalled:
             break
     if bar is not None:
         bar.close()
-    registered = common_layout(mean, [results[j] for j in back])  # (its slots do not depend on the order)
-    return KarcherResult(mean, registered, energies, start + ran, converged,
-                         time.perf_counter() - t0, history, stalled)
+    # the template is the mean's slots that enough trees share (its slots do not depend on the order)
+    template = common_layout(mean, [results[j] for j in back], min_support, lambda_p, grow=not bounded)
+    if bounded:
+        mean = _restrict(mean, template)
+    return KarcherResult(mean, template.trees, energies, start + ran, converged,
+                         time.perf_counter() - t0, history, stalled, template)
 
 
-def _run_key(items: list[TreeBatch], tol: float, max_halvings: int, options: dict) -> dict:
-    """What a checkpointed run depends on: the trees (in any order), the stopping rule and the registration options."""
+def _energy(results, bounded: bool) -> float:
+    """``sum_i d(mean, tree_i)^2``; on a bounded template without the mean's branches a tree has no counterpart for.
+
+    A template's slot is there for the trees that have it: its absence from
+    a tree is the generator's presence model, not a difference of shape, so
+    the template's energy does not charge it (the conditional mean of each
+    slot, the template's step, lowers that energy, not the paper's).
+    """
+    if not bounded:
+        return float(sum(r.distance**2 for r in results))
+    return float(sum(r.distance**2 - r.energy_terms["target_only"] for r in results))
+
+
+def _restrict(mean: TreeBatch, template: TemplateLayout) -> TreeBatch:
+    """The mean's branches in the template's slots (those that enough trees share)."""
+    idx = template.mean_slot.to(mean.device)
+    return TreeBatch(mean.points[:, idx], template.trees.parent[:1], mean.s[:, idx], mean.mask[:, idx])
+
+
+def _run_key(items: list[TreeBatch], rule: dict, options: dict) -> dict:
+    """What a checkpointed run depends on: the trees (in any order), the stopping rule, the template and the registration options."""
     from .registration.register import settled_options
 
     # the same run however it is spelled: padded or compact trees, defaults given or not, 1 or 1.0
     trees = hashlib.sha256("".join(sorted(_compact(t).fingerprint() for t in items)).encode()).hexdigest()
-    return {"key_trees": trees, "key_tol": float(tol), "key_max_halvings": int(max_halvings),
+    return {"key_trees": trees, "key_tol": float(rule["tol"]), "key_max_halvings": int(rule["max_halvings"]),
+            "key_min_support": float(rule["min_support"]),
             "key_options": json.dumps(settled_options(options), sort_keys=True, default=repr)}
 
 
@@ -346,12 +355,15 @@ def _unpack_mean(saved: dict, like: TreeBatch) -> TreeBatch:
     return TreeBatch(*(saved[f"mean_{k}"].to(like.device) for k in ("points", "parent", "s", "mask")))
 
 
-def _blend(a: TreeBatch, b: TreeBatch, step: float) -> TreeBatch:
-    """``a + step (b - a)`` in tangent space, for two ``B = 1`` trees in one layout."""
+def _blend(a: TreeBatch, b: TreeBatch, step: float, conditional: bool = False) -> TreeBatch:
+    """``a + step (b - a)`` in tangent space, for two ``B = 1`` trees in one layout.
+
+    ``conditional``: a slot only one of them has keeps that one's branch.
+    """
     both = TreeBatch(torch.cat([a.points, b.points]), torch.cat([a.parent, b.parent]), torch.cat([a.s, b.s]),
                      torch.cat([a.mask, b.mask]), validate=False)
     w = torch.tensor([1.0 - step, step], dtype=a.dtype, device=a.device)
-    return _mean_of(both, w)
+    return _mean_of(both, w, conditional)
 
 
 def _movement(a: TreeBatch, b: TreeBatch) -> float:

@@ -8,7 +8,8 @@ registered tangent fields and writes a run folder::
     RUN/model.npz         the fitted PCAGaussian (no pickle)
     RUN/mean.npz          the Karcher mean tree
     RUN/registered.npz    the input trees registered onto the mean (one common layout)
-    RUN/summary.json      energies, explained variance, description length, timings
+    RUN/summary.json      energies, template (slots, support, coverage), explained variance, validity
+                          and fidelity of samples (KS distances to the training trees), timings
     RUN/previews/         mean.png, modes.png (three modes, -1.5..+1.5 sigma), samples.png
     RUN/tensorboard/      Karcher energy per iteration, explained variance, the previews
     RUN/checkpoint/       the Karcher mean after each iteration: a killed fit resumes from it
@@ -40,9 +41,10 @@ DEFAULT_CONFIG = {
     "data": {"species": "shrub", "folder": None, "n": 16, "seed": 0, "max_branches": 24},
     "grid": [32, 32],
     "weights": {"lambda_m": 1.0, "lambda_p": 1.0, "lambda_s": 1.0},
-    "registration": {"rotation": "upright", "strategy": "auto", "reparam": True},
-    "karcher": {"iterations": 4, "tol": 1e-3},
-    "model": {"n_components": 0.95, "truncation": 2.0, "min_branch_fraction": 0.05},
+    # no local reparameterisation for the template: see docs/template.md
+    "registration": {"rotation": "upright", "strategy": "auto", "reparam": False},
+    "karcher": {"iterations": 4, "tol": 1e-3, "min_support": 0.2},
+    "model": {"n_components": 0.99, "truncation": 3.0, "min_branch_fraction": 0.05, "presence": "sampled"},
     "samples": 8,
     "seed": 0,
     "output": "runs/fit",
@@ -125,6 +127,12 @@ def validate_config(cfg: dict, source: str = "config") -> dict:
     tol = k["tol"]
     if not _finite_nonnegative(tol):
         raise ValueError(f"{source}: karcher.tol must be a finite number >= 0, got {tol!r}")
+    from .template import check_min_support
+
+    try:
+        check_min_support(k["min_support"])
+    except ValueError as exc:
+        raise ValueError(f"{source}: karcher.{exc}") from None
     from .models import PCAGaussian
 
     try:  # the model's own checks, named by their key here
@@ -312,8 +320,8 @@ def _fit_into(cfg: dict, out: Path, stage: Path, progress: bool) -> dict:
 
         key = {k: cfg[k] for k in ("data", "grid", "weights", "registration", "karcher")}
         digest = hashlib.sha256(json.dumps(key, sort_keys=True).encode()).hexdigest()[:16]
-        run = {"iterations": cfg["karcher"]["iterations"], "tol": cfg["karcher"]["tol"], "backend": backend,
-               "progress": progress}
+        run = {"iterations": cfg["karcher"]["iterations"], "tol": cfg["karcher"]["tol"],
+               "min_support": cfg["karcher"]["min_support"], "backend": backend, "progress": progress}
         folder = out / "checkpoint" / digest
         try:
             km = karcher_mean(trees, checkpoint=folder, **run, **reg)
@@ -335,7 +343,8 @@ def _fit_into(cfg: dict, out: Path, stage: Path, progress: bool) -> dict:
     if isinstance(n_comp, int) and n_comp > n_max:
         n_comp = n_max
     model = PCAGaussian(n_components=n_comp, lambda_p=cfg["weights"]["lambda_p"], truncation=m["truncation"],
-                        min_branch_fraction=m["min_branch_fraction"]).fit(km.registered)
+                        min_branch_fraction=m["min_branch_fraction"], presence=m["presence"])
+    model.fit(km.registered, branch_counts=km.template.branches if m["presence"] == "sampled" else None)
     t_fit = time.perf_counter() - t0 - t_data - t_mean
     from .io.trees import save
 
@@ -355,15 +364,27 @@ def _fit_into(cfg: dict, out: Path, stage: Path, progress: bool) -> dict:
         "karcher_converged": km.converged,
         "karcher_stalled": km.stalled,
         "layout_slots": int(km.registered.num_slots),
+        "template": dict(km.template.summary(), support=km.template.support.tolist(),
+                         coverage=km.template.coverage.tolist()),
         "n_components": int(model.n_components_),
         "explained_variance_ratio": ratio.tolist(),
         "description_length": np.cumsum(ratio).tolist(),
         "seconds": {"data": t_data, "karcher_mean": t_mean, "pca": t_fit},
     }
+    t_check = time.perf_counter()
+    summary.update(check_samples(model, trees, seed=cfg["seed"]))
+    summary["seconds"]["checks"] = time.perf_counter() - t_check
     writer = SummaryWriter(str(stage / "tensorboard"))
     try:
         for i, e in enumerate(km.energies):
             writer.add_scalar("karcher/energy", e, i)
+        writer.add_scalar("template/slots", km.template.num_slots, 0)
+        writer.add_scalar("template/coverage_mean", summary["template"]["coverage_mean"], 0)
+        writer.add_histogram("template/coverage", km.template.coverage, 0)
+        writer.add_histogram("template/support", km.template.support, 0)
+        writer.add_scalar("samples/invalid", summary["validity"]["invalid"], 0)
+        for name, value in summary["fidelity"]["ks"].items():
+            writer.add_scalar(f"samples/ks_{name}", value, 0)
         for i, (r, c) in enumerate(zip(ratio, np.cumsum(ratio))):
             writer.add_scalar("pca/explained_variance_ratio", float(r), i + 1)
             writer.add_scalar("pca/cumulative_energy", float(c), i + 1)
@@ -385,6 +406,28 @@ def _fit_into(cfg: dict, out: Path, stage: Path, progress: bool) -> dict:
         writer.close()
     summary["seconds"]["total"] = time.perf_counter() - t0
     return summary
+
+
+CHECK_SAMPLES = 1000  # samples the fit checks for validity and compares with the training trees
+
+
+def check_samples(model, trees: TreeBatch, seed: int = 0, n: int = CHECK_SAMPLES) -> dict:
+    """Validity of ``n`` samples and their KS distances to ``trees`` (the training trees), per statistic.
+
+    Returns ``{"validity": counts, "fidelity": {"samples": n, "ks": {statistic: distance}}}``
+    (see :func:`treegen.metrics.tree_validity` and :mod:`treegen.metrics.shape`).
+    """
+    from .metrics.generation import ks_distance
+    from .metrics.shape import tree_statistics
+    from .metrics.validity import tree_validity
+
+    g = torch.Generator().manual_seed(int(seed) + 1)
+    samples = model.sample(n, generator=g)
+    ground = float(model.ground_) if hasattr(model, "ground_") else None
+    counts = tree_validity(samples, ground=ground).counts()
+    a, b = tree_statistics(samples), tree_statistics(trees)
+    return {"validity": dict(counts, samples=n),
+            "fidelity": {"samples": n, "ks": {k: ks_distance(a[k], b[k]) for k in a}}}
 
 
 def run_sample(model_dir, n: int, seed: int, out, truncation: float | None = None, render: bool = True, meshes: bool = True) -> dict:

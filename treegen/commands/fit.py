@@ -16,10 +16,19 @@ def cmd_fit(args) -> int:
         cfg["render"] = False
     summary = run_fit(cfg, progress=not args.json)
     out = Path(cfg["output"])
+    t = summary["template"]
+    q = t["coverage_quartiles"]
+    v = summary["validity"]
+    ks = summary["fidelity"]["ks"]
     lines = [
         f"fitted {summary['trees']} trees: Karcher energy {summary['karcher_energies'][0]:.4g} -> "
         f"{summary['karcher_energies'][-1]:.4g} in {summary['karcher_iterations']} iteration(s)",
+        f"template: {t['slots']} slots (min_support {t['min_support']:g}), {t['branches_kept']} of "
+        f"{t['branches_given']} branches; coverage of the trees' area: min {100 * t['coverage_min']:.1f}%, "
+        f"quartiles {100 * q[0]:.1f} / {100 * q[1]:.1f} / {100 * q[2]:.1f}%, mean {100 * t['coverage_mean']:.1f}%",
         f"{summary['n_components']} components explain {100 * summary['description_length'][-1]:.1f}% of the variance",
+        f"{v['samples']} samples: {v['invalid']} invalid; KS distance to the training trees: "
+        + ", ".join(f"{k.replace('_', ' ')} {x:.2f}" for k, x in ks.items()),
         f"wrote {out}/model.npz, mean.npz, registered.npz, summary.json, {'previews/, ' if cfg['render'] else ''}tensorboard/ "
         f"({summary['seconds']['total']:.1f} s)",
     ]

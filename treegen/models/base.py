@@ -37,7 +37,7 @@ can open its files)::
 Model files
 -----------
 ``save(path)`` writes an ``.npz`` atomically with the keys ``format =
-"treegen-model"``, ``version = 1``, ``class`` (the class name),
+"treegen-model"``, ``version`` (:data:`VERSION`), ``class`` (the class name),
 ``params`` (the hyper-parameters as a JSON string) and one array per
 buffer. ``load(path)`` reads it with ``allow_pickle=False`` and rejects a
 file of another format, class or version, with missing or extra keys,
@@ -71,8 +71,8 @@ __all__ = [
 ]
 
 FORMAT = "treegen-model"
-VERSION = 2  # 2: learned hyper-parameters (PCAGaussian.lambda_p_) are buffers; version 1 files are read too
-_READS = (1, 2)
+VERSION = 3  # 2: learned hyper-parameters (PCAGaussian.lambda_p_) are buffers; 3: branch presence; older files are read too
+_READS = (1, 2, 3)
 _META_KEYS = ("format", "version", "class", "params")
 _REGISTRY: dict[str, type] = {}
 

@@ -7,6 +7,18 @@ see :mod:`treegen.stats.features`). PCA keeps ``k`` principal directions
 decoded as ``x = mean + z @ components`` and inverted to surfaces with the
 least-squares inverse of the tangent fields.
 
+Branch presence (``presence="sampled"``, the default): a tree of a bounded
+template (:mod:`treegen.template`) has a branch in some slots only. The
+PCA sees each absent slot filled with the slot's mean shape over the trees
+that have it (so absence does not pull the shapes towards zero); which
+slots a sample has is drawn jointly with its shape: a presence score per
+slot and a branch count, both linear in the PCA coordinates plus the
+training trees' residuals, and the sample keeps the ``count``
+highest-scoring slots whose parents it keeps. An absent slot is exactly
+null, and so is its subtree. ``presence="continuous"`` is the paper's
+model: every slot of the union mask, shrunk towards null by the fields
+(and dropped by ``min_branch_fraction``).
+
 Likelihood: :meth:`PCAGaussian.log_likelihood` is the log-density of the
 PCA coordinates ``z = encode(trees)`` under ``N(0, diag(lambda))``, i.e. of
 the orthogonal projection onto the ``k``-dimensional principal subspace
@@ -38,11 +50,14 @@ from ..stats.features import (
 )
 from ..stats.decoding import decode_trees
 from ..stats.pca import TangentPCA, _check_n_components, _features_to_trees
-from ..structures import TreeBatch
+from ..structures import TreeBatch, branch_depth
 from .base import TreeGenerator
 
-__all__ = ["PCAGaussian", "truncated_normal"]
+__all__ = ["PCAGaussian", "PRESENCE", "truncated_normal"]
 
+PRESENCE = ("sampled", "continuous")
+
+_REDRAWS = 20  # times sample() draws again a tree that has no valid root
 # Decode and invert at most this many feature elements at once: bounded memory, same result.
 _DECODE_ELEMENTS = 1 << 26
 
@@ -69,6 +84,68 @@ def truncated_normal(
     return x.to(dtype)
 
 
+def _slot_blocks(x: torch.Tensor, N: int, H: int, W: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """Views of the ``t_u`` and ``t_v`` features of every slot: ``(B, N, (H-1) W 3)``, ``(B, N, H W 3)``."""
+    nu, nv = N * (H - 1) * W * 3, N * H * W * 3
+    return x[:, :nu].view(x.shape[0], N, -1), x[:, nu : nu + nv].view(x.shape[0], N, -1)
+
+
+def _present_means(x: torch.Tensor, mask: torch.Tensor, N: int, H: int, W: int) -> torch.Tensor:
+    """``(D,)``: each slot's fields averaged over the trees that have it (zeros where none does), ``s`` over all."""
+    out = x.mean(0).clone()
+    w = mask.to(x.dtype)
+    w = w / w.sum(0).clamp(min=1)
+    for block, out_block in zip(_slot_blocks(x, N, H, W), _slot_blocks(out[None], N, H, W)):
+        out_block[0] = torch.einsum("bn,bnf->nf", w, block)
+    return out
+
+
+def _borrow_absent(x: torch.Tensor, mask: torch.Tensor, N: int, H: int, W: int) -> torch.Tensor:
+    """Features ``x (B, D)`` with each absent slot's fields taken from the nearest tree that has the slot.
+
+    Nearest by the tangent distance with absent slots at their mean shape.
+    Filling with the mean alone would give a slot that few trees have a
+    fraction of its variance, and samples of it branches shrunk towards
+    the mean; a donor's branch keeps the slot's spread (a nearest-neighbour
+    hot deck, as for missing data in surveys).
+    """
+    filled = _fill_absent(x, mask, _present_means(x, mask, N, H, W), N, H, W).to(torch.float64)
+    gram = filled @ filled.T
+    sq = gram.diagonal()
+    dist = sq[:, None] + sq[None, :] - 2.0 * gram  # (B, B)
+    cost = torch.where(mask[None, :, :], dist[:, :, None], math.inf)  # (B, B, N): donors must have the slot
+    donor = cost.argmin(1)  # (B, N)
+    donor = torch.where(mask, torch.arange(x.shape[0], device=x.device)[:, None], donor)
+    out = x.clone()
+    slots = torch.arange(N, device=x.device)[None, :]
+    for block, out_block in zip(_slot_blocks(x, N, H, W), _slot_blocks(out, N, H, W)):
+        out_block.copy_(block[donor, slots])
+    return out
+
+
+def _fill_absent(x: torch.Tensor, mask: torch.Tensor, fill: torch.Tensor, N: int, H: int, W: int) -> torch.Tensor:
+    """Features ``x (B, D)`` with each absent slot's fields replaced by ``fill``'s (``(D,)``); ``s`` kept."""
+    x = x.clone()
+    absent = ~mask[:, :, None]
+    for block, fill_block in zip(_slot_blocks(x, N, H, W), _slot_blocks(fill[None], N, H, W)):
+        block.copy_(torch.where(absent, fill_block, block))
+    return x
+
+
+def _ground_bound(trees: TreeBatch) -> float:
+    """The deepest any training tree reaches below its root base, per tree size, and at least ``DEFAULT_GROUND``."""
+    from ..metrics.validity import DEFAULT_GROUND
+
+    pts = trees.points.detach().to(torch.float64)
+    real = trees.mask[:, :, None, None]
+    root = (trees.mask & (trees.parent < 0)).to(torch.float64)
+    base = torch.einsum("bn,bnwc->bc", root, pts[:, :, 0]) / pts.shape[3]
+    rel = pts - base[:, None, None, None]
+    size = torch.where(real, rel.norm(dim=-1), 0.0).flatten(1).amax(1).clamp(min=1e-300)
+    depth = -torch.where(real, rel[..., 2], math.inf).flatten(1).amin(1) / size
+    return max(DEFAULT_GROUND, float(depth.max()))
+
+
 def _check_truncation(truncation) -> float | None:
     if truncation is None:
         return None
@@ -91,8 +168,10 @@ class PCAGaussian(TreeGenerator):
             ``[-k, k]``; ``None`` for no truncation.
         min_branch_fraction: a sampled branch whose tangent norm^2 is below this
             fraction of the slot's mean norm^2 over the training trees where the
-            slot is real is dropped (with its descendants); ``0`` keeps every
-            slot of the union mask.
+            slot is real is dropped (with its descendants); ``0`` drops none.
+        presence: ``"sampled"`` (which slots a tree has is drawn with its
+            shape; see the module docstring) or ``"continuous"`` (the paper's:
+            every slot of the union mask, shrunk by the fields).
 
     Buffers after :meth:`fit` (``N`` slots, ``H x W`` grid, ``D`` features, ``k`` components):
         mean_: ``(D,) float``; components_: ``(k, D) float`` (orthonormal rows);
@@ -104,6 +183,14 @@ class PCAGaussian(TreeGenerator):
         n_samples_: ``() int64``; lambda_p_: ``() float64``, the ``lambda_p`` the
         features were fitted with, which encode and decode use (a ``lambda_p``
         set with ``set_params`` takes effect at the next ``fit``).
+        presence_mean_: ``(N,) float`` share of the training trees with each slot;
+        presence_coef_: ``(k, N) float``, the presence scores' regression on the PCA coordinates;
+        presence_residual_: ``(n, N) float``, the training trees' residuals of it over ``sqrt(n - 1)``;
+        count_coef_: ``(k + 1,) float``, the branch count's regression (intercept first);
+        count_residual_: ``(n,) float``, its residuals; count_range_: ``(2,) int64``,
+        the smallest and largest training branch count; ground_: ``() float64``, how far
+        below its root base (a share of the tree's size) a sampled branch may reach: the
+        training trees' deepest, and at least :data:`~treegen.metrics.validity.DEFAULT_GROUND`.
     """
 
     _buffer_names = (
@@ -117,6 +204,13 @@ class PCAGaussian(TreeGenerator):
         "slot_energy_",
         "n_samples_",
         "lambda_p_",
+        "presence_mean_",
+        "presence_coef_",
+        "presence_residual_",
+        "count_coef_",
+        "count_residual_",
+        "count_range_",
+        "ground_",
     )
 
     def __init__(
@@ -125,6 +219,7 @@ class PCAGaussian(TreeGenerator):
         lambda_p: float = 1.0,
         truncation: float | None = None,
         min_branch_fraction: float = 0.0,
+        presence: str = "sampled",
     ) -> None:
         super().__init__()
         _check_n_components(n_components, allow_none=False)
@@ -134,10 +229,13 @@ class PCAGaussian(TreeGenerator):
             0.0 <= float(min_branch_fraction) < math.inf
         ):
             raise ValueError(f"min_branch_fraction must be a number >= 0, got {min_branch_fraction!r}")
+        if presence not in PRESENCE:
+            raise ValueError(f"presence must be one of {PRESENCE}, got {presence!r}")
         self.n_components = n_components
         self.lambda_p = lambda_p
         self.truncation = truncation
         self.min_branch_fraction = min_branch_fraction
+        self.presence = presence
         self._declare_buffers()
 
     # ------------------------------------------------------------- properties
@@ -157,8 +255,14 @@ class PCAGaussian(TreeGenerator):
         return Layout(self.parent_, self.mask_, (H, W))
 
     # ----------------------------------------------------------------- fitting
-    def fit(self, X) -> "PCAGaussian":
+    def fit(self, X, branch_counts=None) -> "PCAGaussian":
         """Fit to trees in one common layout (a ``TreeBatch`` or a Dataset of ``TreeBatch`` items).
+
+        Args:
+            X: the trees, e.g. ``treegen.karcher_mean(...).registered``.
+            branch_counts: ``(n,)`` each tree's branch count before it was put
+                into the layout (``KarcherResult.template.branches``): the
+                counts samples are drawn to have. Default: the real slots of ``X``.
 
         Raises ``ValueError`` if they are not in a common layout (register them
         first, e.g. with ``treegen.karcher_mean``) or if a kept component has
@@ -168,7 +272,13 @@ class PCAGaussian(TreeGenerator):
         check_common_layout(trees)
         if trees.batch_size < 2:
             raise ValueError(f"a Gaussian needs at least 2 training trees, got {trees.batch_size}")
+        counts = self._check_counts(branch_counts, trees)
         x = tree_features(trees, self.lambda_p)
+        N = trees.num_slots
+        H, W = trees.grid_size
+        energy = slot_energy(x, N, H, W)  # (B, N)
+        if self.presence == "sampled":
+            x = _borrow_absent(x, trees.mask, N, H, W)
         pca = TangentPCA(self.n_components, self.lambda_p)._fit_features(x, layout_of(trees))
         ev = pca.explained_variance_
         # variance at the level of rounding the features: identical trees
@@ -186,11 +296,7 @@ class PCAGaussian(TreeGenerator):
                 f"(the centred training trees span only {r} direction(s)); a Gaussian needs positive "
                 f"variances: use n_components <= {r} or a fraction < 1"
             )
-        N = trees.num_slots
-        H, W = trees.grid_size
-        energy = slot_energy(x, N, H, W)  # (B, N)
         real = trees.mask.to(x.dtype)
-        counts = real.sum(0)
         self.mean_ = pca.mean_
         self.components_ = pca.components_
         self.explained_variance_ = pca.explained_variance_
@@ -198,10 +304,44 @@ class PCAGaussian(TreeGenerator):
         self.parent_ = pca.layout_.parent.clone()
         self.mask_ = pca.layout_.mask.clone()
         self.grid_ = torch.tensor([H, W], dtype=torch.int64, device=x.device)
-        self.slot_energy_ = (energy * real).sum(0) / counts.clamp(min=1)
+        self.slot_energy_ = (energy * real).sum(0) / real.sum(0).clamp(min=1)
         self.n_samples_ = torch.tensor(trees.batch_size, dtype=torch.int64, device=x.device)
         self.lambda_p_ = torch.tensor(float(self.lambda_p), dtype=torch.float64, device=x.device)
+        self._fit_presence((x - self.mean_) @ self.components_.T, trees.mask, counts)
+        self.ground_ = torch.tensor(_ground_bound(trees), dtype=torch.float64, device=x.device)
         return self
+
+    @staticmethod
+    def _check_counts(branch_counts, trees: TreeBatch) -> torch.Tensor:
+        real = trees.num_branches_per_tree()
+        if branch_counts is None:
+            return real
+        c = torch.as_tensor(branch_counts).to(real.device)
+        if c.shape != real.shape or c.dtype.is_floating_point or c.dtype == torch.bool:
+            raise ValueError(f"branch_counts must be ({trees.batch_size},) integers (one per tree), got "
+                             f"{tuple(c.shape)} of {c.dtype}")
+        if bool((c < real).any()):
+            i = int(torch.nonzero(c < real)[0])
+            raise ValueError(f"branch_counts[{i}] = {int(c[i])} is below the {int(real[i])} branches tree {i} "
+                             "has in the layout")
+        return c.to(torch.int64)
+
+    def _fit_presence(self, z: torch.Tensor, mask: torch.Tensor, counts: torch.Tensor) -> None:
+        """The presence scores' and branch count's regressions on the PCA coordinates ``z (n, k)``."""
+        f64, dt = torch.float64, self.mean_.dtype
+        z = z.to(f64)
+        n = z.shape[0]
+        present = mask.to(f64)
+        c = counts.to(f64)
+        design = torch.cat([z.new_ones(n, 1), z], 1)
+        coef = torch.linalg.lstsq(design, torch.cat([present, c[:, None]], 1)).solution  # (1 + k, N + 1)
+        residual = torch.cat([present, c[:, None]], 1) - design @ coef
+        self.presence_mean_ = coef[0, :-1].to(dt)
+        self.presence_coef_ = coef[1:, :-1].contiguous().to(dt)
+        self.presence_residual_ = (residual[:, :-1] / math.sqrt(max(n - 1, 1))).contiguous().to(dt)
+        self.count_coef_ = coef[:, -1].contiguous().to(dt)
+        self.count_residual_ = residual[:, -1].contiguous().to(dt)
+        self.count_range_ = torch.stack([counts.min(), counts.max()]).to(torch.int64)
 
     # ------------------------------------------------------------- features
     def features(self, trees: TreeBatch) -> torch.Tensor:
@@ -222,8 +362,16 @@ class PCAGaussian(TreeGenerator):
         return self.features(trees)
 
     def encode(self, trees) -> torch.Tensor:
-        """PCA coordinates ``(B, k)`` of a ``TreeBatch`` in the model's layout (or of features ``(B, D)``)."""
+        """PCA coordinates ``(B, k)`` of a ``TreeBatch`` in the model's layout (or of features ``(B, D)``).
+
+        With ``presence="sampled"``, a tree's absent slots count as the model's
+        mean shape of the slot, as in the fit (features are taken as they are).
+        """
         x = self._as_features(trees)
+        if isinstance(trees, TreeBatch) and self.presence == "sampled":
+            N = self.parent_.shape[0]
+            H, W = self.layout_.grid
+            x = _fill_absent(x, trees.mask.to(x.device), self.mean_, N, H, W)
         return (x - self.mean_) @ self.components_.T
 
     def residual(self, trees) -> torch.Tensor:
@@ -273,7 +421,7 @@ class PCAGaussian(TreeGenerator):
     def sample(
         self, n: int, generator: torch.Generator | None = None, truncation: float | None = None
     ) -> TreeBatch:
-        """``n`` sampled trees: ``decode(sample_latent(n, generator, truncation))``.
+        """``n`` sampled trees: ``decode(z, presence)`` of ``z = sample_latent(n, generator, truncation)``.
 
         Args:
             n: number of trees.
@@ -282,10 +430,105 @@ class PCAGaussian(TreeGenerator):
                 model's ``truncation``; ``math.inf``: no bound).
 
         Returns:
-            ``TreeBatch (n, N, H, W, 3)`` of surfaces in the model's layout, masks
-            from the union mask (pruned by ``min_branch_fraction``).
+            ``TreeBatch (n, N, H, W, 3)`` of surfaces in the model's layout; with
+            ``presence="sampled"`` each tree's slots drawn with its shape
+            (:meth:`sample_presence`), else the union mask (pruned by ``min_branch_fraction``).
         """
-        return self.decode(self.sample_latent(n, generator, truncation))
+        z = self.sample_latent(n, generator, truncation)
+        if self.presence != "sampled":
+            return self.decode(z)
+        trees, bad = self._decode_valid(z, *self.presence_noise(z.shape[0], generator))
+        for _ in range(_REDRAWS):  # a tree whose root is no valid branch: drawn again
+            if not bool(bad.any()):
+                break
+            rows = torch.nonzero(bad).flatten()
+            z2 = self.sample_latent(len(rows), generator, truncation)
+            again, bad2 = self._decode_valid(z2, *self.presence_noise(len(rows), generator))
+            trees.points[rows], trees.s[rows], trees.mask[rows] = again.points, again.s, again.mask
+            bad[rows] = bad2
+        return trees
+
+    def presence_noise(self, n: int, generator: torch.Generator | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+        """A draw of the presence model's residuals for ``n`` trees: score noise ``(n, N)`` and count noise ``(n,)``.
+
+        A Gaussian of the training trees' residual covariance for the slots'
+        scores, one training tree's residual for the count (so the counts keep
+        the data's distribution, a fixed count included).
+        """
+        self._check_fitted()
+        m = self.presence_residual_.shape[0]
+        dev, dt = self.mean_.device, self.mean_.dtype
+        eps = torch.randn((int(n), m), generator=generator, dtype=dt, device=dev)
+        pick = torch.randint(m, (int(n),), generator=generator, device=dev)
+        return eps @ self.presence_residual_, self.count_residual_[pick]
+
+    def sample_presence(self, z: torch.Tensor, generator: torch.Generator | None = None) -> torch.Tensor:
+        """Slots ``(B, N) bool`` of trees with PCA coordinates ``z (B, k)``, with the residuals drawn.
+
+        :meth:`presence_mask` with :meth:`presence_noise`; :meth:`sample` also
+        leaves out slots whose sampled branch would not be valid.
+        """
+        z = self._latent(z)
+        return self.presence_mask(z, *self.presence_noise(z.shape[0], generator))
+
+    def _decode_valid(self, z: torch.Tensor, score_noise=None, count_noise=None) -> tuple[TreeBatch, torch.Tensor]:
+        """Trees of ``z`` whose slots are drawn among the valid branches only, and which of them are still invalid.
+
+        Every slot is decoded; a branch that would be inside out, a stub, below
+        the ground (``ground_``) or not finite is never chosen (nor its
+        subtree), and the count is filled from the next best slots, so the
+        trees are valid (:func:`treegen.metrics.tree_validity`) unless their
+        root is not: those are flagged ``(B,) bool`` (:meth:`sample` draws them again).
+        """
+        from ..metrics.validity import branch_measures, faults_of
+
+        full = self.decode(z, self.mask_.expand(z.shape[0], -1))
+        measures = branch_measures(full)
+        ground = float(self.ground_)
+        excluded = ~full.mask
+        for _ in range(4):  # a tree with fewer branches is smaller: its stubs and ground are checked again
+            mask = self.presence_mask(z, score_noise, count_noise, exclude=excluded)
+            bad = torch.zeros_like(mask)
+            for flags in faults_of(measures, mask, ground=ground).values():
+                bad |= flags
+            if not bool(bad.any()):
+                break
+            excluded = excluded | bad
+        points = full.points * mask[:, :, None, None, None].to(full.dtype)
+        return TreeBatch(points, full.parent, full.s, mask, validate=False), bad.any(1)
+
+    def presence_mask(self, z: torch.Tensor, score_noise=None, count_noise=None, exclude=None) -> torch.Tensor:
+        """Slots ``(B, N) bool`` of PCA coordinates ``z (B, k)``: the ``count`` best-scoring slots, closed under parents.
+
+        A slot's score is ``presence_mean_ + z @ presence_coef_ (+ score_noise)``
+        capped by its parent's, the count ``count_coef_ @ (1, z) (+ count_noise)``
+        rounded into ``count_range_``; ties go to the shallower slot, so a
+        slot is never kept without its parent. The root is always kept;
+        ``exclude`` ``(B, N) bool`` slots never are (nor their subtrees).
+        """
+        z = self._latent(z)
+        score = torch.addmm(self.presence_mean_[None], z, self.presence_coef_)
+        if score_noise is not None:
+            score = score + score_noise
+        count = torch.addmv(self.count_coef_[0].expand(z.shape[0]), z, self.count_coef_[1:])
+        if count_noise is not None:
+            count = count + count_noise
+        lo, hi = (int(v) for v in self.count_range_.tolist())
+        count = count.round().clamp(lo, min(hi, int(self.mask_.sum())))
+        parent = self.parent_
+        depth = branch_depth(parent)
+        allowed = self.mask_ if exclude is None else self.mask_ & ~exclude
+        score = torch.where(allowed, score, -math.inf)
+        score = torch.where(parent < 0, math.inf, score)
+        for d in range(1, int(depth.max()) + 1 if len(depth) else 0):  # one pass per level: capped by the parent
+            level = torch.nonzero(depth == d).flatten()
+            score[:, level] = torch.minimum(score[:, level], score[:, parent[level]])
+        by_depth = torch.argsort(depth, stable=True)
+        order = torch.argsort(score[:, by_depth], dim=1, descending=True, stable=True)
+        rank = torch.empty_like(order).scatter_(1, order, torch.arange(order.shape[1], device=order.device).expand_as(order))
+        keep = torch.empty_like(rank, dtype=torch.bool)
+        keep[:, by_depth] = rank < count[:, None]
+        return keep & (score > -math.inf)
 
     def _latent(self, z) -> torch.Tensor:
         """``z`` as a finite ``(B, k)`` tensor of the model's dtype and device, or a ValueError."""
@@ -373,13 +616,20 @@ class PCAGaussian(TreeGenerator):
         s = s.mul_(1.0 / math.sqrt(self._fitted_lambda_p)).clamp_(0.0, 1.0).masked_fill_(self.parent_ < 0, 0.0)
         return t_u, t_v, s, mask.contiguous()
 
-    def _decode_block(self, z: torch.Tensor) -> TreeBatch:
+    def _decode_block(self, z: torch.Tensor, keep: torch.Tensor | None = None) -> TreeBatch:
         t_u, t_v, s, mask = self.decode_fields(z)
+        if keep is not None:
+            mask = mask & keep
         parent = self.parent_.expand(*mask.shape).contiguous()
         return TreeBatch.from_tangent(t_u, t_v, parent, s, mask)
 
-    def decode(self, z: torch.Tensor) -> TreeBatch:
+    def decode(self, z: torch.Tensor, mask: torch.Tensor | None = None) -> TreeBatch:
         """Trees of PCA coordinates ``z (B, k)``: decoded, inverted and placed.
+
+        ``mask``: ``(B, N) bool`` slots to keep (e.g. :meth:`sample_presence`);
+        default: with ``presence="sampled"`` :meth:`presence_mask` of ``z``
+        (no residual drawn), else the union mask. Slots whose fields fall below
+        ``min_branch_fraction`` are dropped in either case.
 
         The same as ``features_to_trees(decode_features(z))`` (to rounding).
         Without autograd it runs :func:`treegen.stats.decoding.decode_trees`,
@@ -388,17 +638,24 @@ class PCAGaussian(TreeGenerator):
         decodes all fields and inverts them in blocks of trees.
         """
         z = self._latent(z)
+        if mask is None and self.presence == "sampled":
+            return self._decode_valid(z)[0]
+        if mask is not None:
+            mask = torch.as_tensor(mask, device=z.device)
+            if mask.shape != (z.shape[0], self.parent_.shape[0]) or mask.dtype != torch.bool:
+                raise ValueError(f"mask must be ({z.shape[0]}, {self.parent_.shape[0]}) bool, got "
+                                 f"{tuple(mask.shape)} of {mask.dtype}")
         needs_grad = torch.is_grad_enabled() and any(t.requires_grad for t in (z, self.mean_, self.components_))
         if not needs_grad:
             prune = self._prune if float(self.min_branch_fraction) > 0 else None
             with torch.no_grad():
-                return decode_trees(z, self.mean_, self.components_, self.layout_, self._fitted_lambda_p, prune)
+                return decode_trees(z, self.mean_, self.components_, self.layout_, self._fitted_lambda_p, prune, mask)
         B = z.shape[0]
         D = self.mean_.shape[0]
         block = max(1, _DECODE_ELEMENTS // D)
-        if B <= block:
-            return self._decode_block(z)
-        return TreeBatch.cat([self._decode_block(z[start : start + block]) for start in range(0, B, block)])
+        blocks = [(z[i : i + block], None if mask is None else mask[i : i + block]) for i in range(0, B, block)]
+        out = [self._decode_block(zb, mb) for zb, mb in blocks]
+        return out[0] if len(out) == 1 else TreeBatch.cat(out)
 
     def mean_tree(self) -> TreeBatch:
         """The mean tree (``z = 0``): a ``TreeBatch`` of one tree."""
@@ -426,6 +683,19 @@ class PCAGaussian(TreeGenerator):
         # none: the receiving model's lambda_p is taken (as it was then), so give it the fit's.
         if "lambda_p_" not in arrays and "lambda_p" in params:
             arrays["lambda_p_"] = np.array(float(params["lambda_p"]), dtype=np.float64)
+        # Files before version 3 hold the paper's model: every slot of the union mask in every sample.
+        if "presence_mean_" not in arrays and "mask_" in arrays and "components_" in arrays and "n_samples_" in arrays:
+            mask, comp = np.asarray(arrays["mask_"]), np.asarray(arrays["components_"])
+            k, N, n, dt = comp.shape[0], mask.shape[0], max(int(arrays["n_samples_"]), 1), comp.dtype
+            arrays["presence_mean_"] = mask.astype(dt)
+            arrays["presence_coef_"] = np.zeros((k, N), dt)
+            arrays["presence_residual_"] = np.zeros((n, N), dt)
+            arrays["count_coef_"] = np.concatenate([[mask.sum()], np.zeros(k)]).astype(dt)
+            arrays["count_residual_"] = np.zeros(n, dt)
+            arrays["count_range_"] = np.array([mask.sum(), mask.sum()], dtype=np.int64)
+            params.setdefault("presence", "continuous")
+        if "ground_" not in arrays:
+            arrays["ground_"] = np.array(np.inf, dtype=np.float64)  # not learned then: no bound
 
     def __setstate__(self, state: dict) -> None:
         # a whole module pickled by a version before lambda_p_ (torch.save(model)) stays fitted
@@ -439,10 +709,14 @@ class PCAGaussian(TreeGenerator):
         kinds = {
             "mean_": "f", "components_": "f", "explained_variance_": "f", "explained_variance_ratio_": "f",
             "slot_energy_": "f", "parent_": "i", "grid_": "i", "n_samples_": "i", "mask_": "b",
+            "presence_mean_": "f", "presence_coef_": "f", "presence_residual_": "f", "count_coef_": "f",
+            "count_residual_": "f", "count_range_": "i",
         }
         ndims = {
             "mean_": 1, "components_": 2, "explained_variance_": 1, "explained_variance_ratio_": 1,
             "slot_energy_": 1, "parent_": 1, "grid_": 1, "n_samples_": 0, "mask_": 1,
+            "presence_mean_": 1, "presence_coef_": 2, "presence_residual_": 2, "count_coef_": 1,
+            "count_residual_": 1, "count_range_": 1,
         }
         for key, kind in kinds.items():
             a = arrays[key]
@@ -460,6 +734,9 @@ class PCAGaussian(TreeGenerator):
         lp = arrays["lambda_p_"]
         if lp.dtype.kind != "f" or lp.shape != () or not (np.isfinite(lp) and lp > 0):
             raise ValueError(f"lambda_p_ must be a floating-point scalar > 0, got {lp!r}")
+        ground = arrays["ground_"]
+        if ground.dtype.kind != "f" or ground.shape != () or not ground > 0:
+            raise ValueError(f"ground_ must be a floating-point scalar > 0, got {ground!r}")
         if int(arrays["n_samples_"]) < 2:
             raise ValueError(f"n_samples_ must be at least 2 (a fitted model), got {int(arrays['n_samples_'])}")
         if arrays["grid_"].shape != (2,) or (arrays["grid_"] < 3).any():
@@ -468,9 +745,12 @@ class PCAGaussian(TreeGenerator):
         N = arrays["parent_"].shape[0]
         D = feature_dim(N, H, W)
         k = arrays["components_"].shape[0]
+        m = int(arrays["n_samples_"])
         expected = {
             "mean_": (D,), "components_": (k, D), "explained_variance_": (k,), "explained_variance_ratio_": (k,),
-            "slot_energy_": (N,), "parent_": (N,), "mask_": (N,),
+            "slot_energy_": (N,), "parent_": (N,), "mask_": (N,), "presence_mean_": (N,),
+            "presence_coef_": (k, N), "presence_residual_": (m, N), "count_coef_": (k + 1,),
+            "count_residual_": (m,), "count_range_": (2,),
         }
         for key, shape in expected.items():
             if arrays[key].shape != shape:
@@ -498,3 +778,6 @@ class PCAGaussian(TreeGenerator):
             raise ValueError("mask_ must have exactly one real root slot")
         if (mask & (parent >= 0) & ~mask[parent.clip(min=0)]).any():
             raise ValueError("mask_ has a real slot under a null parent")
+        lo, hi = (int(v) for v in arrays["count_range_"])
+        if not 1 <= lo <= hi:
+            raise ValueError(f"count_range_ must be (low, high) branch counts with 1 <= low <= high, got {[lo, hi]}")

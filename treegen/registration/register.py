@@ -205,7 +205,12 @@ def matching_energy(t1: Tree, t2: Tree, pairs: np.ndarray, branch_cost: torch.Te
 
 
 def layout_energy(layout: TreeBatch, w: Weights) -> tuple[torch.Tensor, dict]:
-    """Energy between the two trees of a common layout ``(2, N, H, W, 3)``, and its terms."""
+    """Energy between the two trees of a common layout ``(2, N, H, W, 3)``, and its terms.
+
+    The terms: ``shape`` and ``bifurcation`` (which sum to the energy), and
+    ``target_only``, the part of ``shape`` on the target's branches that the
+    source has no counterpart for.
+    """
     q = srnf(layout.points) * layout.mask[:, :, None, None, None].to(layout.dtype)
     H, W = layout.grid_size
     cell = (1.0 / (H - 1)) * (2.0 * math.pi / W)
@@ -213,7 +218,9 @@ def layout_energy(layout: TreeBatch, w: Weights) -> tuple[torch.Tensor, dict]:
     shape = w.lambda_m * cell * (q[0] - q[1]).square().sum((1, 2, 3))
     nonroot = (layout.parent[0] >= 0).to(layout.dtype)
     bif = w.lambda_p * (layout.s[0] - layout.s[1]).square() * nonroot
-    terms = {"shape": float((lam * shape).sum()), "bifurcation": float((lam * bif).sum())}
+    target_only = (layout.mask[0] & ~layout.mask[1]).to(layout.dtype)
+    terms = {"shape": float((lam * shape).sum()), "bifurcation": float((lam * bif).sum()),
+             "target_only": float((lam * shape * target_only).sum())}
     return (lam * (shape + bif)).sum(), terms
 
 

@@ -86,6 +86,7 @@ def decode_trees(
     layout: Layout,
     lambda_p: float,
     prune: Callable[[torch.Tensor], torch.Tensor] | None = None,
+    mask: torch.Tensor | None = None,
 ) -> TreeBatch:
     """Trees of PCA coordinates: ``decode(mean + z @ components)``, inverted and placed (no autograd).
 
@@ -97,6 +98,8 @@ def decode_trees(
         lambda_p: the weight of ``s`` in the features.
         prune: maps the slots' tangent norm^2 ``(B, N)`` to the sample masks
             ``(B, N) bool``; ``None`` keeps the union mask.
+        mask: ``(B, N) bool`` slots each tree has (within the union mask; and
+            within ``prune``'s where both are given); only these are decoded.
 
     Returns:
         ``TreeBatch (B, N, H, W, 3)``: the same trees as inverting the decoded
@@ -163,12 +166,15 @@ def decode_trees(
                 axis = axis + shift.t()[:, :, None]
             axes[b0:b1, run] = axis.view(3, b1 - b0, c, H).permute(1, 2, 3, 0)
             spectrum_to_surface(spec, out=points[b0:b1, run])
-    mask = layout.mask.to(dev).expand(B, N) if prune is None else prune(energy)
-    null = ~layout.mask.to(dev)
+    union = layout.mask.to(dev)
+    keep = union.expand(B, N) if prune is None else prune(energy)
+    if mask is not None:
+        keep = keep & mask.to(dev)
+    null = ~union
     if bool(null.any()):
         points[:, null] = 0  # slots never decoded
-    if prune is not None:
-        dropped = ~mask & layout.mask.to(dev)
-        if bool(dropped.any()):
-            points[dropped] = 0
+    dropped = ~keep & union
+    if (prune is not None or mask is not None) and bool(dropped.any()):
+        points[dropped] = 0
+    mask = keep
     return TreeBatch(points, parent.expand(B, N).contiguous(), s, mask.contiguous(), validate=False)
