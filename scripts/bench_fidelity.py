@@ -72,7 +72,8 @@ def _in_model_layout(model, mean, trees, options: dict):
 
     H, W = model.layout_.grid
     N = model.parent_.shape[0]
-    s = features_to_tangent(model.mean_[None], N, H, W, model._fitted_lambda_p)[2][0].clamp(0, 1)
+    mean = model.decode_features(model.mean_.new_zeros(1, model.n_components_))  # tangent features of z = 0
+    s = features_to_tangent(mean, N, H, W, model._fitted_lambda_p)[2][0].clamp(0, 1)
     lay = project(mean, _register_onto(mean, trees, options), model.parent_, s)
     return lay.trees, lay.coverage
 
@@ -117,7 +118,7 @@ def _count_invalid(model, n: int, seed: int, block: int = 1000) -> int:
 
 def _row(name, species, n, slots, coverage, ks, sets, invalid, invalid_default, seconds):
     cov = "-" if coverage is None else f"{100 * float(coverage.mean()):.1f}"
-    ks_text = "".join(f"{v:>8.3f}" for v in ks.values())
+    ks_text = "".join(f"{v:>9.3f}" for v in ks.values())
     sets_text = "".join(f"{sets[k]:>8.3f}" for k in ("mmd", "cov", "1nna")) if sets else f"{'-':>8}" * 3
     inv = lambda v: "-" if v is None else str(v)  # noqa: E731
     print(f"{species:<10}{n:>4} {name:<9}{slots:>6}{cov:>7}{ks_text}{sets_text}{inv(invalid):>9}{inv(invalid_default):>9}"
@@ -129,7 +130,7 @@ def _header():
 
     short = {"branches": "n_br", "depth": "depth", "height": "height", "crown_width": "width",
              "total_length": "length", "mean_radius": "radius"}
-    ks = "".join(f"{'KS ' + short[k]:>8}" for k in TREE_STATISTICS)
+    ks = "".join(f"{'KS ' + short[k]:>9}" for k in TREE_STATISTICS)
     print(f"{'species':<10}{'n':>4} {'row':<9}{'slots':>6}{'cov%':>7}{ks}{'MMD':>8}{'COV':>8}{'1-NNA':>8}"
           f"{'invalid':>9}{'inv.def':>9}{'seconds':>8}", flush=True)
 

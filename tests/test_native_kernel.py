@@ -79,7 +79,7 @@ def _decode(on: bool, *args, **kwargs):
     assert not fallbacks, fallbacks
     real = int(args[3].mask.sum())
     assert sum(t * c for t, c in calls) == (args[0].shape[0] * real if on else 0)
-    return trees
+    return trees  # (trees, measures) with with_measures
 
 
 def _random_model(parent, grid, k, seed, mask=None):
@@ -120,6 +120,35 @@ def test_native_trees_equal_the_torch_path_with_placement_pruning_and_slots_out_
     torch.testing.assert_close(energies[0], energies[1], rtol=2e-6, atol=0)
     assert bool((energies[0][:, :8] > 0).all())
     assert {p.name.split("_")[2] for p in native.glob("*.so")} >= {f"{grid[0]}x{grid[1]}"}
+
+
+@pytest.mark.parametrize("grid", [(8, 32), (5, 12), (3, 5), (4, 64)])
+def test_native_sizes_and_measures_equal_the_torch_path_and_the_validity_metric(native, grid):
+    """Branches rescaled to given tangent norms, and what validity is judged on, taken in the kernel."""
+    from treegen.metrics.validity import branch_measures
+
+    parent = [-1, 0, 1, 0, 0, 3, 4, 0, 7]
+    mean, components, layout = _random_model(parent, grid, k=5, seed=3 + sum(grid))
+    z = torch.randn(150, 5, generator=torch.Generator().manual_seed(2))
+    sizes = 0.3 * torch.randn(150, len(parent), generator=torch.Generator().manual_seed(3))
+    got, m_got = _decode(True, z, mean, components, layout, 1.0, sizes=sizes, with_measures=True)
+    want, m_want = _decode(False, z, mean, components, layout, 1.0, sizes=sizes, with_measures=True)
+    scale = float(want.points.abs().max())
+    torch.testing.assert_close(got.points, want.points, rtol=0, atol=4e-6 * scale)
+    # the inverse of each branch's decoded fields rescaled to the tangent norm it was given (float64 feature path)
+    from treegen.models.pca_gaussian import _from_sizes
+    from treegen.stats.pca import _features_to_trees
+
+    H, W = grid
+    x = torch.cat([torch.addmm(mean[None].double(), z.double(), components.double()), sizes.double()], 1)
+    ref_trees = _features_to_trees(_from_sizes(x, len(parent), H, W), layout, 1.0, layout.mask)
+    torch.testing.assert_close(want.points.double(), ref_trees.points, rtol=0, atol=4e-6 * scale)
+    ref = branch_measures(want)  # float64, from the surfaces
+    for key, tol in (("volume", 1e-4), ("low", 1e-5), ("reach", 1e-5), ("length", 1e-5)):
+        size = float(ref[key].abs().max())
+        for m in (m_got, m_want):
+            torch.testing.assert_close(m[key].double(), ref[key], rtol=0, atol=tol * size, msg=key)
+    assert bool(m_got["finite"].all()) and not bool(m_got["gap"].any())
 
 
 def test_a_mean_that_is_not_contiguous_is_decoded_as_well(native):

@@ -379,7 +379,7 @@ def test_state_dict_loads_into_a_fresh_or_differently_fitted_model(model, trees)
     assert other.n_components_ == model.n_components_
     torch.testing.assert_close(other.encode(trees[:3]), model.encode(trees[:3]))
     # as a submodule of a user's network, through the usual checkpoint round trip
-    net, copy = torch.nn.ModuleDict({"gen": model}), torch.nn.ModuleDict({"gen": PCAGaussian()})
+    net, copy = torch.nn.ModuleDict({"gen": model}), torch.nn.ModuleDict({"gen": PCAGaussian(presence="continuous")})
     copy.load_state_dict(net.state_dict())
     assert torch.equal(copy["gen"].mean_, model.mean_)
 
@@ -387,18 +387,21 @@ def test_state_dict_loads_into_a_fresh_or_differently_fitted_model(model, trees)
 def test_state_dict_with_a_bad_state_is_refused_and_changes_nothing(model, trees):
     state = dict(model.state_dict())
     state["components_"] = 2 * state["components_"]
-    target = PCAGaussian(n_components=0.95)
+    target = PCAGaussian(n_components=0.95, presence="continuous")
     with pytest.raises(RuntimeError, match=r"PCAGaussian state: .*orthonormal"):
         target.load_state_dict(state)
     assert not target.is_fitted
     # part of another model's state: refused, and the fitted model keeps its own
-    fitted = PCAGaussian(n_components=2).fit(trees)
+    fitted = PCAGaussian(n_components=2, presence="continuous").fit(trees)
     before = {k: v.clone() for k, v in fitted.state_dict().items()}
     part = dict(model.state_dict())
     del part["n_samples_"]
     with pytest.raises(RuntimeError, match=r"only part of a learned state, missing \['n_samples_'\]"):
         fitted.load_state_dict(part)
     assert all(torch.equal(fitted.state_dict()[k], v) for k, v in before.items())
+    # the paper's model's state into a model of sampled presence: another space, named
+    with pytest.raises(RuntimeError, match=r"a presence='continuous' model's state; this model's presence is 'sampled'"):
+        PCAGaussian().load_state_dict(model.state_dict())
 
 
 def test_lambda_p_of_the_fit_is_learned_state(trees, tmp_path):

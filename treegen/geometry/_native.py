@@ -34,7 +34,8 @@ _libraries: dict[tuple[int, int], ctypes.CDLL | None] = {}
 _building = threading.Lock()
 
 _P, _I = ctypes.c_void_p, ctypes.c_int64
-_ARGTYPES = [_P, _P, _P, _P, _P, _I, _I, _I, _I, _P, _P, _P, _P, _P, ctypes.c_float, _I, _P, _I, _I, _P, _I, _I, _P, _P, _P, _I, ctypes.c_int]
+_ARGTYPES = [_P, _P, _P, _P, _P, _I, _I, _I, _I, _P, _P, _P, _P, _P, ctypes.c_float, _I, _P, _I, _I, _P, _I, _I, _P, _P, _P, _I,
+             _P, _P, ctypes.c_int]
 
 
 def cache_dir() -> Path:
@@ -210,7 +211,8 @@ def native_ring_inverse(
     u-edges, then the rings); ``row_energy (2H-1,)`` or ``None``: the
     weight of each row's ``sum |t|^2`` in the tangent energy.
 
-    Returns a function ``invert(t_u, t_v, mean_u, mean_v, slots, points, axes, trees, shift, energy)``:
+    Returns a function ``invert(t_u, t_v, mean_u, mean_v, slots, points, axes, trees, shift, energy,
+    target=None, measures=None)``:
 
     - ``t_u (T, c, H-1, W, 3)`` and ``t_v (T, c, H, W, 3)``, contiguous, plus
       ``mean_u (c, H-1, W, 3)`` and ``mean_v (c, H, W, 3)``: the tangent
@@ -218,7 +220,11 @@ def native_ring_inverse(
     - ``points (B, N, H, W, 3)`` and ``axes (B, N, H, 3)``, contiguous: the
       surfaces and ring centroids, written at trees ``trees`` (a slice of ``T``);
     - ``shift (T, c, 3)`` or ``None``: where each branch moves;
-    - ``energy (B, N)``, given with ``row_energy``: each branch's tangent energy.
+    - ``energy (B, N)``, given with ``row_energy``: each branch's tangent energy;
+    - ``target (T, c)`` or ``None`` (needs ``row_energy``): each branch rescaled to that
+      tangent energy (``energy`` then holds it);
+    - ``measures (B, N, 3)`` or ``None``: each branch's signed volume, lowest ``z`` and
+      largest distance from the origin (:func:`treegen.metrics.validity.branch_measures`).
     """
     from .. import runtime
 
@@ -236,24 +242,28 @@ def native_ring_inverse(
         if x is not None and x.shape != (2 * H - 1,):
             raise ValueError(f"{name} must have shape ({2 * H - 1},) for a {H} x {W} grid, got {tuple(x.shape)}")
 
-    def run(t_u, t_v, mean_u, mean_v, slots, points, axes, trees, shift, energy, n_threads) -> None:
+    def run(t_u, t_v, mean_u, mean_v, slots, points, axes, trees, shift, energy, target, measures, n_threads) -> None:
         N = points.shape[1]
         status = lib.treegen_ring_invert(
             t_u.data_ptr(), t_v.data_ptr(), mean_u.data_ptr(), mean_v.data_ptr(), alpha.data_ptr(), t_u.shape[0], t_u.shape[1], t_u.stride(0),
             t_v.stride(0), *mats, float(m["u00"]), slots.start,
             points[trees].data_ptr(), N * H * W * 3, H * W * 3, axes[trees].data_ptr(), N * H * 3, H * 3,
             None if shift is None else shift.data_ptr(), None if weight is None else weight.data_ptr(),
-            None if energy is None else energy[trees].data_ptr(), N, n_threads,
+            None if energy is None else energy[trees].data_ptr(), N,
+            None if target is None else target.data_ptr(), None if measures is None else measures[trees].data_ptr(),
+            n_threads,
         )  # fmt: skip
         if status != 0:
             raise MemoryError("treegen: the native sampling kernel could not allocate its scratch memory")
 
-    def invert(t_u, t_v, mean_u, mean_v, slots: slice, points, axes, trees: slice, shift, energy) -> None:
-        _check_operands(H, W, t_u, t_v, mean_u, mean_v, slots, points, axes, trees, shift, weight is not None, energy)
+    def invert(t_u, t_v, mean_u, mean_v, slots: slice, points, axes, trees: slice, shift, energy, target=None,
+               measures=None) -> None:
+        _check_operands(H, W, t_u, t_v, mean_u, mean_v, slots, points, axes, trees, shift, weight is not None, energy,
+                        target, measures)
         n_threads = torch.get_num_threads()
         T = t_u.shape[0]
         if (openmp and not _forked) or n_threads == 1 or T < 2:
-            run(t_u, t_v, mean_u, mean_v, slots, points, axes, trees, shift, energy, n_threads)
+            run(t_u, t_v, mean_u, mean_v, slots, points, axes, trees, shift, energy, target, measures, n_threads)
             return
         # built without OpenMP, or in a forked child (whose copy of OpenMP's threads is gone):
         # the trees in parts on threads of our own (ctypes releases the GIL)
@@ -263,7 +273,8 @@ def native_ring_inverse(
         def part(a, b):
             sub = slice(trees.start + a, trees.start + b)
             shift_ab = None if shift is None else shift[a:b]
-            run(t_u[a:b], t_v[a:b], mean_u, mean_v, slots, points, axes, sub, shift_ab, energy, 1)
+            target_ab = None if target is None else target[a:b]
+            run(t_u[a:b], t_v[a:b], mean_u, mean_v, slots, points, axes, sub, shift_ab, energy, target_ab, measures, 1)
 
         futures = [_pool(n_threads).submit(part, a, b) for a, b in parts[1:]]
         part(*parts[0])
@@ -300,7 +311,8 @@ def _after_fork_in_child() -> None:
 os.register_at_fork(after_in_child=_after_fork_in_child)
 
 
-def _check_operands(H, W, t_u, t_v, mean_u, mean_v, slots, points, axes, trees, shift, with_energy, energy) -> None:
+def _check_operands(H, W, t_u, t_v, mean_u, mean_v, slots, points, axes, trees, shift, with_energy, energy,
+                    target=None, measures=None) -> None:
     """The kernel writes through raw pointers: refuse any operand of another shape, dtype or layout."""
     T, c = t_u.shape[:2] if t_u.dim() == 5 else (0, 0)
     B, N = points.shape[:2]
@@ -313,15 +325,19 @@ def _check_operands(H, W, t_u, t_v, mean_u, mean_v, slots, points, axes, trees, 
         "axes": (axes, (B, N, H, 3)),
         "shift": (shift, (T, c, 3)),
         "energy": (energy, (B, N)),
+        "target": (target, (T, c)),
+        "measures": (measures, (B, N, 3)),
     }
     for name, (x, shape) in want.items():
-        if x is None and name in ("shift", "energy"):
+        if x is None and name in ("shift", "energy", "target", "measures"):
             continue
         if x is None or tuple(x.shape) != shape or x.dtype != torch.float32 or x.device.type != "cpu" or not x.is_contiguous():
             got = "None" if x is None else f"{tuple(x.shape)} {x.dtype} on {x.device}{'' if x.is_contiguous() else ' (not contiguous)'}"
             raise ValueError(f"{name} must be a contiguous {shape} torch.float32 CPU tensor, got {got}")
     if with_energy != (energy is not None):
         raise ValueError("energy must be given exactly when the kernel was made with row_energy")
+    if target is not None and not with_energy:
+        raise ValueError("target needs a kernel made with row_energy (the branches' energies are what it rescales)")
     if slots.start is None or not (0 <= slots.start and slots.stop == slots.start + c <= N and slots.step in (None, 1)):
         raise ValueError(f"slots must be a slice of {c} slots within 0 .. {N}, got {slots}")
     if trees.start is None or not (0 <= trees.start and trees.stop == trees.start + T <= B and trees.step in (None, 1)):

@@ -6,7 +6,9 @@
  * equations, transforms it around the rings, solves one tridiagonal system
  * per frequency along u, moves the branch into place, transforms back and
  * writes the surface (GH, GW, 3), its ring centroids (GH, 3) and, optionally,
- * its tangent energy. It is the arithmetic of tangent_ring_rhs +
+ * its tangent energy, a rescaling of the branch to a given tangent energy, and
+ * what validity is judged on (signed volume, lowest height, largest distance
+ * from the origin: see treegen/metrics/validity.py). It is the arithmetic of tangent_ring_rhs +
  * rhs_spectrum + translate_spectrum + spectrum_to_surface, with the dense
  * per-frequency inverses replaced by their LU factors.
  */
@@ -133,7 +135,72 @@ typedef struct {
     const float *shift, *weight;
     float *energy;
     int64_t se_tree;
+    const float *target; /* per branch of the call: the tangent energy to rescale it to, or NULL */
+    float *measures;     /* per (tree, slot): volume, lowest z, largest |p|; or NULL */
 } operands;
+
+/* 6 x (mean z) x (z part of the vector area) of the triangles (i, j, k), lane by lane. */
+static inline vf tri(vf xi, vf yi, vf zi, vf xj, vf yj, vf zj, vf xk, vf yk, vf zk) {
+    return (zi + zj + zk) * ((xj - xi) * (yk - yi) - (yj - yi) * (xk - xi));
+}
+
+static inline float lanes_sum(vf v) {
+    double s = 0.0;
+    for (int l = 0; l < VL; ++l) s += v[l];
+    return (float)s;
+}
+
+/* The signed volume of the branch's closed tube (as treegen.io.mesh meshes it), its lowest z and largest
+ * distance from the origin, from its surface f (GH rows of x, y, z planes of WP floats) and ring centroids ax. */
+static void measure(const float *restrict f, const float *restrict ax, float *restrict out) {
+    float c[3] = {0.f, 0.f, 0.f};
+    for (int h = 0; h < GH; ++h)
+        for (int k = 0; k < 3; ++k) c[k] += ax[h * 3 + k] / GH;
+    float pl[GH][3][WP + VL] __attribute__((aligned(64))); /* planes about the centre, the ring's first point again at GW */
+    for (int h = 0; h < GH; ++h)
+        for (int k = 0; k < 3; ++k) {
+            const float *src = f + (h * 3 + k) * WP;
+            for (int w = 0; w < GW; ++w) pl[h][k][w] = src[w] - c[k];
+            for (int w = GW; w < WP + VL; ++w) pl[h][k][w] = w == GW ? pl[h][k][0] : 0.f;
+        }
+    vf zero = splat(0.f), acc = zero, low = splat(INFINITY), far = zero;
+    for (int v = 0; v < NV; ++v) {
+        int j = v * VL;
+        vf live = zero; /* 1 on the ring's points, 0 on the padding */
+        for (int l = 0; l < VL; ++l) live[l] = j + l < GW ? 1.f : 0.f;
+        for (int h = 0; h < GH; ++h) {
+            vf x = ld(pl[h][0] + j), y = ld(pl[h][1] + j), z = ld(pl[h][2] + j);
+            vf zc = z + c[2], r2 = (x + c[0]) * (x + c[0]) + (y + c[1]) * (y + c[1]) + zc * zc;
+            for (int l = 0; l < VL; ++l)
+                if (j + l < GW) {
+                    low[l] = zc[l] < low[l] ? zc[l] : low[l];
+                    far[l] = r2[l] > far[l] ? r2[l] : far[l];
+                }
+            if (h == GH - 1) break;
+            vf ax_ = x, ay = y, az = z;
+            vf bx = ld(pl[h + 1][0] + j), by = ld(pl[h + 1][1] + j), bz = ld(pl[h + 1][2] + j);
+            vf cx = ld(pl[h + 1][0] + j + 1), cy = ld(pl[h + 1][1] + j + 1), cz = ld(pl[h + 1][2] + j + 1);
+            vf dx = ld(pl[h][0] + j + 1), dy = ld(pl[h][1] + j + 1), dz = ld(pl[h][2] + j + 1);
+            acc += live * (tri(ax_, ay, az, bx, by, bz, cx, cy, cz) + tri(ax_, ay, az, cx, cy, cz, dx, dy, dz));
+        }
+        for (int e = 0; e < 2; ++e) { /* the caps: fans about the end rings' centroids */
+            int h = e ? GH - 1 : 0;
+            vf ox = splat(ax[h * 3] - c[0]), oy = splat(ax[h * 3 + 1] - c[1]), oz = splat(ax[h * 3 + 2] - c[2]);
+            vf rx = ld(pl[h][0] + j), ry = ld(pl[h][1] + j), rz = ld(pl[h][2] + j);
+            vf nx = ld(pl[h][0] + j + 1), ny = ld(pl[h][1] + j + 1), nz = ld(pl[h][2] + j + 1);
+            vf fan = e ? tri(ox, oy, oz, nx, ny, nz, rx, ry, rz) : tri(ox, oy, oz, rx, ry, rz, nx, ny, nz);
+            acc += live * fan;
+        }
+    }
+    float m_low = INFINITY, m_far = 0.f;
+    for (int l = 0; l < VL; ++l) {
+        m_low = low[l] < m_low ? low[l] : m_low;
+        m_far = far[l] > m_far ? far[l] : m_far;
+    }
+    out[0] = lanes_sum(acc) / 6.f;
+    out[1] = m_low;
+    out[2] = sqrtf(m_far);
+}
 
 /* Floats of one thread's scratch: d (R*3, DW), then rhs, spec, f (GH*3, WP) each; zeroed, so the padding is 0. */
 #define SCRATCH (((size_t)R * 3 * DW + (size_t)3 * GH * 3 * WP + 15) / 16 * 16)
@@ -147,6 +214,11 @@ static void invert_branches(const operands *o, int64_t begin, int64_t end, float
         const float *t_v = o->t_v + tree * o->sv_tree + local * GH * GW * 3;
         const float *mean_u = o->mean_u + local * (GH - 1) * GW * 3, *mean_v = o->mean_v + local * GH * GW * 3;
         float e = square_rows(t_u, t_v, mean_u, mean_v, o->alpha, o->weight, d);
+        float scale = 1.f; /* t -> a t squares to a^2 F, and the solve is linear in F */
+        if (o->target) {
+            scale = o->target[i] / (e > 1e-30f ? e : 1e-30f);
+            e = o->target[i];
+        }
         if (o->weight) o->energy[tree * o->se_tree + slot] = e;
         /* rhs_(h,c)(j) = b_h(j-1) - b_h(j) + a_(h-1)(j) - a_h(j) */
         for (int h = 0; h < GH; ++h)
@@ -158,7 +230,7 @@ static void invert_branches(const operands *o, int64_t begin, int64_t end, float
                     vf acc = ld(b + j) - ld(b + j + 1);
                     if (h >= 1) acc += ld(d + ((h - 1) * 3 + c) * DW + j + 1);
                     if (h <= GH - 2) acc -= ld(d + (h * 3 + c) * DW + j + 1);
-                    st(out + j, acc);
+                    st(out + j, acc * splat(scale));
                 }
             }
         product(rhs, o->fwd, spec, GH * 3, GW);
@@ -190,6 +262,7 @@ static void invert_branches(const operands *o, int64_t begin, int64_t end, float
                 ax[h * 3 + c] = x0[0] * o->u00;
             }
         product(spec, o->back, f, GH * 3, GW);
+        if (o->measures) measure(f, ax, o->measures + (tree * o->se_tree + slot) * 3);
         float *out = o->points + tree * o->sp_tree + slot * o->sp_slot;
         for (int h = 0; h < GH; ++h) {
             const float *fx = f + (h * 3) * WP, *fy = fx + WP, *fz = fy + WP;
@@ -223,18 +296,21 @@ int treegen_ring_openmp(void) {
  * lower, pivot_inv, upper (GH, WP): LU factors of every frequency's system along u.
  * Output slot of local slot l: first_slot + l; points (t, slot) at points + t * sp_tree + slot * sp_slot,
  * axes at axes + t * sa_tree + slot * sa_slot, energy at energy[t * se_tree + slot] (when weight).
- * shift (n_trees, n_slots, 3) or NULL. Returns 0, or -1 where scratch memory could not be had. */
+ * shift (n_trees, n_slots, 3) or NULL. target (n_trees, n_slots) or NULL: each branch rescaled to that tangent
+ * energy (needs weight; energy then holds the target). measures (trees, se_tree, 3) or NULL: each output branch's
+ * signed volume, lowest z and largest distance from the origin, at measures + (t * se_tree + slot) * 3.
+ * Returns 0, or -1 where scratch memory could not be had. */
 int treegen_ring_invert(const float *t_u, const float *t_v, const float *mean_u, const float *mean_v,
                         const float *alpha, int64_t n_trees, int64_t n_slots, int64_t su_tree, int64_t sv_tree,
                         const float *fwd, const float *back, const float *lower,
                         const float *pivot_inv, const float *upper, float u00, int64_t first_slot,
                         float *points, int64_t sp_tree, int64_t sp_slot, float *axes, int64_t sa_tree,
                         int64_t sa_slot, const float *shift, const float *weight, float *energy, int64_t se_tree,
-                        int n_threads) {
+                        const float *target, float *measures, int n_threads) {
     operands o = {t_u, t_v, mean_u, mean_v, alpha, n_slots, su_tree, sv_tree,
                   fwd, back, lower, pivot_inv, upper, u00,
                   first_slot, points, sp_tree, sp_slot, axes, sa_tree, sa_slot,
-                  shift, weight, energy, se_tree};
+                  shift, weight, energy, se_tree, target, measures};
     int64_t n = n_trees * n_slots;
 #ifndef _OPENMP
     n_threads = 1;

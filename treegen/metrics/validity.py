@@ -166,33 +166,49 @@ def branch_measures(trees: TreeBatch, dtype: torch.dtype = torch.float64) -> dic
 def _measures(trees: TreeBatch) -> dict[str, torch.Tensor]:
     trees = trees.detach()
     pts, mask, parent = trees.points, trees.mask, trees.parent
-    finite = torch.isfinite(pts).flatten(2).all(2) & torch.isfinite(trees.s)
-    pts = torch.where((mask & finite)[:, :, None, None, None], pts, 0.0)  # faults of one branch do not spread
-    root = (mask & finite & (parent < 0)).to(pts.dtype)
+    out = _measures_of(pts, mask, parent, trees.s)
+    finite = torch.isfinite(out["volume"]) & torch.isfinite(out["reach"]) & torch.isfinite(trees.s)
+    if not bool(finite[mask].all()):  # a branch that is not finite: measure the others without it
+        keep = (mask & finite)[:, :, None, None, None]
+        out = _measures_of(torch.where(keep, pts, 0.0), mask & finite, parent, trees.s.nan_to_num(0.0))
+    out["finite"] = finite
+    return out
+
+
+def _measures_of(pts, mask, parent, s) -> dict[str, torch.Tensor]:
+    root = (mask & (parent < 0)).to(pts.dtype)
     base = torch.einsum("bn,bnwc->bc", root, pts[:, :, 0]) / pts.shape[3]
     rel = pts - base[:, None, None, None]
     axis = pts.mean(-2)  # (b, N, H, 3)
-    anchor = interpolate_axis(axis[torch.arange(len(parent))[:, None], parent.clamp(min=0)], trees.s.clamp(0, 1))
+    anchor = interpolate_axis(axis[torch.arange(len(parent))[:, None], parent.clamp(min=0)], s.clamp(0, 1))
     return {
-        "finite": finite,
         "volume": branch_volumes(pts),
         "length": (axis[:, :, 1:] - axis[:, :, :-1]).norm(dim=-1).sum(-1),
         "gap": torch.where(parent >= 0, (axis[:, :, 0] - anchor).norm(dim=-1), 0.0),
         "low": rel[..., 2].flatten(2).amin(2),
-        "reach": rel.norm(dim=-1).flatten(2).amax(2),
+        "reach": rel.square().sum(-1).flatten(2).amax(2).sqrt(),
     }
 
 
 def faults_of(measures: dict[str, torch.Tensor], mask: torch.Tensor, min_length: float = DEFAULT_MIN_LENGTH,
-              ground: float | None = None, attach_tol: float = _ATTACH_TOL) -> dict[str, torch.Tensor]:
-    """The ``(B, N) bool`` faults of each kind of the trees made of the ``mask`` slots, from :func:`branch_measures`."""
+              ground: float | None = None, attach_tol: float = _ATTACH_TOL,
+              margin: bool = False) -> dict[str, torch.Tensor]:
+    """The ``(B, N) bool`` faults of each kind of the trees made of the ``mask`` slots, from :func:`branch_measures`.
+
+    ``margin``: judge with room for the rounding of measures taken in float32
+    (a branch whose volume is below ``1e-7`` of its length cubed counts as
+    inside out, every threshold is tighter by ``1e-4`` of itself), so that
+    what passes here passes :func:`tree_validity` in float64.
+    """
+    tight = 1e-4 if margin else 0.0
     real = mask & measures["finite"]
     size = torch.where(real, measures["reach"], 0.0).amax(1, keepdim=True).clamp(min=torch.finfo(measures["reach"].dtype).tiny)
-    below = torch.zeros_like(mask) if ground is None else real & (measures["low"] < -ground * size)
+    below = torch.zeros_like(mask) if ground is None else real & (measures["low"] < -ground * (1 - tight) * size)
+    flat = 1e-7 * measures["length"].pow(3) if margin else 0.0
     return {
         "non_finite": mask & ~measures["finite"],
-        "inverted": real & ~(measures["volume"] > 0),
-        "stubs": real & (measures["length"] < min_length * size),
-        "detached": real & (measures["gap"] > attach_tol * size),
+        "inverted": real & ~(measures["volume"] > flat),
+        "stubs": real & (measures["length"] < min_length * (1 + tight) * size),
+        "detached": real & (measures["gap"] > attach_tol * (1 - tight) * size),
         "below_ground": below,
     }

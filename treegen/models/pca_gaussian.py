@@ -100,27 +100,101 @@ def _present_means(x: torch.Tensor, mask: torch.Tensor, N: int, H: int, W: int) 
     return out
 
 
-def _borrow_absent(x: torch.Tensor, mask: torch.Tensor, N: int, H: int, W: int) -> torch.Tensor:
+def _borrow_absent(x: torch.Tensor, mask: torch.Tensor, s: torch.Tensor, parent: torch.Tensor, N: int, H: int,
+                   W: int) -> torch.Tensor:
     """Features ``x (B, D)`` with each absent slot's fields taken from the nearest tree that has the slot.
 
     Nearest by the tangent distance with absent slots at their mean shape.
     Filling with the mean alone would give a slot that few trees have a
     fraction of its variance, and samples of it branches shrunk towards
     the mean; a donor's branch keeps the slot's spread (a nearest-neighbour
-    hot deck, as for missing data in surveys).
+    hot deck, as for missing data in surveys). The borrowed branch is
+    turned by the rotation that takes the donor's parent axis at the
+    branch's ``s`` to the tree's own (its fields rotate with it), so it
+    leaves its new parent as it left its own: a twig borrowed as it stood
+    on another stem would stick out of this one.
+
+    Args:
+        s: ``(B, N)`` the trees' bifurcation parameters; parent: ``(N,)`` the layout's parents.
     """
+    from ..structures import branch_depth
+
     filled = _fill_absent(x, mask, _present_means(x, mask, N, H, W), N, H, W).to(torch.float64)
     gram = filled @ filled.T
     sq = gram.diagonal()
     dist = sq[:, None] + sq[None, :] - 2.0 * gram  # (B, B)
     cost = torch.where(mask[None, :, :], dist[:, :, None], math.inf)  # (B, B, N): donors must have the slot
     donor = cost.argmin(1)  # (B, N)
-    donor = torch.where(mask, torch.arange(x.shape[0], device=x.device)[:, None], donor)
+    B = x.shape[0]
     out = x.clone()
-    slots = torch.arange(N, device=x.device)[None, :]
-    for block, out_block in zip(_slot_blocks(x, N, H, W), _slot_blocks(out, N, H, W)):
-        out_block.copy_(block[donor, slots])
+    t_u, t_v = _slot_blocks(x, N, H, W)
+    o_u, o_v = _slot_blocks(out, N, H, W)
+    depth = branch_depth(parent)
+    for d in range(int(depth.max()) + 1 if N else 0):  # parents are filled before their children
+        rows, slots = torch.nonzero(~mask & (depth == d)[None, :], as_tuple=True)
+        if not len(rows):
+            continue
+        dj = donor[rows, slots]
+        bu, bv = t_u[dj, slots].view(-1, H - 1, W, 3), t_v[dj, slots].view(-1, H, W, 3)
+        p = parent[slots]
+        has = p >= 0
+        if bool(has.any()):
+            rot = torch.eye(3, dtype=x.dtype, device=x.device).repeat(len(rows), 1, 1)
+            pp = p[has].clamp(min=0)
+            own = _axis_direction(o_u[rows[has], pp].view(-1, H - 1, W, 3), s[rows[has], slots[has]])
+            theirs = _axis_direction(t_u[dj[has], pp].view(-1, H - 1, W, 3), s[dj[has], slots[has]])
+            rot[has] = _rotation_between(theirs, own)
+            bu, bv = bu @ rot[:, None].transpose(-1, -2), bv @ rot[:, None].transpose(-1, -2)
+        o_u[rows, slots] = bu.reshape(len(rows), -1)
+        o_v[rows, slots] = bv.reshape(len(rows), -1)
     return out
+
+
+def _axis_direction(t_u: torch.Tensor, s: torch.Tensor) -> torch.Tensor:
+    """Unit direction ``(P, 3)`` of branches' medial axes at ``s (P,)``, from their ``t_u (P, H-1, W, 3)`` fields."""
+    ring = (s.to(t_u.dtype) * t_u.shape[1]).long().clamp(0, t_u.shape[1] - 1)
+    t = t_u[torch.arange(len(ring), device=t_u.device), ring]  # (P, W, 3)
+    step = (t * t.norm(dim=-1, keepdim=True)).mean(1)  # the squared fields' ring mean: the axis step
+    return step / step.norm(dim=-1, keepdim=True).clamp(min=torch.finfo(t.dtype).tiny)
+
+
+def _rotation_between(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """The smallest rotations ``(P, 3, 3)`` taking unit vectors ``a (P, 3)`` to ``b (P, 3)`` (identity when either is 0)."""
+    v = torch.linalg.cross(a, b)
+    c = (a * b).sum(-1)
+    zero = torch.zeros_like(c)
+    k = torch.stack([zero, -v[:, 2], v[:, 1], v[:, 2], zero, -v[:, 0], -v[:, 1], v[:, 0], zero], -1).view(-1, 3, 3)
+    eye = torch.eye(3, dtype=a.dtype, device=a.device).expand_as(k)
+    rot = eye + k + (k @ k) / (1.0 + c).clamp(min=1e-6)[:, None, None]
+    opposite = c < -1 + 1e-6  # no smallest rotation: leave it
+    degenerate = (a.norm(dim=-1) < 0.5) | (b.norm(dim=-1) < 0.5) | opposite
+    return torch.where(degenerate[:, None, None], eye, rot)
+
+
+def _with_sizes(x: torch.Tensor, N: int, H: int, W: int) -> torch.Tensor:
+    """Tangent features ``(B, D)`` -> the sized model's ``(B, D + N)``: each slot's fields over their norm, then the norms' logs.
+
+    A null slot (norm 0) keeps zero fields and gets a log size of 0; callers fill absent slots first.
+    """
+    u, v = _slot_blocks(x, N, H, W)
+    norm = (u.square().sum(-1) + v.square().sum(-1)).sqrt()  # (B, N): each slot's tangent norm
+    out = x.clone()
+    ou, ov = _slot_blocks(out, N, H, W)
+    safe = norm.clamp(min=torch.finfo(x.dtype).tiny)[..., None]
+    ou.div_(safe)
+    ov.div_(safe)
+    return torch.cat([out, torch.where(norm > 0, torch.log(norm), 0.0)], 1)
+
+
+def _from_sizes(y: torch.Tensor, N: int, H: int, W: int) -> torch.Tensor:
+    """Inverse of :func:`_with_sizes` for any ``y (B, D + N)``: each slot's fields rescaled to the norm ``exp`` of its log size."""
+    x = y[:, :-N].clone()
+    u, v = _slot_blocks(x, N, H, W)
+    norm = (u.square().sum(-1) + v.square().sum(-1)).sqrt().clamp(min=torch.finfo(y.dtype).tiny)
+    scale = (torch.exp(y[:, -N:]) / norm)[..., None]
+    u.mul_(scale)
+    v.mul_(scale)
+    return x
 
 
 def _fill_absent(x: torch.Tensor, mask: torch.Tensor, fill: torch.Tensor, N: int, H: int, W: int) -> torch.Tensor:
@@ -278,7 +352,7 @@ class PCAGaussian(TreeGenerator):
         H, W = trees.grid_size
         energy = slot_energy(x, N, H, W)  # (B, N)
         if self.presence == "sampled":
-            x = _borrow_absent(x, trees.mask, N, H, W)
+            x = _with_sizes(_borrow_absent(x, trees.mask, trees.s, trees.parent[0], N, H, W), N, H, W)
         pca = TangentPCA(self.n_components, self.lambda_p)._fit_features(x, layout_of(trees))
         ev = pca.explained_variance_
         # variance at the level of rounding the features: identical trees
@@ -355,23 +429,39 @@ class PCAGaussian(TreeGenerator):
         check_common_layout(trees, self.layout_)
         return tree_features(trees.to(self.mean_.device), self._fitted_lambda_p).to(self.mean_.dtype)
 
+    @property
+    def _sized(self) -> bool:
+        """Whether the model's space holds each slot's shape and log size apart (``presence="sampled"``)."""
+        return self.presence == "sampled"
+
+    def model_features(self, trees: TreeBatch) -> torch.Tensor:
+        """Vectors ``(B, D_model)`` of the model's space, where the Gaussian lives, of trees in its layout.
+
+        The tangent features (:meth:`features`); with ``presence="sampled"``
+        each slot's fields over their tangent norm, then the norms' logs
+        (``D_model = D + N``), and a tree's absent slots at the model's mean
+        (as the fit filled them, they move no coordinate).
+        """
+        x = self.features(trees)
+        if not self._sized:
+            return x
+        N = self.parent_.shape[0]
+        H, W = self.layout_.grid
+        mask = trees.mask.to(x.device)
+        y = _with_sizes(_fill_absent(x, mask, x.new_ones(x.shape[1]), N, H, W), N, H, W)
+        y = _fill_absent(y, mask, self.mean_, N, H, W)
+        y[:, -N:] = torch.where(mask, y[:, -N:], self.mean_[-N:])
+        return y
+
     def _as_features(self, trees) -> torch.Tensor:
         if isinstance(trees, torch.Tensor):
             self._check_fitted()
             return check_feature_matrix(trees, self.mean_)
-        return self.features(trees)
+        return self.model_features(trees)
 
     def encode(self, trees) -> torch.Tensor:
-        """PCA coordinates ``(B, k)`` of a ``TreeBatch`` in the model's layout (or of features ``(B, D)``).
-
-        With ``presence="sampled"``, a tree's absent slots count as the model's
-        mean shape of the slot, as in the fit (features are taken as they are).
-        """
+        """PCA coordinates ``(B, k)`` of a ``TreeBatch`` in the model's layout (or of vectors of :meth:`model_features`)."""
         x = self._as_features(trees)
-        if isinstance(trees, TreeBatch) and self.presence == "sampled":
-            N = self.parent_.shape[0]
-            H, W = self.layout_.grid
-            x = _fill_absent(x, trees.mask.to(x.device), self.mean_, N, H, W)
         return (x - self.mean_) @ self.components_.T
 
     def residual(self, trees) -> torch.Tensor:
@@ -482,14 +572,18 @@ class PCAGaussian(TreeGenerator):
         """
         from ..metrics.validity import branch_measures, faults_of
 
-        full = self.decode(z, self.mask_.expand(z.shape[0], -1))
-        measures = branch_measures(full)
+        every = self.mask_.expand(z.shape[0], -1)
+        if torch.is_grad_enabled() and any(t.requires_grad for t in (z, self.mean_, self.components_)):
+            full = self.decode(z, every)
+            measures = branch_measures(full, full.dtype)  # in float32 too: faults_of leaves room for its rounding
+        else:
+            full, measures = self._decode_fused(z, every, with_measures=True)
         ground = float(self.ground_)
         excluded = ~full.mask
         for _ in range(4):  # a tree with fewer branches is smaller: its stubs and ground are checked again
             mask = self.presence_mask(z, score_noise, count_noise, exclude=excluded)
             bad = torch.zeros_like(mask)
-            for flags in faults_of(measures, mask, ground=ground).values():
+            for flags in faults_of(measures, mask, ground=ground, margin=full.dtype != torch.float64).values():
                 bad |= flags
             if not bool(bad.any()):
                 break
@@ -544,9 +638,17 @@ class PCAGaussian(TreeGenerator):
         return z
 
     def decode_features(self, z: torch.Tensor) -> torch.Tensor:
-        """Feature vectors ``mean_ + z @ components_``: ``(B, k)`` -> ``(B, D)``."""
+        """Tangent feature vectors of PCA coordinates: ``(B, k)`` -> ``(B, D)``.
+
+        ``mean_ + z @ components_``; with ``presence="sampled"`` each slot's
+        fields of that are then rescaled to the norm its log size says.
+        """
         z = self._latent(z)
-        return torch.addmm(self.mean_[None], z, self.components_)
+        y = torch.addmm(self.mean_[None], z, self.components_)
+        if not self._sized:
+            return y
+        H, W = self.layout_.grid
+        return _from_sizes(y, self.parent_.shape[0], H, W)
 
     def sample_mask(self, x: torch.Tensor) -> torch.Tensor:
         """Masks ``(B, N) bool`` of decoded feature vectors ``x (B, D)``.
@@ -604,10 +706,17 @@ class PCAGaussian(TreeGenerator):
         mean, comp = self.mean_, self.components_
         t_u = torch.addmm(mean[None, :nu], z, comp[:, :nu], beta=c, alpha=c).view(B, N, H - 1, W, 3)
         t_v = torch.addmm(mean[None, nu : nu + nv], z, comp[:, nu : nu + nv], beta=c, alpha=c).view(B, N, H, W, 3)
-        s = torch.addmm(mean[None, nu + nv :], z, comp[:, nu + nv :])
-        if float(self.min_branch_fraction) > 0:
+        s = torch.addmm(mean[None, nu + nv : nu + nv + N], z, comp[:, nu + nv : nu + nv + N])
+        if self._sized or float(self.min_branch_fraction) > 0:
             # tangent norm^2 = (weighted features)^2 = (c * features)^2 / c^2, before the end rings change
             energy = (t_u.square().sum((2, 3, 4)) + t_v.square().sum((2, 3, 4))) / (c * c)
+        if self._sized:  # each slot's fields rescaled to its decoded size
+            size = torch.addmm(mean[None, nu + nv + N :], z, comp[:, nu + nv + N :])
+            scale = torch.exp(size) / energy.clamp(min=torch.finfo(energy.dtype).tiny).sqrt()
+            t_u = t_u * scale[:, :, None, None, None]
+            t_v = t_v * scale[:, :, None, None, None]
+            energy = torch.exp(2.0 * size)
+        if float(self.min_branch_fraction) > 0:
             mask = self._prune(energy)
         else:
             mask = self.mask_.expand(B, N)
@@ -647,15 +756,24 @@ class PCAGaussian(TreeGenerator):
                                  f"{tuple(mask.shape)} of {mask.dtype}")
         needs_grad = torch.is_grad_enabled() and any(t.requires_grad for t in (z, self.mean_, self.components_))
         if not needs_grad:
-            prune = self._prune if float(self.min_branch_fraction) > 0 else None
-            with torch.no_grad():
-                return decode_trees(z, self.mean_, self.components_, self.layout_, self._fitted_lambda_p, prune, mask)
+            return self._decode_fused(z, mask)
         B = z.shape[0]
         D = self.mean_.shape[0]
         block = max(1, _DECODE_ELEMENTS // D)
         blocks = [(z[i : i + block], None if mask is None else mask[i : i + block]) for i in range(0, B, block)]
         out = [self._decode_block(zb, mb) for zb, mb in blocks]
         return out[0] if len(out) == 1 else TreeBatch.cat(out)
+
+    def _decode_fused(self, z: torch.Tensor, mask, with_measures: bool = False):
+        """:func:`~treegen.stats.decoding.decode_trees` of ``z`` (no autograd), with the sized model's log sizes."""
+        prune = self._prune if float(self.min_branch_fraction) > 0 else None
+        mean, comp, sizes = self.mean_, self.components_, None
+        with torch.no_grad():
+            if self._sized:  # the tangent part, and each slot's log size
+                N = self.parent_.shape[0]
+                sizes = torch.addmm(mean[None, -N:], z, comp[:, -N:])
+                mean, comp = mean[:-N], comp[:, :-N]
+            return decode_trees(z, mean, comp, self.layout_, self._fitted_lambda_p, prune, mask, sizes, with_measures)
 
     def mean_tree(self) -> TreeBatch:
         """The mean tree (``z = 0``): a ``TreeBatch`` of one tree."""
@@ -743,7 +861,7 @@ class PCAGaussian(TreeGenerator):
             raise ValueError(f"grid_ must be (H, W) with H, W >= 3, got {arrays['grid_'].tolist()}")
         H, W = (int(v) for v in arrays["grid_"])
         N = arrays["parent_"].shape[0]
-        D = feature_dim(N, H, W)
+        D = feature_dim(N, H, W) + (N if params.get("presence", "sampled") == "sampled" else 0)
         k = arrays["components_"].shape[0]
         m = int(arrays["n_samples_"])
         expected = {
@@ -752,6 +870,11 @@ class PCAGaussian(TreeGenerator):
             "presence_coef_": (k, N), "presence_residual_": (m, N), "count_coef_": (k + 1,),
             "count_residual_": (m,), "count_range_": (2,),
         }
+        other = {"sampled": "continuous", "continuous": "sampled"}[params.get("presence", "sampled")]
+        if arrays["mean_"].shape[0] == feature_dim(N, H, W) + (N if other == "sampled" else 0) != D:
+            raise ValueError(f"mean_ has the {arrays['mean_'].shape[0]} features of a presence={other!r} model's state; "
+                             f"this model's presence is {params.get('presence', 'sampled')!r} (make it with the "
+                             "saved model's get_params())")
         for key, shape in expected.items():
             if arrays[key].shape != shape:
                 raise ValueError(

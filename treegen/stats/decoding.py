@@ -26,6 +26,7 @@ import torch
 from ..geometry import interpolate_axis, u_edge_weights, v_edge_weights
 from ..geometry._cache import tensor_cache
 from ..geometry._native import native_ring_inverse
+from ..metrics.validity import branch_volumes
 from ..geometry.tangent import ring_row_scale, rhs_spectrum, spectrum_to_surface, tangent_ring_rhs, translate_spectrum
 from ..structures import TreeBatch, branch_depth
 from .features import Layout
@@ -87,7 +88,9 @@ def decode_trees(
     lambda_p: float,
     prune: Callable[[torch.Tensor], torch.Tensor] | None = None,
     mask: torch.Tensor | None = None,
-) -> TreeBatch:
+    sizes: torch.Tensor | None = None,
+    with_measures: bool = False,
+):
     """Trees of PCA coordinates: ``decode(mean + z @ components)``, inverted and placed (no autograd).
 
     Args:
@@ -100,11 +103,19 @@ def decode_trees(
             ``(B, N) bool``; ``None`` keeps the union mask.
         mask: ``(B, N) bool`` slots each tree has (within the union mask; and
             within ``prune``'s where both are given); only these are decoded.
+        sizes: ``(B, N)`` log tangent norms: each branch's fields are rescaled
+            to that norm before they are inverted (``prune`` then sees the
+            rescaled norms).
+        with_measures: also return what validity is judged on, taken while each
+            branch is in cache: the dict of
+            :func:`treegen.metrics.validity.branch_measures` of every decoded slot
+            (of the surfaces before ``mask`` and ``prune`` drop any).
 
     Returns:
         ``TreeBatch (B, N, H, W, 3)``: the same trees as inverting the decoded
         features with :func:`treegen.geometry.from_tangent` (to rounding),
-        ``s`` clamped to ``[0, 1]``, zeros on null slots.
+        ``s`` clamped to ``[0, 1]``, zeros on null slots; with ``with_measures``
+        the pair ``(trees, measures)``.
     """
     B, k = z.shape
     N = layout.num_slots
@@ -118,12 +129,14 @@ def decode_trees(
     cols_u, cols_v, row_scale, row_energy = _ring_columns(H, W)
     cols_u, cols_v = cols_u.to(dev), cols_v.to(dev)
     scale = row_scale.to(dev, dt).repeat_interleave(3)[:, None, None]  # (R*3, 1, 1): features -> rows
-    energy_weight = row_energy.to(dev, dt) if prune is not None else None  # (R,)
+    energy_weight = row_energy.to(dev, dt) if prune is not None or sizes is not None else None  # (R,)
     points = torch.empty((B, N, H, W, 3), dtype=dt, device=dev)
     axes = torch.zeros((B, N, H, 3), dtype=dt, device=dev)  # placed medial axes
-    energy = torch.zeros((B, N), dtype=dt, device=dev) if prune is not None else None
+    need_energy = prune is not None or sizes is not None
+    energy = torch.zeros((B, N), dtype=dt, device=dev) if need_energy else None
+    found = torch.zeros((B, N, 3), dtype=dt, device=dev) if with_measures else None  # volume, lowest z, reach
     # rows of features f: (scale f) |scale f| are the solve's differences; sum_rows weight |scale f|^2 the energy
-    row_weight = None if prune is None else row_energy * row_scale.square()
+    row_weight = row_energy * row_scale.square() if need_energy else None
     native = native_ring_inverse(H, W, dt, dev, row_scale.square(), row_weight) if B else None
     # torch path: the mean as a last component with coordinate 1 (one product, no broadcast copy of the mean)
     z1 = torch.cat([z, z.new_ones(B, 1)], 1) if native is None else None
@@ -144,7 +157,8 @@ def decode_trees(
                 t_u = torch.mm(z[b0:b1], components[:, cu]).view(b1 - b0, c, H - 1, W, 3)
                 t_v = torch.mm(z[b0:b1], components[:, cv]).view(b1 - b0, c, H, W, 3)
                 shift = None if shifts is None else shifts[b0:b1]
-                native(t_u, t_v, mean_u, mean_v, run, points, axes, slice(b0, b1), shift, energy)
+                target = None if sizes is None else torch.exp(2.0 * sizes[b0:b1, run]).contiguous()
+                native(t_u, t_v, mean_u, mean_v, run, points, axes, slice(b0, b1), shift, energy, target, found)
             continue
         slots = torch.arange(run.start, run.stop, device=dev)[:, None]
         cols = torch.cat([cols_u + slots * ((H - 1) * W * 3), cols_v + nu + slots * (H * W * 3)])
@@ -157,6 +171,10 @@ def decode_trees(
             n = (b1 - b0) * c  # branches: trees outer, slots inner
             rows = torch.matmul(z1[b0:b1], comp).view(R, 3, n, W + 1)
             rhs, slot_energy = tangent_ring_rhs(rows, energy_weight)
+            if sizes is not None:  # t -> a t squares to a^2 F, and the solve is linear in F
+                target = torch.exp(2.0 * sizes[b0:b1, run]).reshape(n)
+                rhs.mul_((target / slot_energy.clamp(min=torch.finfo(dt).tiny))[None, None, :, None])
+                slot_energy = target
             if energy is not None:
                 energy[b0:b1, run] = slot_energy.view(b1 - b0, c)
             spec, axis = rhs_spectrum(rhs)  # axis (3, n, H)
@@ -166,6 +184,11 @@ def decode_trees(
                 axis = axis + shift.t()[:, :, None]
             axes[b0:b1, run] = axis.view(3, b1 - b0, c, H).permute(1, 2, 3, 0)
             spectrum_to_surface(spec, out=points[b0:b1, run])
+            if found is not None:  # while the block is in cache
+                block = points[b0:b1, run]
+                found[b0:b1, run, 0] = branch_volumes(block)
+                found[b0:b1, run, 1] = block[..., 2].flatten(2).amin(2)
+                found[b0:b1, run, 2] = block.square().sum(-1).flatten(2).amax(2).sqrt()
     union = layout.mask.to(dev)
     keep = union.expand(B, N) if prune is None else prune(energy)
     if mask is not None:
@@ -176,5 +199,17 @@ def decode_trees(
     dropped = ~keep & union
     if (prune is not None or mask is not None) and bool(dropped.any()):
         points[dropped] = 0
-    mask = keep
-    return TreeBatch(points, parent.expand(B, N).contiguous(), s, mask.contiguous(), validate=False)
+    trees = TreeBatch(points, parent.expand(B, N).contiguous(), s, keep.contiguous(), validate=False)
+    if not with_measures:
+        return trees
+    return trees, _measures(found, axes, s, union)
+
+
+def _measures(found: torch.Tensor, axes: torch.Tensor, s: torch.Tensor, union: torch.Tensor) -> dict[str, torch.Tensor]:
+    """The dict of :func:`treegen.metrics.validity.branch_measures` from the decode's own: every branch is placed on its
+    parent (gap 0) and every root's base centroid is the origin."""
+    volume, low, reach = found.unbind(-1)
+    finite = torch.isfinite(volume) & torch.isfinite(reach) & torch.isfinite(s) & union
+    length = (axes[:, :, 1:] - axes[:, :, :-1]).norm(dim=-1).sum(-1)
+    return {"volume": volume, "low": low, "reach": reach, "length": length, "gap": torch.zeros_like(volume),
+            "finite": finite | ~union}
