@@ -72,8 +72,8 @@ def _in_model_layout(model, mean, trees, options: dict):
 
     H, W = model.layout_.grid
     N = model.parent_.shape[0]
-    mean = model.decode_features(model.mean_.new_zeros(1, model.n_components_))  # tangent features of z = 0
-    s = features_to_tangent(mean, N, H, W, model._fitted_lambda_p)[2][0].clamp(0, 1)
+    at_zero = model.decode_features(model.mean_.new_zeros(1, model.n_components_))  # tangent features of z = 0
+    s = features_to_tangent(at_zero, N, H, W, model._fitted_lambda_p)[2][0].clamp(0, 1)
     lay = project(mean, _register_onto(mean, trees, options), model.parent_, s)
     return lay.trees, lay.coverage
 

@@ -1,9 +1,13 @@
-"""Statistics benchmark: 7-step geodesics between registered trees, and the end-to-end fit of the default species.
+"""Statistics benchmark: 7-step geodesics, the end-to-end fit, and the Karcher mean + fit at collection scale.
 
 Targets (2 CPU cores): a 7-step geodesic between registered trees (design.md,
 issue 5; here shrubs of 37 and 100 branches) in under 0.1 s; the fit row times
 ``treegen fit`` on ``configs/shrub.yaml`` (data, Karcher mean, PCA, previews)
-against the 10 minutes issue 5 allows the README's main job. Generation
+against the 10 minutes issue 5 allows the README's main job; the scale rows
+(``--scale``) time the Karcher mean and the fit of the generator on ``n``
+shrubs of the config (16, 64, 256 by default) and print the template's size
+and each iteration's mean time: under 5 minutes for 64 and 20 for 256
+(issue 15), each iteration's time growing linearly in ``n``. Generation
 throughput is measured by ``scripts/bench_generation_pca.py``.
 """
 
@@ -24,6 +28,8 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--repeats", type=int, default=20)
     ap.add_argument("--no-fit", action="store_true", help="skip the end-to-end fit")
+    ap.add_argument("--scale", nargs="*", type=int, default=None, metavar="N",
+                    help="time the Karcher mean + fit on N shrubs each (no value: 16 64 256)")
     add_allocator_option(ap)
     args = ap.parse_args()
     from treegen.data.species import generate_tree
@@ -61,6 +67,42 @@ def main() -> None:
         for key in ("data", "karcher_mean", "pca", "previews"):
             if key in s:
                 print(f"{'  ' + key:<52}{s[key]:>10.1f}")
+    if args.scale is not None:
+        _scale(args.scale or [16, 64, 256])
+
+
+SCALE_TARGETS = {64: 300.0, 256: 1200.0}  # seconds, Karcher mean + fit (issue 15)
+
+
+def _scale(sizes: list[int]) -> None:
+    from treegen import karcher_mean
+    from treegen.models import PCAGaussian
+    from treegen.pipeline import load_config, load_trees
+
+    cfg = load_config(ROOT / "configs" / "shrub.yaml")
+    reg = dict(cfg["weights"], **cfg["registration"])
+    print(f"\nKarcher mean + fit of configs/shrub.yaml's shrubs (cap {cfg['data']['max_branches']}, "
+          f"min_support {cfg['karcher']['min_support']}, {cfg['karcher']['iterations']} iterations)")
+    print(f"{'n':>6}{'slots':>7}{'coverage':>10}{'iterations':>12}{'s/iteration':>13}{'s/it/tree':>11}"
+          f"{'karcher s':>11}{'fit s':>8}{'total s':>9}{'target':>8}{'ok':>5}")
+    for n in sizes:
+        cfg["data"]["n"] = n
+        trees = load_trees(cfg)
+        t0 = time.perf_counter()
+        km = karcher_mean(trees, iterations=cfg["karcher"]["iterations"], tol=cfg["karcher"]["tol"],
+                          min_support=cfg["karcher"]["min_support"], progress=False, **reg)
+        t1 = time.perf_counter()
+        m = cfg["model"]
+        PCAGaussian(n_components=m["n_components"], lambda_p=cfg["weights"]["lambda_p"], truncation=m["truncation"],
+                    min_branch_fraction=m["min_branch_fraction"], presence=m["presence"]).fit(
+            km.registered, branch_counts=km.template.branches)
+        t2 = time.perf_counter()
+        per_it = (t1 - t0) / max(1, km.iterations)
+        target = SCALE_TARGETS.get(n)
+        ok = "-" if target is None else ("yes" if t2 - t0 < target else "NO")
+        print(f"{n:>6}{km.template.num_slots:>7}{100 * float(km.template.coverage.mean()):>9.1f}%{km.iterations:>12}"
+              f"{per_it:>13.1f}{per_it / n:>11.3f}{t1 - t0:>11.1f}{t2 - t1:>8.1f}{t2 - t0:>9.1f}"
+              f"{'-' if target is None else f'{target:.0f}':>8}{ok:>5}", flush=True)
 
 
 if __name__ == "__main__":

@@ -121,3 +121,23 @@ def test_empty_and_single_samples(herb):
     _, _, model = herb
     assert model.sample(0).batch_size == 0
     assert model.sample(1, generator=torch.Generator().manual_seed(0)).batch_size == 1
+
+
+def test_present_branches_have_the_lengths_and_radii_of_the_data(herb):
+    """Per depth, sampled branches are as long and as thick as the training trees' (no stubs, no giants).
+
+    The herbs' leaves have a thin tail: about 2% of the sampled ones are narrower than half the narrowest
+    training leaf (area over length), so 97% is asked for.
+    """
+    from treegen.metrics import branch_lengths, branch_radii
+
+    trees, _, model = herb
+    out = model.sample(1000, generator=torch.Generator().manual_seed(6))
+    for depth in range(int(trees.depth()[trees.mask].max()) + 1):
+        data = trees.mask & (trees.depth() == depth)
+        got = out.mask & (out.depth() == depth)
+        for measure in (branch_lengths, branch_radii):
+            d, g = measure(trees)[data], measure(out)[got]
+            inside = (g >= 0.5 * d.min()) & (g <= 2.0 * d.max())
+            assert float(inside.double().mean()) > 0.97, (measure.__name__, depth)
+            assert 0.7 < float(g.median() / d.median()) < 1.4, (measure.__name__, depth)
