@@ -46,6 +46,9 @@ def test_fit_writes_a_run_and_sample_reads_it(tmp_path, capsys):
     assert set(summary["fidelity"]["ks"]) == {"branches", "depth", "height", "crown_width", "total_length", "mean_radius"}
     assert "template:" in wrote and "coverage of the trees' area" in wrote and "0 invalid" in wrote
     registered = treegen.load(run / "registered.npz")
+    assert main(["info", str(run / "registered.npz"), "--ground", "--json"]) == 0
+    info = json.loads(capsys.readouterr().out)
+    assert info["validity"]["invalid"] == 0 and min(info["support"]) >= 0.2 and len(info["support"]) == t["slots"]
     model = PCAGaussian.load(run / "model.npz")
     assert registered.batch_size == 5 and model.n_components_ == 3
     assert torch.equal(model.parent_, registered.parent[0])

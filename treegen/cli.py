@@ -132,6 +132,13 @@ def cmd_info(args) -> int:
     checks = "ground checked" if args.ground is not None else "no ground check (--ground for plants)"
     lines = [f"{args.tree}: {len(trees)} tree(s), {trees.num_slots} slots, grid {H}x{W}; "
              f"{len(trees) - invalid} valid, {invalid} invalid ({checks})"]
+    if len(trees) > 1 and bool((trees.parent == trees.parent[:1]).all()):  # one common layout: a template's trees
+        from .template import slot_support
+
+        support = slot_support(trees)
+        payload["support"] = support.tolist()
+        lines.append(f"  one common layout: slot support min {float(support.min()):.2f}, median "
+                     f"{float(support.median()):.2f}; {int((support == 0).sum())} slot(s) no tree has")
     for b in range(len(trees)):
         lines.append(f"  tree {b}: {payload['branches'][b]} branches, depth {payload['depth'][b]}, {payload['faults'][b]}")
     emit(args, payload, lines)

@@ -588,7 +588,10 @@ class PCAGaussian(TreeGenerator):
             if not bool(bad.any()):
                 break
             excluded = excluded | bad
-        points = full.points * mask[:, :, None, None, None].to(full.dtype)
+        points = full.points
+        dropped = full.mask & ~mask
+        if bool(dropped.any()):  # in place, branch by branch: the surfaces are most of the memory
+            points[dropped] = 0
         return TreeBatch(points, full.parent, full.s, mask, validate=False), bad.any(1)
 
     def presence_mask(self, z: torch.Tensor, score_noise=None, count_noise=None, exclude=None) -> torch.Tensor:
