@@ -165,22 +165,25 @@ def main() -> None:
     ap.add_argument("--rows", nargs="+", default=["training", "treegen", "paper"], choices=["training", "treegen", "paper"])
     ap.add_argument("--paper-n", nargs="+", type=int, default=None,
                     help="training sizes of the paper row (default: all of --n)")
+    ap.add_argument("--min-support", type=float, default=None,
+                    help="the template's min_support (default: each config's karcher.min_support)")
     add_allocator_option(ap)
     args = ap.parse_args()
     apply_allocator_option(args)
     from treegen.metrics.shape import tree_statistics
     from treegen.pipeline import load_config
-    from treegen.template import DEFAULT_MIN_SUPPORT
 
     torch.set_num_threads(2)
+    support = "each config's" if args.min_support is None else args.min_support
     print(f"threads=2 allocator={args.allocator} held-out={args.held_out} samples={args.samples} "
-          f"set size={args.set_size} validity samples={args.validity_samples} min_support={DEFAULT_MIN_SUPPORT}")
+          f"set size={args.set_size} validity samples={args.validity_samples} min_support={support}")
     print("KS: samples vs held-out per-tree statistics; MMD/COV/1-NNA: tangent space, model layout; "
           "invalid: configured model's KS samples; inv.def: PCAGaussian() defaults, validity samples")
     _header()
     failures = []
     for species in args.species:
         cfg = load_config(ROOT / "configs" / f"{species}.yaml")
+        min_support = cfg["karcher"]["min_support"] if args.min_support is None else args.min_support
         held = _trees(species, cfg, seed=1, n=max(args.held_out, args.set_size))
         held_stats = tree_statistics(held[: args.held_out])
         for n in args.n:
@@ -198,7 +201,7 @@ def main() -> None:
                 t0 = time.perf_counter()
                 if row == "paper" and args.paper_n is not None and n not in args.paper_n:
                     continue
-                key = (DEFAULT_MIN_SUPPORT, "sampled") if row != "paper" else (0.0, "continuous")
+                key = (min_support, "sampled") if row != "paper" else (0.0, "continuous")
                 km, model, default, reg, fit_seconds = fit(*key)
                 if row == "training":  # the training trees in the template's layout, for the set metrics
                     train_ks = _ks(tree_statistics(train), held_stats)

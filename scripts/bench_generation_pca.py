@@ -11,8 +11,10 @@ inversion and placement (:meth:`TreeBatch.from_tangent`). ``sample`` is
 timed on the default path and with :func:`treegen.runtime.use_compiled_kernels`
 (for float32 on the CPU, the native kernel of :mod:`treegen.geometry._native`;
 the first compiled call, which builds or loads it, is reported apart).
-Prints one table per number of components; the target is 1,000 trees/s for
-``sample(1000)`` on 2 CPU cores.
+With ``presence="sampled"`` (the default) ``sample`` also draws each tree's
+slots and keeps valid branches only (the validity measures are taken while
+decoding). Prints one table per number of components; the target is 1,000
+trees/s for ``sample(1000)`` on 2 CPU cores.
 """
 
 from __future__ import annotations
@@ -97,6 +99,8 @@ def main():
     ap.add_argument("--truncation", type=float, default=None)
     ap.add_argument("--min-branch-fraction", type=float, default=0.0,
                     help="prune sampled branches below this share of the mean's tangent energy (the configs use 0.05)")
+    ap.add_argument("--presence", default="sampled", choices=["sampled", "continuous"],
+                    help="the model's presence (default: sampled, the constructor's; continuous: the paper's)")
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--dtype", default="float32", choices=["float32", "float64"])
@@ -116,7 +120,8 @@ def main():
 def table(args, train: TreeBatch, source: str, nc) -> None:
     H, W = train.grid_size
     t0 = time.perf_counter()
-    model = PCAGaussian(n_components=nc, truncation=args.truncation, min_branch_fraction=args.min_branch_fraction).fit(train)
+    model = PCAGaussian(n_components=nc, truncation=args.truncation, min_branch_fraction=args.min_branch_fraction,
+                        presence=args.presence).fit(train)
     fit_s = time.perf_counter() - t0
     n = args.samples
     sync = torch.cuda.synchronize if args.device.startswith("cuda") else (lambda: None)
@@ -170,7 +175,8 @@ def table(args, train: TreeBatch, source: str, nc) -> None:
     real = int(model.mask_.sum())
     print(
         f"device={args.device} threads={torch.get_num_threads()} allocator={args.allocator} dtype={args.dtype} base={source} "
-        f"slots={N} real={real} grid={H}x{W} train={train.batch_size} k={model.n_components_} min_branch_fraction={args.min_branch_fraction:g} "
+        f"slots={N} real={real} grid={H}x{W} train={train.batch_size} k={model.n_components_} presence={args.presence} "
+        f"min_branch_fraction={args.min_branch_fraction:g} "
         f"D={model.mean_.shape[0]:,} fit={fit_s:.2f}s compiled first call={first:.2f}s"
     )
     print(f"{'path':<28}{'s/call':>9}{'trees/s':>11}{'branches/s':>13}{'target':>9}{'ok':>5}")
