@@ -40,15 +40,15 @@ def test_fit_writes_a_run_and_sample_reads_it(tmp_path, capsys):
     assert all(b <= a + 1e-9 for a, b in zip(e, e[1:]))
     # the template, the samples' validity and fidelity, as the fit printed them
     t = summary["template"]
-    assert t["min_support"] == 0.2 and t["slots"] == summary["layout_slots"] <= 6 / 0.2
-    assert len(t["support"]) == t["slots"] and min(t["support"]) >= 0.2 and len(t["coverage"]) == 5
+    assert t["min_support"] == 0.1 and t["slots"] == summary["layout_slots"] <= 6 / 0.1
+    assert len(t["support"]) == t["slots"] and min(t["support"]) >= 0.1 and len(t["coverage"]) == 5
     assert summary["validity"]["invalid"] == 0 and summary["validity"]["samples"] == 1000
     assert set(summary["fidelity"]["ks"]) == {"branches", "depth", "height", "crown_width", "total_length", "mean_radius"}
     assert "template:" in wrote and "coverage of the trees' area" in wrote and "0 invalid" in wrote
     registered = treegen.load(run / "registered.npz")
     assert main(["info", str(run / "registered.npz"), "--ground", "--json"]) == 0
     info = json.loads(capsys.readouterr().out)
-    assert info["validity"]["invalid"] == 0 and min(info["support"]) >= 0.2 and len(info["support"]) == t["slots"]
+    assert info["validity"]["invalid"] == 0 and min(info["support"]) >= 0.1 and len(info["support"]) == t["slots"]
     model = PCAGaussian.load(run / "model.npz")
     assert registered.batch_size == 5 and model.n_components_ == 3
     assert torch.equal(model.parent_, registered.parent[0])

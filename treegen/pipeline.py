@@ -43,7 +43,7 @@ DEFAULT_CONFIG = {
     "weights": {"lambda_m": 1.0, "lambda_p": 1.0, "lambda_s": 1.0},
     # no local reparameterisation for the template: see docs/template.md
     "registration": {"rotation": "upright", "strategy": "auto", "reparam": False},
-    "karcher": {"iterations": 4, "tol": 1e-3, "min_support": 0.2},
+    "karcher": {"iterations": 4, "tol": 1e-3, "min_support": 0.1},
     "model": {"n_components": 0.99, "truncation": 3.0, "min_branch_fraction": 0.05, "presence": "sampled"},
     "samples": 8,
     "seed": 0,

@@ -37,7 +37,7 @@ from .structures import TreeBatch
 __all__ = ["DEFAULT_MIN_SUPPORT", "TemplateLayout", "common_layout", "project", "slot_support", "check_min_support"]
 
 #: Default share of the trees a slot must be present in (works for every built-in species; see docs/template.md).
-DEFAULT_MIN_SUPPORT = 0.2
+DEFAULT_MIN_SUPPORT = 0.1
 
 
 @dataclass

@@ -94,7 +94,8 @@ def _grid_tables(basis: ReparamBasis, kind: str, H: int, W: int, dtype: torch.dt
     """``(u (P,), v (P,), tables)`` at the cells or nodes of an ``H x W`` grid.
 
     ``tables["du"] (C_du, 3 P)`` holds the ``du``, ``du_u`` and ``du_v`` tables side
-    by side, ``tables["dv"] (C_dv, 3 P)`` the ``dv``, ``dv_u`` and ``dv_v`` ones.
+    by side, ``tables["dv"] (C_dv, 3 P)`` the ``dv``, ``dv_u`` and ``dv_v`` ones;
+    ``"du'"`` and ``"dv'"`` (``2 P`` columns) the derivatives alone, for the fold check.
     """
     if kind == "cell":
         u = (torch.arange(H - 1, dtype=torch.float64) + 0.5) / (H - 1)
@@ -104,13 +105,16 @@ def _grid_tables(basis: ReparamBasis, kind: str, H: int, W: int, dtype: torch.dt
         v = torch.arange(W, dtype=torch.float64) * (2 * math.pi / W)
     uu, vv = (x.flatten() for x in torch.meshgrid(u, v, indexing="ij"))
     t = basis_at(basis, uu, vv)
-    tables = {part: torch.cat([t[part + d].T for d in ("", "_u", "_v")], 1).contiguous().to(dtype=dtype, device=device)
-              for part in ("du", "dv")}
+    tables = {}
+    for part in ("du", "dv"):
+        tables[part] = torch.cat([t[part + d].T for d in ("", "_u", "_v")], 1).contiguous().to(dtype=dtype, device=device)
+        tables[part + "'"] = torch.cat([t[part + d].T for d in ("_u", "_v")], 1).contiguous().to(dtype=dtype, device=device)
     return uu.to(dtype=dtype, device=device), vv.to(dtype=dtype, device=device), tables
 
 
-def _fields(coef: torch.Tensor, basis: ReparamBasis, tables: dict) -> tuple[torch.Tensor, ...]:
-    """``(du, du_u, du_v, dv, dv_u, dv_v)`` at the tables' points, each ``(P, points)``.
+def _fields(coef: torch.Tensor, basis: ReparamBasis, tables: dict, values: bool = True) -> tuple[torch.Tensor, ...]:
+    """``(du, du_u, du_v, dv, dv_u, dv_v)`` at the tables' points, each ``(P, points)`` (without ``du`` and ``dv``
+    when not ``values``).
 
     One product per pair: a matrix product of all pairs at once picks its
     kernel (and so its rounding) by the number of rows, so a pair's result,
@@ -119,8 +123,9 @@ def _fields(coef: torch.Tensor, basis: ReparamBasis, tables: dict) -> tuple[torc
     """
     P = coef.shape[0]
     out = []
-    for x, table in zip(_split(coef, basis), (tables["du"], tables["dv"])):
-        out += torch.bmm(x[:, None, :], table.expand(P, *table.shape))[:, 0].chunk(3, 1)
+    names = ("du", "dv") if values else ("du'", "dv'")
+    for x, table in zip(_split(coef, basis), (tables[names[0]], tables[names[1]])):
+        out += torch.bmm(x[:, None, :], table.expand(P, *table.shape))[:, 0].chunk(3 if values else 2, 1)
     return tuple(out)
 
 
@@ -179,7 +184,7 @@ def gamma_at(coef: torch.Tensor, shift: torch.Tensor, basis: ReparamBasis, kind:
 
 def _node_det_min(coef: torch.Tensor, basis: ReparamBasis, H: int, W: int) -> torch.Tensor:
     _, _, tables = _grid_tables(basis, "node", H, W, coef.dtype, coef.device)
-    _, du_u, du_v, _, dv_u, dv_v = _fields(coef, basis, tables)
+    du_u, du_v, dv_u, dv_v = _fields(coef, basis, tables, values=False)
     return ((1.0 + du_u) * (1.0 + dv_v) - du_v * dv_u).amin(1)
 
 
