@@ -23,19 +23,38 @@
 #include <immintrin.h>
 #endif
 
-#define R (2 * GH - 1)       /* rows: GH-1 u-edges, then GH rings */
-#define VL 16                /* floats per vector */
-#define NV ((GW + VL - 1) / VL)
-#define WP (NV * VL)         /* ring length padded to whole vectors */
-#define DW (WP + VL)         /* stride of the squared rows: room to read one vector past the ring */
-#define RB (NV <= 2 ? 8 : (NV <= 4 ? 4 : 2)) /* rows per register block of the products */
+/* Floats per vector and vector registers, of the CPU it is built for: vectors wider than the registers
+ * (16 floats on AVX2) spill the products' accumulators and run several times slower. */
+#if defined(__AVX512F__)
+#define VL 16
+#define VREGS 32
+#elif defined(__AVX__)
+#define VL 8
+#define VREGS 16
+#elif defined(__aarch64__)
+#define VL 4
+#define VREGS 32
+#else
+#define VL 4
+#define VREGS 16
+#endif
+#define R (2 * GH - 1)           /* rows: GH-1 u-edges, then GH rings */
+#define WP ((GW + 15) / 16 * 16) /* ring length padded to whole vectors of 16 (as the factors are) */
+#define NV (WP / VL)
+#define DW (WP + VL)             /* stride of the squared rows: room to read one vector past the ring */
+/* rows per register block of the products: RB x NV accumulators, NV loaded vectors and one broadcast */
+#define RB_FIT ((VREGS - NV - 1) / NV)
+#define RB (RB_FIT < 1 ? 1 : (RB_FIT > 8 ? 8 : RB_FIT))
 
-typedef float vf __attribute__((vector_size(64)));
-typedef float vfu __attribute__((vector_size(64), aligned(4)));
+typedef float vf __attribute__((vector_size(4 * VL)));
+typedef float vfu __attribute__((vector_size(4 * VL), aligned(4)));
 
 static inline vf ld(const float *p) { return *(const vfu *)p; }
 static inline void st(float *p, vf v) { *(vfu *)p = v; }
-static inline vf splat(float a) { return (vf){a, a, a, a, a, a, a, a, a, a, a, a, a, a, a, a}; }
+static inline vf splat(float a) {
+    vf v = {0};
+    return v + a;
+}
 
 /* C[M][WP] = A[M][0..K) (row stride WP) @ B[K][WP] */
 static inline void product(const float *restrict A, const float *restrict B, float *restrict C, int64_t M, int K) {
