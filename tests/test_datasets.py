@@ -64,6 +64,58 @@ def test_collate_pads_to_the_largest_tree_and_checks_its_items():
         collate_trees([items[0], 3])
 
 
+def test_dataloader_without_collate_fn_pads_trees_and_collates_labels_beside_them():
+    labelled = SpeciesDataset("herb", n=6, seed=2, grid=(5, 6), transform=lambda t: (t, t.num_slots))
+    want = loop_batches(SpeciesDataset("herb", n=6, seed=2, grid=(5, 6)), 4)
+    for workers in (0, 2):
+        got = list(DataLoader(labelled, batch_size=4, num_workers=workers))  # torch's default collate
+        assert [len(trees) for trees, _ in got] == [4, 2]
+        for (trees, labels), w in zip(got, want):
+            assert same_trees(trees, w)
+            assert torch.equal(labels, w.num_branches_per_tree())
+    ds = SpeciesDataset("herb", n=3, seed=2, grid=(5, 6))
+    (plain,) = list(DataLoader(ds, batch_size=3))
+    assert isinstance(plain, TreeBatch) and same_trees(plain, collate_trees([ds[i] for i in range(3)]))
+
+
+def test_a_fixed_slot_count_from_the_collate_or_the_dataset():
+    items = [generate_tree("herb", s, grid=(5, 6)) for s in range(4)]
+    largest = max(t.num_slots for t in items)
+    batch = collate_trees(items, pad_to=largest + 5)
+    assert batch.num_slots == largest + 5 and same_trees(batch, collate_trees(items).pad_to(largest + 5))
+    trees, labels = collate_trees([(t, i) for i, t in enumerate(items)], pad_to=40)
+    assert trees.num_slots == 40 and labels.tolist() == [0, 1, 2, 3]
+    with pytest.raises(ValueError, match=f"pad_to=2 is smaller than the slot count of items\\[\\d\\]: {largest}"):
+        collate_trees(items, pad_to=2)
+    with pytest.raises(ValueError, match="pad_to must be an integer >= 1 .* got 0"):
+        collate_trees(items, pad_to=0)
+    with pytest.raises(TypeError, match="items\\[1\\] must be a tuple of 2 fields like items\\[0\\]"):
+        collate_trees([(items[0], 0), items[1]])
+    ds = SpeciesDataset("herb", n=4, seed=0, grid=(5, 6), num_slots=48)
+    assert {ds[i].num_slots for i in range(4)} == {48}
+    assert same_trees(ds[1], SpeciesDataset("herb", n=4, seed=0, grid=(5, 6))[1].pad_to(48))
+    assert {b.num_slots for b in DataLoader(ds, batch_size=3)} == {48}
+    with pytest.raises(ValueError, match="item 0 has \\d+ slots, more than the dataset's num_slots=1"):
+        SpeciesDataset("herb", n=2, seed=0, grid=(5, 6), num_slots=1)[0]
+    with pytest.raises(ValueError, match="num_slots must be an integer >= 1 or None, got 2.5"):
+        SpeciesDataset("herb", n=2, seed=0, num_slots=2.5)
+    with pytest.raises(TypeError, match="transform must be callable .* got int"):
+        SpeciesDataset("herb", n=2, seed=0, transform=3)
+
+
+def test_a_tree_batch_in_a_checkpoint_loads_with_weights_only_and_is_checked(tmp_path):
+    trees = collate_trees([generate_tree("herb", s, grid=(5, 6)) for s in range(2)])
+    path = tmp_path / "ckpt.pt"
+    torch.save({"trees": trees, "step": 3}, path)
+    back = torch.load(path, weights_only=True)  # no safe_globals needed
+    assert back["step"] == 3 and same_trees(back["trees"], trees)
+    bad = TreeBatch(trees.points, trees.parent, trees.s, trees.mask, validate=False)
+    bad.s = trees.s + 5.0  # outside [0, 1]
+    torch.save({"trees": bad}, path)
+    with pytest.raises(Exception, match="s must lie in \\[0, 1\\]"):
+        torch.load(path, weights_only=True)
+
+
 # ------------------------------------------------------------- folder data
 @pytest.fixture
 def folder(tmp_path):

@@ -54,6 +54,14 @@ def test_malformed_files_are_rejected_naming_the_file(tmp_path, edit, message):
     assert str(path) in str(info.value)
 
 
+def test_float64_trees_keep_their_dtype_and_values_in_a_file(tmp_path):
+    batch = make_batch(2, dtype=torch.float64)
+    back = treegen.load(treegen.save(tmp_path / "t64.npz", batch), dtype=None)
+    assert back.dtype == torch.float64 and torch.equal(back.points, batch.points) and torch.equal(back.s, batch.s)
+    half = batch.to(dtype=torch.float16)
+    assert treegen.load(treegen.save(tmp_path / "t16.npz", half), dtype=None).dtype == torch.float32
+
+
 def test_a_folder_or_a_bad_dtype_is_refused_by_name(tmp_path):
     path = treegen.save(tmp_path / "t.npz", treegen.example_tree(depth=1, grid=(5, 6)))
     with pytest.raises(IsADirectoryError, match=r": a folder, not a tree file \(treegen.TreeFolderDataset reads"):

@@ -618,6 +618,33 @@ def test_checkpoint_falls_back_to_the_step_before_and_survives_a_killed_resave(t
 
 
 
+def test_checkpoint_keeps_a_model_and_an_optimiser_state_dict_nested(tmp_path):
+    model = torch.nn.Sequential(torch.nn.Linear(3, 4), torch.nn.Linear(4, 2))
+    optimiser = torch.optim.Adam(model.parameters(), lr=1e-3)
+    model(torch.randn(5, 3)).square().sum().backward()
+    optimiser.step()  # Adam's state: per-parameter tensors under integer keys
+    state = {"model": model.state_dict(), "optimiser": optimiser.state_dict(), "epoch": 3}
+    ck = Checkpoint(tmp_path / "ck")
+    ck.save(7, state)
+    step, back = ck.load_latest()
+    assert step == 7 and back["epoch"] == 3
+    fresh = torch.nn.Sequential(torch.nn.Linear(3, 4), torch.nn.Linear(4, 2))
+    fresh.load_state_dict(back["model"])
+    assert all(torch.equal(a, b) for a, b in zip(model.state_dict().values(), fresh.state_dict().values()))
+    again = torch.optim.Adam(fresh.parameters(), lr=1e-3)
+    again.load_state_dict(back["optimiser"])
+    assert sorted(back["optimiser"]["state"]) == [0, 1, 2, 3]
+    for k, v in optimiser.state_dict()["state"].items():
+        for name, x in v.items():
+            assert torch.equal(torch.as_tensor(again.state_dict()["state"][k][name]), torch.as_tensor(x))
+    # JSON values: tuples (Adam's betas) come back as lists
+    assert back["optimiser"]["param_groups"] == json.loads(json.dumps(optimiser.state_dict()["param_groups"]))
+    with pytest.raises(TypeError, match=r"state\['m'\]\[1\]\['x'\] must be a tensor, .* got object"):
+        ck.save(8, {"m": {1: {"x": object()}}})
+    with pytest.raises(TypeError, match=r"state keys must be strings, got 3"):
+        ck.save(8, {3: torch.zeros(1)})
+
+
 def test_checkpoint_failed_save_leaves_latest(tmp_path):
     ck = Checkpoint(tmp_path / "ck")
     ck.save(1, _state(1))

@@ -4,8 +4,10 @@ Every item is a :class:`~treegen.TreeBatch` of one tree (``B = 1``);
 :func:`collate_trees` pads a list of them into one batch, so::
 
     from torch.utils.data import DataLoader
-    loader = DataLoader(SpeciesDataset("shrub", n=1000, seed=0), batch_size=8,
-                        num_workers=2, collate_fn=collate_trees)
+    loader = DataLoader(SpeciesDataset("shrub", n=1000, seed=0), batch_size=8, num_workers=2)
+
+(``collate_fn=collate_trees`` is the default once treegen is imported;
+``functools.partial(collate_trees, pad_to=N)`` fixes the slot count.)
 
 Items hold plain tensors, so they travel between worker processes.
 """
@@ -35,22 +37,68 @@ from .structures import TreeBatch
 __all__ = ["TreeFolderDataset", "SpeciesDataset", "collate_trees"]
 
 
-def collate_trees(items: Sequence[TreeBatch]) -> TreeBatch:
-    """Pad trees into one batch with :meth:`TreeBatch.cat` (``N`` = the largest item's slot count).
+def collate_trees(items: Sequence, pad_to: int | None = None):
+    """Pad trees into one batch with :meth:`TreeBatch.cat`; other fields of tuple items by torch's ``default_collate``.
 
     Args:
-        items: ``TreeBatch`` objects sharing one grid ``(H, W)`` (any ``B``).
+        items: ``TreeBatch`` objects sharing one grid ``(H, W)`` (any ``B``), or
+            tuples (or lists) whose first element is one, such as ``(tree, label)``.
+        pad_to: the slot count ``N`` of the batch (default: the largest item's),
+            so that every batch of a loader has the same ``N``.
 
     Returns:
-        ``TreeBatch`` with ``B = sum of the items' B``; shorter trees get null slots at the end.
+        ``TreeBatch`` with ``B = sum of the items' B``, shorter trees padded with
+        null slots at the end; for tuple items, a tuple of that batch and the
+        collated other fields (``(trees, labels)``: labels a tensor of ``B``).
+
+    A ``DataLoader`` without ``collate_fn`` calls this too: ``TreeBatch`` is in
+    ``torch.utils.data``'s default collate map (see :mod:`treegen.structures`).
     """
     items = list(items)
     if not items:
         raise ValueError("items must hold at least one TreeBatch, got an empty list")
+    if pad_to is not None and (isinstance(pad_to, bool) or not isinstance(pad_to, (int, np.integer)) or pad_to < 1):
+        raise ValueError(f"pad_to must be an integer >= 1 (the slot count N of the batch), got {pad_to!r}")
+    if isinstance(items[0], (tuple, list)):
+        width = len(items[0])
+        for i, item in enumerate(items):
+            if not isinstance(item, (tuple, list)) or len(item) != width or width == 0:
+                raise TypeError(f"items[{i}] must be a tuple of {width} fields like items[0] (a TreeBatch first), "
+                                f"got {type(item).__name__}" + (f" of {len(item)}" if isinstance(item, (tuple, list)) else ""))
+        from torch.utils.data import default_collate
+
+        trees = collate_trees([item[0] for item in items], pad_to)
+        rest = [default_collate([item[f] for item in items]) for f in range(1, width)]
+        return type(items[0])([trees, *rest]) if isinstance(items[0], list) else (trees, *rest)
     for i, item in enumerate(items):
         if not isinstance(item, TreeBatch):
-            raise TypeError(f"items[{i}] must be a TreeBatch, got {type(item).__name__}")
-    return TreeBatch.cat(items)
+            first = "" if i else " or a tuple whose first element is one"
+            raise TypeError(f"items[{i}] must be a TreeBatch{first}, got {type(item).__name__}")
+    batch = TreeBatch.cat(items)
+    if pad_to is not None:
+        if batch.num_slots > pad_to:
+            i = max(range(len(items)), key=lambda k: items[k].num_slots)
+            raise ValueError(f"pad_to={pad_to} is smaller than the slot count of items[{i}]: {items[i].num_slots}")
+        batch = batch.pad_to(int(pad_to))
+    return batch
+
+
+def _item(tree: TreeBatch, num_slots: int | None, transform, index: int):
+    """A dataset's item: padded to ``num_slots``, then passed through ``transform``."""
+    if num_slots is not None:
+        if tree.num_slots > num_slots:
+            raise ValueError(f"item {index} has {tree.num_slots} slots, more than the dataset's num_slots={num_slots}")
+        tree = tree.pad_to(num_slots)
+    return tree if transform is None else transform(tree)
+
+
+def _check_item_options(num_slots, transform) -> None:
+    if num_slots is not None and (isinstance(num_slots, bool) or not isinstance(num_slots, (int, np.integer))
+                                  or num_slots < 1):
+        raise ValueError(f"num_slots must be an integer >= 1 or None, got {num_slots!r}")
+    if transform is not None and not callable(transform):
+        raise TypeError(f"transform must be callable (a TreeBatch of one tree -> an item) or None, "
+                        f"got {type(transform).__name__}")
 
 
 def _index(length: int, index) -> int:
@@ -102,8 +150,12 @@ class TreeFolderDataset(Dataset):
         compact: drop null slots from each item (re-indexing its branches);
             by default items keep the slot layout of their file, so trees
             stored in a common layout stay in it.
+        num_slots: pad every item to this slot count ``N`` (a fixed shape for
+            models that need one); an item with more slots is refused.
+        transform: applied to each item (a ``TreeBatch`` of one tree) last, as
+            torchvision's datasets do; it may return anything (e.g. ``(tree, label)``).
 
-    Items: ``TreeBatch`` with ``B = 1`` (``points (1, N, H, W, 3)``, ...).
+    Items: ``TreeBatch`` with ``B = 1`` (``points (1, N, H, W, 3)``, ...), or what ``transform`` returns.
 
     Raises:
         FileNotFoundError: ``folder`` is not a folder.
@@ -111,7 +163,9 @@ class TreeFolderDataset(Dataset):
         TreeFileError: a file is not a tree file (the message names the file).
     """
 
-    def __init__(self, folder, pattern: str = "*.npz", dtype: torch.dtype = torch.float32, compact: bool = False):
+    def __init__(self, folder, pattern: str = "*.npz", dtype: torch.dtype = torch.float32, compact: bool = False,
+                 num_slots: int | None = None, transform=None):
+        _check_item_options(num_slots, transform)
         folder = Path(folder)
         if not folder.is_dir():
             what = "is not a folder" if folder.exists() else "does not exist"
@@ -121,6 +175,8 @@ class TreeFolderDataset(Dataset):
         self.pattern = pattern
         self.dtype = dtype
         self.compact = bool(compact)
+        self.num_slots = None if num_slots is None else int(num_slots)
+        self.transform = transform
         self.files: list[Path] = sorted(p for p in folder.glob(pattern) if p.is_file())
         if not self.files:
             raise ValueError(f"no tree files match {pattern!r} in folder {str(folder)!r}")
@@ -138,7 +194,7 @@ class TreeFolderDataset(Dataset):
         start = self._ends[f - 1] if f else 0
         return self.files[f], index - start
 
-    def __getitem__(self, index) -> TreeBatch:
+    def __getitem__(self, index):
         index = _index(len(self), index)
         f = bisect.bisect_right(self._ends, index)
         j = index - (self._ends[f - 1] if f else 0)
@@ -153,7 +209,8 @@ class TreeFolderDataset(Dataset):
             self._cache = (f, trees)
         item = trees[j]
         # a copy: a view would keep (and send between processes) the whole file's tensors
-        return item.tree_list()[0] if self.compact else item.clone()
+        item = item.tree_list()[0] if self.compact else item.clone()
+        return _item(item, self.num_slots, self.transform, index)
 
     def __getstate__(self):
         state = self.__dict__.copy()
@@ -176,6 +233,9 @@ class SpeciesDataset(Dataset):
         grid: ``(H, W)`` of every branch.
         dtype: floating dtype of the items.
         max_branches: cap of the branch count (default: the species').
+        num_slots: pad every item to this slot count ``N`` (at least the
+            largest tree's branch count, ``max_branches`` where given).
+        transform: applied to each item last (see :class:`TreeFolderDataset`).
     """
 
     def __init__(
@@ -186,7 +246,10 @@ class SpeciesDataset(Dataset):
         grid: tuple[int, int] = (32, 32),
         dtype: torch.dtype = torch.float32,
         max_branches: int | None = None,
+        num_slots: int | None = None,
+        transform=None,
     ):
+        _check_item_options(num_slots, transform)
         if not isinstance(n, (int, np.integer)) or isinstance(n, bool) or n < 1:
             raise ValueError(f"n must be an integer >= 1, got {n!r}")
         self.params = get_species(species)
@@ -197,11 +260,14 @@ class SpeciesDataset(Dataset):
         self.grid = tuple(grid)
         self.dtype = dtype
         self.max_branches = max_branches
+        self.num_slots = None if num_slots is None else int(num_slots)
+        self.transform = transform
 
     def __len__(self) -> int:
         return self.n
 
-    def __getitem__(self, index) -> TreeBatch:
+    def __getitem__(self, index):
         index = _index(self.n, index)
-        return generate_tree(self.params, tree_seed(self.seed, index), grid=self.grid, dtype=self.dtype,
+        tree = generate_tree(self.params, tree_seed(self.seed, index), grid=self.grid, dtype=self.dtype,
                              max_branches=self.max_branches)
+        return _item(tree, self.num_slots, self.transform, index)

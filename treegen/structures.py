@@ -72,6 +72,16 @@ class TreeBatch:
         if validate:
             self._validate()
 
+    def __getstate__(self) -> dict:
+        return {"points": self.points, "parent": self.parent, "s": self.s, "mask": self.mask}
+
+    def __setstate__(self, state: dict) -> None:
+        """Unpickling (``torch.load``, DataLoader workers) checks the conventions as the constructor does."""
+        if not isinstance(state, dict) or set(state) != {"points", "parent", "s", "mask"}:
+            keys = sorted(state) if isinstance(state, dict) else type(state).__name__
+            raise ValueError(f"a pickled TreeBatch must hold points, parent, s and mask, got {keys}")
+        self.__init__(state["points"], state["parent"], state["s"], state["mask"])
+
     # ------------------------------------------------------------------ checks
     def _validate(self) -> None:
         p, parent, s, mask = self.points, self.parent, self.s, self.mask
@@ -528,3 +538,27 @@ def _pad_lists(points, parent, s, mask):
         S[i, :k] = torch.as_tensor(s[i], dtype=ref.dtype, device=ref.device)
         M[i, :k] = True if mask is None else torch.as_tensor(mask[i], dtype=torch.bool, device=ref.device)
     return P, PAR, S, M
+
+
+def _collate(batch, *, collate_fn_map=None):
+    from .datasets import collate_trees
+
+    return collate_trees(batch)
+
+
+def _register_with_torch() -> None:
+    """``TreeBatch`` in torch's documented extension points: a ``DataLoader`` without ``collate_fn`` pads trees with
+    :func:`treegen.datasets.collate_trees`, and ``torch.load(weights_only=True)`` rebuilds a ``TreeBatch`` (its
+    tensors and attributes only: nothing else is unpickled)."""
+    try:
+        from torch.utils.data._utils.collate import default_collate_fn_map
+    except ImportError:  # a torch without the map: collate_fn=collate_trees still works
+        pass
+    else:
+        default_collate_fn_map.setdefault(TreeBatch, _collate)
+    add = getattr(torch.serialization, "add_safe_globals", None)
+    if add is not None:
+        add([TreeBatch])
+
+
+_register_with_torch()

@@ -90,8 +90,17 @@ def _solver(H: int, W: int, dtype: torch.dtype, device: torch.device) -> dict[st
 
 
 def _norm(x: torch.Tensor) -> torch.Tensor:
-    """Pointwise length of plane-layout vectors ``(3, ...)`` -> ``(...)``."""
-    return (x * x).sum(0).sqrt()
+    """Pointwise length of plane-layout vectors ``(3, ...)`` -> ``(...)``.
+
+    Under autograd the squared length is clamped to the dtype's smallest
+    normal number first, so the gradient of ``t |t|`` is zero, not
+    ``0 * inf``, where ``t = 0`` (null branches); the value differs from
+    ``|t|`` only below ``sqrt(tiny)``, where ``t |t|`` is 0 to the dtype.
+    """
+    sq = (x * x).sum(0)
+    if x.requires_grad and torch.is_grad_enabled():
+        sq = sq.clamp(min=torch.finfo(x.dtype).tiny)
+    return sq.sqrt()
 
 
 def _surface_kernel(f_u: torch.Tensor, f_v: torch.Tensor, squared: bool) -> tuple[torch.Tensor, torch.Tensor]:

@@ -1,7 +1,8 @@
 """Tree files: ``.npz`` archives loaded without pickle, written atomically.
 
-Keys: ``points (B,N,H,W,3) float32``, ``parent (B,N) int64``, ``s (B,N) float32``,
-``mask (B,N) bool``, ``format = "treegen-tree"`` and an integer ``version``.
+Keys: ``points (B,N,H,W,3)`` and ``s (B,N)`` float32 (float64 for float64
+trees), ``parent (B,N) int64``, ``mask (B,N) bool``, ``format = "treegen-tree"``
+and an integer ``version``.
 """
 
 from __future__ import annotations
@@ -36,15 +37,17 @@ class TreeFileError(ValueError):
 def save(path, trees: TreeBatch) -> Path:
     """Write ``trees`` to ``path`` (``.npz``) atomically; returns the path.
 
-    Points and ``s`` are stored as float32; a failure leaves no file behind.
+    Points and ``s`` keep the trees' dtype where it is float64, else are
+    stored as float32 (half precision included); a failure leaves no file behind.
     """
     if not isinstance(trees, TreeBatch):
         raise TypeError(f"trees must be a TreeBatch, got {type(trees).__name__}")
     path = Path(path)
+    dtype = torch.float64 if trees.dtype == torch.float64 else torch.float32
     arrays = {
-        "points": trees.points.detach().cpu().to(torch.float32).numpy(),
+        "points": trees.points.detach().cpu().to(dtype).numpy(),
         "parent": trees.parent.detach().cpu().numpy().astype(np.int64),
-        "s": trees.s.detach().cpu().to(torch.float32).numpy(),
+        "s": trees.s.detach().cpu().to(dtype).numpy(),
         "mask": trees.mask.detach().cpu().numpy().astype(bool),
         "format": np.array(FORMAT),
         "version": np.array(VERSION, dtype=np.int64),

@@ -67,6 +67,71 @@ def _fsync_dir(path: Path) -> None:
             os.close(fd)
 
 
+def _encode(where: str, value, arrays: dict, trees: dict) -> tuple[dict, object]:
+    """The kind record of one value, and its JSON value (``None`` unless the kind is ``"json"``).
+
+    Tensors and arrays go into ``arrays``, trees into ``trees`` (named by the
+    record); a dict that holds any of them becomes a ``"dict"`` record of its own keys.
+    """
+    if isinstance(value, TreeBatch):
+        record = {"kind": "trees", "file": f"tree-{len(trees)}.npz"}
+        trees[record["file"]] = value
+        return record, None
+    if isinstance(value, torch.Tensor):
+        t = value.detach().cpu()
+        dtype = str(t.dtype).removeprefix("torch.")
+        if t.dtype == torch.bfloat16:  # numpy has no bfloat16; float32 holds it exactly
+            t = t.to(torch.float32)
+        try:
+            a = t.numpy()
+        except TypeError as exc:
+            raise TypeError(f"{where}: tensors of dtype {dtype} cannot be saved ({exc})") from None
+        record = {"kind": "tensor", "array": f"a{len(arrays)}", "dtype": dtype}
+        arrays[record["array"]] = a
+        return record, None
+    if isinstance(value, np.ndarray):
+        if value.dtype.hasobject or value.dtype.kind not in "biufcSU":
+            raise TypeError(f"{where}: numpy arrays of dtype {value.dtype} cannot be saved without pickle; "
+                            "use a numeric, bool or string array")
+        record = {"kind": "ndarray", "array": f"a{len(arrays)}"}
+        arrays[record["array"]] = value
+        return record, None
+    if isinstance(value, np.generic) and not isinstance(value, np.object_):
+        return {"kind": "json"}, value.item()
+    if _is_json(value):
+        return {"kind": "json"}, value
+    if isinstance(value, dict):  # a nested state_dict (of a model, an optimiser)
+        keys, inner = _encode_dict(where, value, arrays, trees, int_keys=True)
+        return {"kind": "dict", "keys": keys, "values": inner}, None
+    raise TypeError(
+        f"{where} must be a tensor, a numpy array, a TreeBatch, a JSON value "
+        f"(None, bool, int, float, str, lists and dicts of them) or a dict of these, got {type(value).__name__}"
+    )
+
+
+def _encode_dict(where: str, state: dict, arrays: dict, trees: dict, int_keys: bool = False) -> tuple[dict, dict]:
+    """Kind records and JSON values of a dict's keys (see :func:`_encode`).
+
+    With ``int_keys`` (nested dicts: an optimiser's state is keyed by parameter
+    index) integer keys are taken too, recorded as strings with ``"int": true``.
+    """
+    kinds, values = {}, {}
+    for key, value in state.items():
+        is_int = int_keys and isinstance(key, (int, np.integer)) and not isinstance(key, bool)
+        if not isinstance(key, str) and not is_int:
+            allowed = "strings or integers" if int_keys else "strings"
+            raise TypeError(f"{where} keys must be {allowed}, got {key!r} ({type(key).__name__})")
+        name = str(int(key)) if is_int else key
+        if name in kinds:
+            raise TypeError(f"{where} has the key {name!r} both as a string and as an integer")
+        kinds[name], json_value = _encode(f"{where}[{key!r}]", value, arrays, trees)
+        if is_int:
+            kinds[name]["int"] = True
+        if kinds[name]["kind"] == "json":
+            values[name] = json_value
+    return kinds, values
+
+
 class Checkpoint:
     """Snapshots ``(step, state)`` in ``folder``.
 
@@ -75,9 +140,11 @@ class Checkpoint:
     * ``torch.Tensor`` (any device, loaded on the CPU; ``requires_grad`` is
       not kept; ``bfloat16`` round-trips through float32),
     * ``numpy.ndarray`` (numeric or bool; object arrays are refused),
-    * :class:`~treegen.TreeBatch` (saved as a tree file: float32 points),
+    * :class:`~treegen.TreeBatch` (saved as a tree file, in its dtype: float32 or float64),
     * JSON values: ``None``, bool, int, float, str, and lists/dicts of them
-      (tuples come back as lists; numpy scalars come back as Python scalars).
+      (tuples come back as lists; numpy scalars come back as Python scalars),
+    * dicts of all these, nested to any depth, with string or integer keys
+      (a model's and an optimiser's ``state_dict()``; they come back as plain dicts).
 
     Nothing is pickled: arrays go to ``.npz`` loaded with ``allow_pickle=False``,
     the rest to JSON.
@@ -114,43 +181,8 @@ class Checkpoint:
         if not isinstance(state, dict):
             raise TypeError(f"state must be a dict of str keys, got {type(state).__name__}")
         step = int(step)
-        kinds, values, arrays, trees = {}, {}, {}, {}
-        for key, value in state.items():
-            if not isinstance(key, str):
-                raise TypeError(f"state keys must be strings, got {key!r} ({type(key).__name__})")
-            if isinstance(value, TreeBatch):
-                kinds[key] = {"kind": "trees", "file": f"tree-{len(trees)}.npz"}
-                trees[kinds[key]["file"]] = value
-            elif isinstance(value, torch.Tensor):
-                t = value.detach().cpu()
-                dtype = str(t.dtype).removeprefix("torch.")
-                if t.dtype == torch.bfloat16:  # numpy has no bfloat16; float32 holds it exactly
-                    t = t.to(torch.float32)
-                try:
-                    a = t.numpy()
-                except TypeError as exc:
-                    raise TypeError(f"state[{key!r}]: tensors of dtype {dtype} cannot be saved ({exc})") from None
-                kinds[key] = {"kind": "tensor", "array": f"a{len(arrays)}", "dtype": dtype}
-                arrays[kinds[key]["array"]] = a
-            elif isinstance(value, np.ndarray):
-                if value.dtype.hasobject or value.dtype.kind not in "biufcSU":
-                    raise TypeError(
-                        f"state[{key!r}]: numpy arrays of dtype {value.dtype} cannot be saved without pickle; "
-                        "use a numeric, bool or string array"
-                    )
-                kinds[key] = {"kind": "ndarray", "array": f"a{len(arrays)}"}
-                arrays[kinds[key]["array"]] = value
-            elif isinstance(value, np.generic) and not isinstance(value, np.object_):
-                kinds[key] = {"kind": "json"}
-                values[key] = value.item()
-            elif _is_json(value):
-                kinds[key] = {"kind": "json"}
-                values[key] = value
-            else:
-                raise TypeError(
-                    f"state[{key!r}] must be a tensor, a numpy array, a TreeBatch or a JSON value "
-                    f"(None, bool, int, float, str, lists and dicts of them), got {type(value).__name__}"
-                )
+        arrays, trees = {}, {}
+        kinds, values = _encode_dict("state", state, arrays, trees)
         record = {"format": FORMAT, "version": VERSION, "step": step, "keys": kinds, "values": values}
 
         self.folder.mkdir(parents=True, exist_ok=True)
@@ -238,8 +270,7 @@ class Checkpoint:
     def load_latest(self) -> tuple[int, dict] | None:
         """``(step, state)`` of the latest completed save, or ``None`` when there is none.
 
-        Tensors come back on the CPU with their dtype; ``TreeBatch`` values as
-        loaded by :func:`treegen.io.trees.load` (float32). When the latest
+        Tensors and ``TreeBatch`` values come back on the CPU with their dtype. When the latest
         step is damaged, the step before it is loaded instead, with a warning.
 
         Raises:
@@ -279,30 +310,8 @@ class Checkpoint:
             archive = np.load(apath, allow_pickle=False)
         except (OSError, ValueError, zipfile.BadZipFile) as exc:
             raise CheckpointError(f"{apath}: not a readable .npz ({exc})") from exc
-        state = {}
         with archive:
-            for key, info in record["keys"].items():
-                kind = info.get("kind")
-                if kind == "json":
-                    state[key] = record["values"][key]
-                elif kind in ("tensor", "ndarray"):
-                    try:
-                        a = archive[info["array"]]
-                    except (KeyError, ValueError) as exc:
-                        raise CheckpointError(f"{apath}: array of key {key!r} missing or unreadable ({exc})") from exc
-                    if kind == "ndarray":
-                        state[key] = a
-                    else:
-                        dtype = getattr(torch, info["dtype"], None)
-                        if not isinstance(dtype, torch.dtype):
-                            raise CheckpointError(f"{path}:1: unknown tensor dtype {info['dtype']!r} of key {key!r}")
-                        state[key] = torch.from_numpy(np.array(a)).to(dtype)
-                elif kind == "trees":
-                    from ..io.trees import load as load_trees
-
-                    state[key] = load_trees(folder / info["file"])
-                else:
-                    raise CheckpointError(f"{path}:1: unknown kind {kind!r} of key {key!r}")
+            state = _decode_dict(record["keys"], record["values"], archive, folder, path, apath)
         return int(record["step"]), state
 
     # --------------------------------------------------------------- clearing
@@ -313,3 +322,43 @@ class Checkpoint:
         self._pointer.unlink(missing_ok=True)
         self._remove_temporaries()
         self._prune(set())
+
+
+def _decode_dict(kinds: dict, values: dict, archive, folder: Path, path: Path, apath: Path) -> dict:
+    """The dict that :func:`_encode_dict` recorded as ``(kinds, values)``."""
+    if not isinstance(kinds, dict) or not isinstance(values, dict):
+        raise CheckpointError(f"{path}:1: keys and values must be JSON objects")
+    state = {}
+    for name, info in kinds.items():
+        kind = info.get("kind") if isinstance(info, dict) else None
+        key = name
+        if kind is not None and info.get("int"):
+            try:
+                key = int(name)
+            except ValueError:
+                raise CheckpointError(f"{path}:1: key {name!r} is marked as an integer") from None
+        if kind == "json":
+            if name not in values:
+                raise CheckpointError(f"{path}:1: the value of key {key!r} is missing")
+            state[key] = values[name]
+        elif kind in ("tensor", "ndarray"):
+            try:
+                a = archive[info["array"]]
+            except (KeyError, ValueError) as exc:
+                raise CheckpointError(f"{apath}: array of key {key!r} missing or unreadable ({exc})") from exc
+            if kind == "ndarray":
+                state[key] = a
+            else:
+                dtype = getattr(torch, str(info.get("dtype")), None)
+                if not isinstance(dtype, torch.dtype):
+                    raise CheckpointError(f"{path}:1: unknown tensor dtype {info.get('dtype')!r} of key {key!r}")
+                state[key] = torch.from_numpy(np.array(a)).to(dtype)
+        elif kind == "trees":
+            from ..io.trees import load as load_trees
+
+            state[key] = load_trees(folder / str(info.get("file")), dtype=None)
+        elif kind == "dict":
+            state[key] = _decode_dict(info.get("keys"), info.get("values"), archive, folder, path, apath)
+        else:
+            raise CheckpointError(f"{path}:1: unknown kind {kind!r} of key {key!r}")
+    return state
