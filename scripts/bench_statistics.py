@@ -30,6 +30,8 @@ def main() -> None:
     ap.add_argument("--no-fit", action="store_true", help="skip the end-to-end fit")
     ap.add_argument("--scale", nargs="*", type=int, default=None, metavar="N",
                     help="time the Karcher mean + fit on N shrubs each (no value: 16 64 256)")
+    ap.add_argument("--transform", type=int, default=None, metavar="N",
+                    help="time PCAGaussian.transform of N new shrubs of 20 branches onto a fitted model (issue 18)")
     add_allocator_option(ap)
     args = ap.parse_args()
     from treegen.data.species import generate_tree
@@ -69,6 +71,8 @@ def main() -> None:
                 print(f"{'  ' + key:<52}{s[key]:>10.1f}")
     if args.scale is not None:
         _scale(args.scale or [16, 64, 256])
+    if args.transform is not None:
+        _transform(args.transform)
 
 
 SCALE_TARGETS = {64: 300.0, 256: 1200.0}  # seconds, Karcher mean + fit (issue 15)
@@ -103,6 +107,34 @@ def _scale(sizes: list[int]) -> None:
         print(f"{n:>6}{km.template.num_slots:>7}{100 * float(km.template.coverage.mean()):>9.1f}%{km.iterations:>12}"
               f"{per_it:>13.1f}{per_it / n:>11.3f}{t1 - t0:>11.1f}{t2 - t1:>8.1f}{t2 - t0:>9.1f}"
               f"{'-' if target is None else f'{target:.0f}':>8}{ok:>5}", flush=True)
+
+
+TRANSFORM_TARGET = 10.0  # new 20-branch trees per second (issue 18)
+
+
+def _transform(n: int) -> None:
+    from treegen import karcher_mean
+    from treegen.data.species import generate_tree
+    from treegen.models import PCAGaussian
+    from treegen.pipeline import load_config, load_trees
+
+    cfg = load_config(ROOT / "configs" / "shrub.yaml")
+    reg = dict(cfg["weights"], **cfg["registration"])
+    trees = load_trees(cfg)
+    km = karcher_mean(trees, iterations=cfg["karcher"]["iterations"], tol=cfg["karcher"]["tol"],
+                      min_support=cfg["karcher"]["min_support"], progress=False, **reg)
+    model = PCAGaussian(n_components=cfg["model"]["n_components"], lambda_p=cfg["weights"]["lambda_p"]).fit(km)
+    H, W = cfg["grid"]
+    new = [generate_tree("shrub", 10_000 + i, grid=(H, W), max_branches=20) for i in range(n)]
+    model.transform(new[:2], **reg)  # warm caches
+    t0 = time.perf_counter()
+    _, coverage = model.transform(new, return_coverage=True, **reg)
+    rate = n / (time.perf_counter() - t0)
+    print(f"\ntransform of {n} new shrubs ({sum(t.num_branches_per_tree().item() for t in new) / n:.1f} branches, "
+          f"{H}x{W}) onto a model of {len(trees)} ({model.parent_.shape[0]} slots), {cfg['registration']}")
+    print(f"{'trees/s':>10}{'coverage mean':>15}{'min':>8}{'target':>8}{'ok':>5}")
+    print(f"{rate:>10.1f}{100 * float(coverage.mean()):>14.1f}%{100 * float(coverage.min()):>7.1f}%"
+          f"{TRANSFORM_TARGET:>8.0f}{'yes' if rate >= TRANSFORM_TARGET else 'NO':>5}")
 
 
 if __name__ == "__main__":

@@ -344,7 +344,8 @@ def _fit_into(cfg: dict, out: Path, stage: Path, progress: bool) -> dict:
         n_comp = n_max
     model = PCAGaussian(n_components=n_comp, lambda_p=cfg["weights"]["lambda_p"], truncation=m["truncation"],
                         min_branch_fraction=m["min_branch_fraction"], presence=m["presence"])
-    model.fit(km.registered, branch_counts=km.template.branches if m["presence"] == "sampled" else None)
+    model.fit(km.registered, branch_counts=km.template.branches if m["presence"] == "sampled" else None,
+              template=km.mean)
     t_fit = time.perf_counter() - t0 - t_data - t_mean
     from .io.trees import save
 

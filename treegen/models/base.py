@@ -71,8 +71,8 @@ __all__ = [
 ]
 
 FORMAT = "treegen-model"
-VERSION = 3  # 2: learned hyper-parameters (PCAGaussian.lambda_p_) are buffers; 3: branch presence; older files are read too
-_READS = (1, 2, 3)
+VERSION = 4  # 2: learned hyper-parameters (PCAGaussian.lambda_p_) are buffers; 3: branch presence; 4: the template
+_READS = (1, 2, 3, 4)  # older files are read too
 _META_KEYS = ("format", "version", "class", "params")
 _REGISTRY: dict[str, type] = {}
 

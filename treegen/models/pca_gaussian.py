@@ -43,6 +43,7 @@ from ..stats.features import (
     check_common_layout,
     check_feature_matrix,
     feature_dim,
+    features_to_tangent,
     layout_of,
     slot_energy,
     tree_features,
@@ -51,7 +52,8 @@ from ..stats.features import (
 from ..stats.decoding import decode_trees
 from ..stats.pca import TangentPCA, _check_n_components, _features_to_trees
 from ..structures import TreeBatch, branch_depth
-from .base import TreeGenerator
+from .._checks import check_int
+from .base import NotFittedError, TreeGenerator
 
 __all__ = ["PCAGaussian", "PRESENCE", "truncated_normal"]
 
@@ -206,6 +208,24 @@ def _fill_absent(x: torch.Tensor, mask: torch.Tensor, fill: torch.Tensor, N: int
     return x
 
 
+def _check_template(template, trees: TreeBatch) -> TreeBatch:
+    """The template of a fit: given (``B = 1``, the layout's first slots), or the conditional mean of ``trees``."""
+    if template is None:
+        from ..karcher import _mean_of
+
+        return _mean_of(trees, conditional=True)
+    if not isinstance(template, TreeBatch) or template.batch_size != 1:
+        got = f"a TreeBatch of {template.batch_size} trees" if isinstance(template, TreeBatch) else type(template).__name__
+        raise ValueError(f"template must be the tree (a TreeBatch of B = 1) the trees were registered onto, got {got}")
+    M, N = template.num_slots, trees.num_slots
+    if template.grid_size != trees.grid_size or M > N or not torch.equal(template.parent[0].cpu(), trees.parent[0, :M].cpu()):
+        raise ValueError(
+            f"template must have the trees' grid {trees.grid_size} and the parents of the first slots of their "
+            f"layout ({N} slots), got {M} slots on a {template.grid_size} grid that do not match"
+        )
+    return template.detach()
+
+
 def _ground_bound(trees: TreeBatch) -> float:
     """The deepest any training tree reaches below its root base, per tree size, and at least ``DEFAULT_GROUND``."""
     from ..metrics.validity import DEFAULT_GROUND
@@ -265,6 +285,10 @@ class PCAGaussian(TreeGenerator):
         the smallest and largest training branch count; ground_: ``() float64``, how far
         below its root base (a share of the tree's size) a sampled branch may reach: the
         training trees' deepest, and at least :data:`~treegen.metrics.validity.DEFAULT_GROUND`.
+        template_points_: ``(M, H, W, 3) float``, template_s_: ``(M,) float``,
+        template_mask_: ``(M,) bool``: the tree the training trees were registered onto
+        (its parents are ``parent_[:M]``, ``M <= N``), which :meth:`transform` registers
+        new trees onto; ``M = 0`` in files written before templates were kept.
     """
 
     _buffer_names = (
@@ -285,6 +309,9 @@ class PCAGaussian(TreeGenerator):
         "count_residual_",
         "count_range_",
         "ground_",
+        "template_points_",
+        "template_s_",
+        "template_mask_",
     )
 
     def __init__(
@@ -329,24 +356,38 @@ class PCAGaussian(TreeGenerator):
         return Layout(self.parent_, self.mask_, (H, W))
 
     # ----------------------------------------------------------------- fitting
-    def fit(self, X, branch_counts=None) -> "PCAGaussian":
+    def fit(self, X, branch_counts=None, template: TreeBatch | None = None) -> "PCAGaussian":
         """Fit to trees in one common layout (a ``TreeBatch`` or a Dataset of ``TreeBatch`` items).
 
         Args:
-            X: the trees, e.g. ``treegen.karcher_mean(...).registered``.
+            X: the trees, e.g. ``treegen.karcher_mean(...).registered``; or the
+                :class:`~treegen.KarcherResult` itself, which gives the trees, their
+                branch counts and the template.
             branch_counts: ``(n,)`` each tree's branch count before it was put
                 into the layout (``KarcherResult.template.branches``): the
                 counts samples are drawn to have. Default: the real slots of ``X``.
+            template: the tree (``B = 1``) that ``X`` was registered onto, in the
+                first slots of its layout (``KarcherResult.mean``): kept for
+                :meth:`transform`. Default: the mean of ``X`` in tangent space
+                (each slot over the trees that have it).
 
         Raises ``ValueError`` if they are not in a common layout (register them
         first, e.g. with ``treegen.karcher_mean``) or if a kept component has
         no variance (ask for fewer components).
         """
+        from ..karcher import KarcherResult
+
+        if isinstance(X, KarcherResult):
+            if X.template is not None and branch_counts is None:
+                branch_counts = X.template.branches
+            template = X.mean if template is None else template
+            X = X.registered
         trees = self._as_batch(X).detach()
         check_common_layout(trees)
         if trees.batch_size < 2:
             raise ValueError(f"a Gaussian needs at least 2 training trees, got {trees.batch_size}")
         counts = self._check_counts(branch_counts, trees)
+        template = _check_template(template, trees)
         x = tree_features(trees, self.lambda_p)
         N = trees.num_slots
         H, W = trees.grid_size
@@ -383,7 +424,81 @@ class PCAGaussian(TreeGenerator):
         self.lambda_p_ = torch.tensor(float(self.lambda_p), dtype=torch.float64, device=x.device)
         self._fit_presence((x - self.mean_) @ self.components_.T, trees.mask, counts)
         self.ground_ = torch.tensor(_ground_bound(trees), dtype=torch.float64, device=x.device)
+        self.template_points_ = template.points[0].to(x)
+        self.template_s_ = template.s[0].to(x)
+        self.template_mask_ = template.mask[0].clone()
         return self
+
+    def fit_transform(self, X, branch_counts=None, template: TreeBatch | None = None) -> torch.Tensor:
+        """:meth:`fit`, then the PCA coordinates ``(n, k)`` of the training trees (they are in the layout already)."""
+        from ..karcher import KarcherResult
+
+        self.fit(X, branch_counts, template)
+        return self.encode(X.registered if isinstance(X, KarcherResult) else self._as_batch(X).detach())
+
+    def template(self) -> TreeBatch:
+        """The tree the training trees were registered onto (``B = 1``, ``M`` slots: see ``template_points_``)."""
+        self._check_fitted()
+        M = self.template_points_.shape[0]
+        if M == 0:
+            raise NotFittedError(
+                f"this {type(self).__name__} was saved before models kept their template (model file version < 4): "
+                "fit it again to register new trees onto it"
+            )
+        return TreeBatch(self.template_points_[None], self.parent_[None, :M], self.template_s_[None],
+                         self.template_mask_[None])
+
+    def transform(self, trees, return_coverage: bool = False, batch_size: int = 32, progress: bool = False,
+                  **registration) -> torch.Tensor | tuple[torch.Tensor, torch.Tensor]:
+        """PCA coordinates ``(B, k)`` of new trees: each registered onto the template and put into the model's slots.
+
+        Args:
+            trees: a ``TreeBatch`` (any layout, any branch count) or a list of them.
+            return_coverage: also return each tree's coverage ``(B,) float64``: the
+                share of its surface area in the template's slots (a branch that no
+                slot matches is left out of the code; see :mod:`treegen.template`).
+            batch_size: trees registered in one batched call.
+            progress: a progress bar over the batches.
+            **registration: options of :func:`treegen.registration.register_pairs`
+                (``rotation``, ``reparam``, the weights ...): use those the
+                training trees were registered with (a config's ``registration``).
+
+        Trees already in the model's layout need no registration: :meth:`encode` them.
+        """
+        from ..registration import register_pairs
+        from ..structures import tree_items
+        from ..template import project
+
+        template = self.template()
+        items = tree_items(trees)
+        if not items:
+            raise ValueError("trees must hold at least one tree, got none")
+        check_int("batch_size", batch_size, 1)
+        H, W = self.layout_.grid
+        for i, item in enumerate(items):
+            if item.grid_size != (H, W):
+                raise ValueError(f"trees[{i}] has a {item.grid_size[0]}x{item.grid_size[1]} grid; the model's is {H}x{W}")
+        items = [item.to(device=template.device, dtype=template.dtype) for item in items]
+        options = {"lambda_p": float(self.lambda_p_), **registration}  # the fit's weight of s, unless given
+        starts = range(0, len(items), int(batch_size))
+        if progress:
+            from tqdm.auto import tqdm
+
+            starts = tqdm(starts, desc="transform", unit="batch")
+        results = []
+        for start in starts:
+            chunk = items[start : start + int(batch_size)]
+            results += register_pairs([template] * len(chunk), chunk, **options)
+        layout = project(template, results, self.parent_, self._borrowed_s())
+        codes = self.encode(layout.trees)
+        return (codes, layout.coverage) if return_coverage else codes
+
+    def _borrowed_s(self) -> torch.Tensor:
+        """``(N,)``: the ``s`` of each slot at ``z = 0``, which a tree without a branch there takes."""
+        H, W = self.layout_.grid
+        N = self.parent_.shape[0]
+        at_zero = self.decode_features(self.mean_.new_zeros(1, self.n_components_))
+        return features_to_tangent(at_zero, N, H, W, self._fitted_lambda_p)[2][0].clamp(0, 1)
 
     @staticmethod
     def _check_counts(branch_counts, trees: TreeBatch) -> torch.Tensor:
@@ -817,6 +932,13 @@ class PCAGaussian(TreeGenerator):
             params.setdefault("presence", "continuous")
         if "ground_" not in arrays:
             arrays["ground_"] = np.array(np.inf, dtype=np.float64)  # not learned then: no bound
+        # Files before version 4 kept no template: an empty one (transform asks for a new fit)
+        if "template_points_" not in arrays and "grid_" in arrays and "mean_" in arrays:
+            H, W = (int(v) for v in np.asarray(arrays["grid_"]).reshape(-1)[:2])
+            dt = np.asarray(arrays["mean_"]).dtype
+            arrays["template_points_"] = np.zeros((0, H, W, 3), dt)
+            arrays["template_s_"] = np.zeros(0, dt)
+            arrays["template_mask_"] = np.zeros(0, bool)
 
     def __setstate__(self, state: dict) -> None:
         # a whole module pickled by a version before lambda_p_ (torch.save(model)) stays fitted
@@ -831,13 +953,14 @@ class PCAGaussian(TreeGenerator):
             "mean_": "f", "components_": "f", "explained_variance_": "f", "explained_variance_ratio_": "f",
             "slot_energy_": "f", "parent_": "i", "grid_": "i", "n_samples_": "i", "mask_": "b",
             "presence_mean_": "f", "presence_coef_": "f", "presence_residual_": "f", "count_coef_": "f",
-            "count_residual_": "f", "count_range_": "i",
+            "count_residual_": "f", "count_range_": "i", "template_points_": "f", "template_s_": "f",
+            "template_mask_": "b",
         }
         ndims = {
             "mean_": 1, "components_": 2, "explained_variance_": 1, "explained_variance_ratio_": 1,
             "slot_energy_": 1, "parent_": 1, "grid_": 1, "n_samples_": 0, "mask_": 1,
             "presence_mean_": 1, "presence_coef_": 2, "presence_residual_": 2, "count_coef_": 1,
-            "count_residual_": 1, "count_range_": 1,
+            "count_residual_": 1, "count_range_": 1, "template_points_": 4, "template_s_": 1, "template_mask_": 1,
         }
         for key, kind in kinds.items():
             a = arrays[key]
@@ -904,6 +1027,18 @@ class PCAGaussian(TreeGenerator):
             raise ValueError("mask_ must have exactly one real root slot")
         if (mask & (parent >= 0) & ~mask[parent.clip(min=0)]).any():
             raise ValueError("mask_ has a real slot under a null parent")
+        M = arrays["template_points_"].shape[0]
+        if M > N or arrays["template_points_"].shape[1:] != (H, W, 3) or arrays["template_s_"].shape != (M,) \
+                or arrays["template_mask_"].shape != (M,):
+            raise ValueError(f"template_points_, template_s_ and template_mask_ must have shapes (M, {H}, {W}, 3), (M,) "
+                             f"and (M,) with M <= N = {N}, got {arrays['template_points_'].shape}, "
+                             f"{arrays['template_s_'].shape} and {arrays['template_mask_'].shape}")
+        if M:
+            t_mask, t_parent = arrays["template_mask_"], parent[:M]
+            if int((t_mask & (t_parent == -1)).sum()) != 1 or (t_mask & (t_parent >= 0) & ~t_mask[t_parent.clip(min=0)]).any():
+                raise ValueError("template_mask_ must have one real root and no real slot under a null parent")
+            if ((arrays["template_s_"] < 0) | (arrays["template_s_"] > 1)).any():
+                raise ValueError("template_s_ must lie in [0, 1]")
         lo, hi = (int(v) for v in arrays["count_range_"])
         if not 1 <= lo <= hi:
             raise ValueError(f"count_range_ must be (low, high) branch counts with 1 <= low <= high, got {[lo, hi]}")

@@ -1,0 +1,85 @@
+"""New trees into a fitted model: the template kept by fit, transform, fit_transform, files without a template."""
+
+import numpy as np
+import pytest
+import torch
+
+import treegen
+from conftest import permute_siblings
+from treegen import TreeBatch
+from treegen.data.species import generate_tree
+from treegen.models import NotFittedError, PCAGaussian
+from treegen.registration import register_pairs
+from treegen.template import project
+
+GRID = (10, 8)
+OPTIONS = dict(reparam=False, rotation="upright")
+
+
+@pytest.fixture(scope="module")
+def fitted():
+    """Shrubs registered onto a fixed template (a Karcher mean), and a model fitted on them with it."""
+    trees = [generate_tree("shrub", i, grid=GRID, dtype=torch.float64, max_branches=12) for i in range(10)]
+    km = treegen.karcher_mean(trees, iterations=2, progress=False, **OPTIONS)
+    template = km.mean
+    model = PCAGaussian(n_components=4).fit(km)  # parents of the registered layout start with the template's
+    results = register_pairs([template] * len(trees), trees, lambda_p=1.0, **OPTIONS)
+    layout = project(template, results, model.parent_, model._borrowed_s())
+    return trees, template, model, layout
+
+
+def test_transform_registers_new_trees_onto_the_kept_template_as_encode_of_their_registration(fitted):
+    trees, template, model, layout = fitted
+    kept = model.template()
+    assert torch.equal(kept.points, template.points.to(kept.points)) and torch.equal(kept.mask, template.mask)
+    codes, coverage = model.transform(trees, return_coverage=True, **OPTIONS)
+    assert codes.shape == (len(trees), model.n_components_)
+    torch.testing.assert_close(codes, model.encode(layout.trees), rtol=0, atol=1e-9)
+    torch.testing.assert_close(coverage, layout.coverage)
+    assert bool((coverage > 0.5).all() and (coverage <= 1 + 1e-9).all())
+    # batched as one or as many calls: the same codes
+    torch.testing.assert_close(model.transform(trees, batch_size=3, **OPTIONS), codes, rtol=0, atol=1e-9)
+
+
+def test_transform_does_not_see_sibling_order_or_where_the_tree_stands(fitted):
+    # (a turn about the vertical is not in this list: the upright search can end in another
+    # rotation for a turned copy, and then in other codes; see the registration issue)
+    trees, _, model, _ = fitted
+    tree = trees[3]
+    shuffled, _ = permute_siblings(tree, seed=4)
+    moved = shuffled.with_points((shuffled.points + torch.tensor([3.0, -2.0, 0.5], dtype=tree.dtype))
+                                 * shuffled.mask[..., None, None, None])
+    base = model.transform([tree], **OPTIONS)
+    for other in (shuffled, moved):
+        torch.testing.assert_close(model.transform([other], **OPTIONS), base, rtol=0, atol=1e-6)
+
+
+def test_fit_transform_is_fit_then_encode_and_the_template_defaults_to_the_conditional_mean(fitted):
+    _, _, _, layout = fitted
+    a = PCAGaussian(n_components=3)
+    codes = a.fit_transform(layout.trees)
+    b = PCAGaussian(n_components=3).fit(layout.trees)
+    torch.testing.assert_close(codes, b.encode(layout.trees))
+    t = a.template()
+    assert t.num_slots == layout.trees.num_slots and torch.equal(t.mask[0], layout.trees.mask.any(0))
+    with pytest.raises(ValueError, match=r"template must be the tree \(a TreeBatch of B = 1\) .* got a TreeBatch of 2"):
+        PCAGaussian(n_components=3).fit(layout.trees, template=layout.trees[:2])
+
+
+def test_a_model_file_keeps_the_template_and_an_older_file_asks_for_a_new_fit(fitted, tmp_path):
+    trees, _, model, _ = fitted
+    back = PCAGaussian.load(model.save(tmp_path / "m.npz"))
+    torch.testing.assert_close(back.transform(trees[:2], **OPTIONS), model.transform(trees[:2], **OPTIONS))
+    with np.load(tmp_path / "m.npz") as f:
+        old = {k: f[k] for k in f.files if not k.startswith("template_")}
+    old["version"] = np.array(3, dtype=np.int64)
+    np.savez(tmp_path / "v3.npz", **old)
+    v3 = PCAGaussian.load(tmp_path / "v3.npz")
+    torch.testing.assert_close(v3.encode(model.mean_tree()), model.encode(model.mean_tree()))
+    with pytest.raises(NotFittedError, match=r"saved before models kept their template .* fit it again"):
+        v3.transform(trees[:1], **OPTIONS)
+    bad = dict(np.load(tmp_path / "m.npz"))
+    bad["template_s_"] = bad["template_s_"] + 2.0
+    np.savez(tmp_path / "bad.npz", **bad)
+    with pytest.raises(ValueError, match=r"bad.npz: template_s_ must lie in \[0, 1\]"):
+        PCAGaussian.load(tmp_path / "bad.npz")
