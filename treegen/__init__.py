@@ -65,6 +65,7 @@ _LAZY = {
     "tree_features": ("stats", "tree_features"),
     "features_to_tangent": ("stats", "features_to_tangent"),
     "ElasticTreeLoss": ("losses", "ElasticTreeLoss"),
+    "TreeParameters": ("parameters", "TreeParameters"),
     "elastic_distance": ("losses", "elastic_distance"),
     "TreeFolderDataset": ("datasets", "TreeFolderDataset"),
     "SpeciesDataset": ("datasets", "SpeciesDataset"),

@@ -13,6 +13,23 @@ it borrowed from its counterpart, so a real/null pair costs only its SRNF
 term (``||q_real||^2``, the branch's area). Trees from elsewhere should give
 null slots the ``s`` of the matching real slot (or equal values).
 
+Invariances
+-----------
+The loss compares the two trees slot by slot and point by point, as they
+stand. It does not change when
+
+- any branch of either tree is translated on its own (the SRNF sees a
+  branch's shape, not where it is): optimising points with it lets children
+  drift off their parents; fit :class:`treegen.TreeParameters` instead, whose
+  branches stay attached by construction;
+- both trees are rotated by the same rotation, shifted by the same number of
+  points around every ring, or have their slots permuted alike.
+
+It changes when one tree alone is rotated or reparameterised (register the
+trees first: :func:`treegen.register`'s ``layout``), and scaling both trees
+by ``c`` scales the SRNF term by ``c^2`` (the ``s`` term not at all).
+``tests/test_parameters.py`` checks each of these.
+
 Features for downstream models
 ------------------------------
 :func:`elastic_features` maps each tree to one vector ``f (D_e,)``,
