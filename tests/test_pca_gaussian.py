@@ -222,6 +222,21 @@ def test_samples_reproducible_and_batched_decode_equals_blocks(model, monkeypatc
     torch.testing.assert_close(single.points, whole.points[:3], rtol=0, atol=1e-12)
 
 
+def test_the_kept_decode_columns_follow_the_buffers(trees):
+    a = PCAGaussian(n_components=3, presence="continuous").fit(trees[:15])
+    b = PCAGaussian(n_components=3, presence="continuous").fit(trees[15:])
+    z = 0.5 * a.sample_latent(4, gen(1))
+    before = a.decode(z)  # keeps a's packed columns
+    a.load_state_dict(b.state_dict())  # same shapes: the buffers change in place
+    torch.testing.assert_close(a.decode(z).points, b.decode(z).points, rtol=0, atol=0)
+    assert not torch.equal(a.decode(z).points, before.points)
+    with torch.no_grad():
+        a.mean_.mul_(1.01)  # an edit in place
+    c = PCAGaussian(n_components=3, presence="continuous").fit(trees[15:])
+    c.load_state_dict(a.state_dict())
+    torch.testing.assert_close(a.decode(z).points, c.decode(z).points, rtol=0, atol=0)
+
+
 @pytest.mark.parametrize("bound", [0.5, 1.0, 2.0])
 def test_truncation_is_respected_with_the_truncated_normal_variance(model, bound):
     z = model.sample_latent(N_SAMPLES, gen(4), truncation=bound)

@@ -70,6 +70,7 @@ _LAZY = {
     "TreeFolderDataset": ("datasets", "TreeFolderDataset"),
     "SpeciesDataset": ("datasets", "SpeciesDataset"),
     "collate_trees": ("datasets", "collate_trees"),
+    "log_trees": ("summary", "log_trees"),
 }
 
 

@@ -77,7 +77,9 @@ class TreeBatch:
 
     def __setstate__(self, state: dict) -> None:
         """Unpickling (``torch.load``, DataLoader workers) checks the conventions as the constructor does."""
-        if not isinstance(state, dict) or set(state) != {"points", "parent", "s", "mask"}:
+        # (pickles of earlier versions also hold the cached "_depth", which is rebuilt)
+        if not isinstance(state, dict) or not {"points", "parent", "s", "mask"} <= set(state) <= {
+                "points", "parent", "s", "mask", "_depth"}:
             keys = sorted(state) if isinstance(state, dict) else type(state).__name__
             raise ValueError(f"a pickled TreeBatch must hold points, parent, s and mask, got {keys}")
         self.__init__(state["points"], state["parent"], state["s"], state["mask"])

@@ -49,7 +49,7 @@ from ..stats.features import (
     tree_features,
     _check_lambda_p,
 )
-from ..stats.decoding import decode_trees
+from ..stats.decoding import decode_trees, pack_runs
 from ..stats.pca import TangentPCA, _check_n_components, _features_to_trees
 from ..structures import TreeBatch, branch_depth
 from .._checks import check_int
@@ -891,7 +891,17 @@ class PCAGaussian(TreeGenerator):
                 N = self.parent_.shape[0]
                 sizes = torch.addmm(mean[None, -N:], z, comp[:, -N:])
                 mean, comp = mean[:-N], comp[:, :-N]
-            return decode_trees(z, mean, comp, self.layout_, self._fitted_lambda_p, prune, mask, sizes, with_measures)
+            return decode_trees(z, mean, comp, self.layout_, self._fitted_lambda_p, prune, mask, sizes, with_measures,
+                                lambda: self._packed_runs(mean, comp))
+
+    def _packed_runs(self, mean: torch.Tensor, comp: torch.Tensor) -> dict:
+        """:func:`~treegen.stats.decoding.pack_runs` of the fitted state, kept while the buffers are unchanged."""
+        key = tuple((t.data_ptr(), t._version, t.shape, t.dtype, t.device) for t in (self.mean_, self.components_))
+        cached = self.__dict__.get("_packed")
+        if cached is None or cached[0] != key:
+            cached = (key, pack_runs(mean, comp, self.layout_))
+            self.__dict__["_packed"] = cached
+        return cached[1]
 
     def mean_tree(self) -> TreeBatch:
         """The mean tree (``z = 0``): a ``TreeBatch`` of one tree."""

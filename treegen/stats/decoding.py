@@ -31,7 +31,7 @@ from ..geometry.tangent import ring_row_scale, rhs_spectrum, spectrum_to_surface
 from ..structures import TreeBatch, branch_depth
 from .features import Layout
 
-__all__ = ["decode_trees"]
+__all__ = ["decode_trees", "pack_runs"]
 
 # Trees per block: enough rows to reuse each run's columns of `components`;
 # slots per run: a few, so one block of one run stays near the caches.
@@ -80,6 +80,38 @@ def _slot_runs(layout: Layout, size: int) -> list[slice]:
     return runs
 
 
+def _pack_run(mean: torch.Tensor, components: torch.Tensor, layout: Layout, run: slice) -> torch.Tensor:
+    """The columns of one run for the torch path: ``(R*3, k+1, c*(W+1))``, ring-major, scaled to the solve's rows.
+
+    Row blocks ``(ring or u-edge, coordinate)``, then the ``k`` components and
+    the mean as a last one (its coordinate is 1), then slot and point.
+    """
+    N = layout.num_slots
+    H, W = layout.grid
+    R, k, c = 2 * H - 1, components.shape[0], run.stop - run.start
+    dev, dt = mean.device, mean.dtype
+    nu = N * (H - 1) * W * 3
+    cols_u, cols_v, row_scale, _ = _ring_columns(H, W)
+    scale = row_scale.to(dev, dt).repeat_interleave(3)[:, None, None]  # (R*3, 1, 1): features -> rows
+    slots = torch.arange(run.start, run.stop, device=dev)[:, None]
+    cols = torch.cat([cols_u.to(dev) + slots * ((H - 1) * W * 3), cols_v.to(dev) + nu + slots * (H * W * 3)])
+    cols = cols.flatten()  # (R, 3, c, W+1): ring-major, then coordinate, slot, point
+    comp = mean.new_empty((R * 3, k + 1, c * (W + 1)))
+    torch.mul(components[:, cols].view(k, R * 3, -1).transpose(0, 1), scale, out=comp[:, :k])
+    torch.mul(mean[cols].view(R * 3, -1), scale[:, 0], out=comp[:, k])
+    return comp
+
+
+def pack_runs(mean: torch.Tensor, components: torch.Tensor, layout: Layout) -> dict[int, torch.Tensor]:
+    """Every run's packed columns for :func:`decode_trees`' torch path, by first slot (as much memory as ``components``).
+
+    Gathering them is the part of a decode that does not shrink with the
+    number of trees: a model that samples small batches keeps them.
+    """
+    with torch.no_grad():
+        return {run.start: _pack_run(mean, components, layout, run) for run in _slot_runs(layout, SLOTS_PER_RUN)}
+
+
 def decode_trees(
     z: torch.Tensor,
     mean: torch.Tensor,
@@ -90,6 +122,7 @@ def decode_trees(
     mask: torch.Tensor | None = None,
     sizes: torch.Tensor | None = None,
     with_measures: bool = False,
+    packed: Callable[[], dict[int, torch.Tensor]] | None = None,
 ):
     """Trees of PCA coordinates: ``decode(mean + z @ components)``, inverted and placed (no autograd).
 
@@ -110,6 +143,9 @@ def decode_trees(
             branch is in cache: the dict of
             :func:`treegen.metrics.validity.branch_measures` of every decoded slot
             (of the surfaces before ``mask`` and ``prune`` drop any).
+        packed: a function returning :func:`pack_runs` of ``mean`` and
+            ``components`` (the torch path's columns in its order), called only
+            where that path runs: a caller that decodes often keeps them.
 
     Returns:
         ``TreeBatch (B, N, H, W, 3)``: the same trees as inverting the decoded
@@ -126,9 +162,7 @@ def decode_trees(
     parent = layout.parent.to(dev)
     s = torch.addmm(mean[nu + nv :][None], z, components[:, nu + nv :])
     s = s.mul_(1.0 / math.sqrt(float(lambda_p))).clamp_(0.0, 1.0).masked_fill_(parent < 0, 0.0)  # roots: s = 0
-    cols_u, cols_v, row_scale, row_energy = _ring_columns(H, W)
-    cols_u, cols_v = cols_u.to(dev), cols_v.to(dev)
-    scale = row_scale.to(dev, dt).repeat_interleave(3)[:, None, None]  # (R*3, 1, 1): features -> rows
+    _, _, row_scale, row_energy = _ring_columns(H, W)
     energy_weight = row_energy.to(dev, dt) if prune is not None or sizes is not None else None  # (R,)
     points = torch.empty((B, N, H, W, 3), dtype=dt, device=dev)
     axes = torch.zeros((B, N, H, 3), dtype=dt, device=dev)  # placed medial axes
@@ -160,12 +194,9 @@ def decode_trees(
                 target = None if sizes is None else torch.exp(2.0 * sizes[b0:b1, run]).contiguous()
                 native(t_u, t_v, mean_u, mean_v, run, points, axes, slice(b0, b1), shift, energy, target, found)
             continue
-        slots = torch.arange(run.start, run.stop, device=dev)[:, None]
-        cols = torch.cat([cols_u + slots * ((H - 1) * W * 3), cols_v + nu + slots * (H * W * 3)])
-        cols = cols.flatten()  # (R, 3, c, W+1): ring-major, then coordinate, slot, point
-        comp = z.new_empty((R * 3, k + 1, c * (W + 1)))
-        torch.mul(components[:, cols].view(k, R * 3, -1).transpose(0, 1), scale, out=comp[:, :k])
-        torch.mul(mean[cols].view(R * 3, -1), scale[:, 0], out=comp[:, k])
+        if packed is not None and not isinstance(packed, dict):
+            packed = packed()
+        comp = packed[run.start] if packed is not None else _pack_run(mean, components, layout, run)
         for b0 in range(0, B, bt):
             b1 = min(B, b0 + bt)
             n = (b1 - b0) * c  # branches: trees outer, slots inner
