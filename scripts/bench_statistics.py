@@ -126,15 +126,19 @@ def _transform(n: int) -> None:
     model = PCAGaussian(n_components=cfg["model"]["n_components"], lambda_p=cfg["weights"]["lambda_p"]).fit(km)
     H, W = cfg["grid"]
     new = [generate_tree("shrub", 10_000 + i, grid=(H, W), max_branches=20) for i in range(n)]
-    model.transform(new[:2], **reg)  # warm caches
-    t0 = time.perf_counter()
-    _, coverage = model.transform(new, return_coverage=True, **reg)
-    rate = n / (time.perf_counter() - t0)
+    from treegen.parallel import ProcessBackend
+
     print(f"\ntransform of {n} new shrubs ({sum(t.num_branches_per_tree().item() for t in new) / n:.1f} branches, "
           f"{H}x{W}) onto a model of {len(trees)} ({model.parent_.shape[0]} slots), {cfg['registration']}")
-    print(f"{'trees/s':>10}{'coverage mean':>15}{'min':>8}{'target':>8}{'ok':>5}")
-    print(f"{rate:>10.1f}{100 * float(coverage.mean()):>14.1f}%{100 * float(coverage.min()):>7.1f}%"
-          f"{TRANSFORM_TARGET:>8.0f}{'yes' if rate >= TRANSFORM_TARGET else 'NO':>5}")
+    print(f"{'path':<28}{'trees/s':>10}{'coverage mean':>15}{'min':>8}{'target':>8}{'ok':>5}")
+    with ProcessBackend(2) as workers:
+        for label, backend in (("in process, batched", None), ("2 worker processes", workers)):
+            model.transform(new[:2], backend=backend, **reg)  # warm caches (and the workers)
+            t0 = time.perf_counter()
+            _, coverage = model.transform(new, return_coverage=True, backend=backend, **reg)
+            rate = n / (time.perf_counter() - t0)
+            print(f"{label:<28}{rate:>10.1f}{100 * float(coverage.mean()):>14.1f}%{100 * float(coverage.min()):>7.1f}%"
+                  f"{TRANSFORM_TARGET:>8.0f}{'yes' if rate >= TRANSFORM_TARGET else 'NO':>5}", flush=True)
 
 
 if __name__ == "__main__":

@@ -41,6 +41,15 @@ def test_transform_registers_new_trees_onto_the_kept_template_as_encode_of_their
     torch.testing.assert_close(model.transform(trees, batch_size=3, **OPTIONS), codes, rtol=0, atol=1e-9)
 
 
+def test_transform_in_worker_processes_gives_the_same_codes(fitted):
+    from treegen.parallel import ProcessBackend
+
+    trees, _, model, _ = fitted
+    with ProcessBackend(2) as backend:
+        codes = model.transform(trees[:4], backend=backend, **OPTIONS)
+    torch.testing.assert_close(codes, model.transform(trees[:4], **OPTIONS), rtol=0, atol=1e-9)
+
+
 def test_transform_does_not_see_sibling_order_or_where_the_tree_stands(fitted):
     # (a turn about the vertical is not in this list: the upright search can end in another
     # rotation for a turned copy, and then in other codes; see the registration issue)

@@ -449,7 +449,7 @@ class PCAGaussian(TreeGenerator):
                          self.template_mask_[None])
 
     def transform(self, trees, return_coverage: bool = False, batch_size: int = 32, progress: bool = False,
-                  **registration) -> torch.Tensor | tuple[torch.Tensor, torch.Tensor]:
+                  backend=None, **registration) -> torch.Tensor | tuple[torch.Tensor, torch.Tensor]:
         """PCA coordinates ``(B, k)`` of new trees: each registered onto the template and put into the model's slots.
 
         Args:
@@ -459,6 +459,8 @@ class PCAGaussian(TreeGenerator):
                 slot matches is left out of the code; see :mod:`treegen.template`).
             batch_size: trees registered in one batched call.
             progress: a progress bar over the batches.
+            backend: a :mod:`treegen.parallel` backend (e.g. ``ProcessBackend(2)``):
+                the trees are registered in its workers instead (the same results).
             **registration: options of :func:`treegen.registration.register_pairs`
                 (``rotation``, ``reparam``, the weights ...): use those the
                 training trees were registered with (a config's ``registration``).
@@ -486,6 +488,11 @@ class PCAGaussian(TreeGenerator):
 
             starts = tqdm(starts, desc="transform", unit="batch")
         results = []
+        if backend is not None:
+            from ..karcher import _register_all
+
+            results = _register_all(template, items, backend, options)
+            starts = ()
         for start in starts:
             chunk = items[start : start + int(batch_size)]
             results += register_pairs([template] * len(chunk), chunk, **options)
