@@ -899,16 +899,25 @@ class PCAGaussian(TreeGenerator):
                 sizes = torch.addmm(mean[None, -N:], z, comp[:, -N:])
                 mean, comp = mean[:-N], comp[:, :-N]
             return decode_trees(z, mean, comp, self.layout_, self._fitted_lambda_p, prune, mask, sizes, with_measures,
-                                lambda: self._packed_runs(mean, comp))
+                                lambda size: self._packed_runs(mean, comp, size))
 
-    def _packed_runs(self, mean: torch.Tensor, comp: torch.Tensor) -> dict:
-        """:func:`~treegen.stats.decoding.pack_runs` of the fitted state, kept while the buffers are unchanged."""
+    def _packed_runs(self, mean: torch.Tensor, comp: torch.Tensor, size: int) -> dict:
+        """:func:`~treegen.stats.decoding.pack_runs` of the fitted state, kept while the buffers are unchanged.
+
+        For the last two run sizes asked for (large batches and one small size, typically): each is a copy of the
+        components.
+        """
         key = tuple((t.data_ptr(), t._version, t.shape, t.dtype, t.device) for t in (self.mean_, self.components_))
         cached = self.__dict__.get("_packed")
         if cached is None or cached[0] != key:
-            cached = (key, pack_runs(mean, comp, self.layout_))
+            cached = (key, {})
             self.__dict__["_packed"] = cached
-        return cached[1]
+        runs = cached[1]
+        if size not in runs:
+            if len(runs) >= 2:
+                runs.pop(next(iter(runs)))
+            runs[size] = pack_runs(mean, comp, self.layout_, size)
+        return runs[size]
 
     def mean_tree(self) -> TreeBatch:
         """The mean tree (``z = 0``): a ``TreeBatch`` of one tree."""

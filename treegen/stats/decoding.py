@@ -34,9 +34,15 @@ from .features import Layout
 __all__ = ["decode_trees", "pack_runs"]
 
 # Trees per block: enough rows to reuse each run's columns of `components`;
-# slots per run: a few, so one block of one run stays near the caches.
+# slots per run: a few, so one block of one run stays near the caches. Fewer
+# trees than a block take longer runs (the same branches per step, fewer steps).
 TREES_PER_BLOCK = 128
 SLOTS_PER_RUN = 2
+
+
+def slots_per_run(n_trees: int) -> int:
+    """Slots per run for a decode of ``n_trees``: :data:`SLOTS_PER_RUN`, longer for fewer trees than a block."""
+    return max(SLOTS_PER_RUN, TREES_PER_BLOCK * SLOTS_PER_RUN // max(1, n_trees))
 
 
 @tensor_cache(8)
@@ -102,14 +108,15 @@ def _pack_run(mean: torch.Tensor, components: torch.Tensor, layout: Layout, run:
     return comp
 
 
-def pack_runs(mean: torch.Tensor, components: torch.Tensor, layout: Layout) -> dict[int, torch.Tensor]:
+def pack_runs(mean: torch.Tensor, components: torch.Tensor, layout: Layout, size: int) -> dict[int, torch.Tensor]:
     """Every run's packed columns for :func:`decode_trees`' torch path, by first slot (as much memory as ``components``).
 
-    Gathering them is the part of a decode that does not shrink with the
-    number of trees: a model that samples small batches keeps them.
+    ``size``: slots per run (:func:`slots_per_run`). Gathering them is the part
+    of a decode that does not shrink with the number of trees: a model that
+    samples small batches keeps them.
     """
     with torch.no_grad():
-        return {run.start: _pack_run(mean, components, layout, run) for run in _slot_runs(layout, SLOTS_PER_RUN)}
+        return {run.start: _pack_run(mean, components, layout, run) for run in _slot_runs(layout, size)}
 
 
 def decode_trees(
@@ -122,7 +129,7 @@ def decode_trees(
     mask: torch.Tensor | None = None,
     sizes: torch.Tensor | None = None,
     with_measures: bool = False,
-    packed: Callable[[], dict[int, torch.Tensor]] | None = None,
+    packed: Callable[[int], dict[int, torch.Tensor]] | None = None,
 ):
     """Trees of PCA coordinates: ``decode(mean + z @ components)``, inverted and placed (no autograd).
 
@@ -143,9 +150,9 @@ def decode_trees(
             branch is in cache: the dict of
             :func:`treegen.metrics.validity.branch_measures` of every decoded slot
             (of the surfaces before ``mask`` and ``prune`` drop any).
-        packed: a function returning :func:`pack_runs` of ``mean`` and
-            ``components`` (the torch path's columns in its order), called only
-            where that path runs: a caller that decodes often keeps them.
+        packed: a function of the run size returning :func:`pack_runs` of
+            ``mean`` and ``components`` (the torch path's columns in its order),
+            called only where that path runs: a caller that decodes often keeps them.
 
     Returns:
         ``TreeBatch (B, N, H, W, 3)``: the same trees as inverting the decoded
@@ -175,7 +182,8 @@ def decode_trees(
     # torch path: the mean as a last component with coordinate 1 (one product, no broadcast copy of the mean)
     z1 = torch.cat([z, z.new_ones(B, 1)], 1) if native is None else None
     bt = max(1, min(B, TREES_PER_BLOCK))
-    for run in _slot_runs(layout, SLOTS_PER_RUN) if B else []:
+    size = slots_per_run(B)
+    for run in _slot_runs(layout, size) if B else []:
         c = run.stop - run.start
         par = parent[run]
         placed = par >= 0
@@ -195,7 +203,7 @@ def decode_trees(
                 native(t_u, t_v, mean_u, mean_v, run, points, axes, slice(b0, b1), shift, energy, target, found)
             continue
         if packed is not None and not isinstance(packed, dict):
-            packed = packed()
+            packed = packed(size)
         comp = packed[run.start] if packed is not None else _pack_run(mean, components, layout, run)
         for b0 in range(0, B, bt):
             b1 = min(B, b0 + bt)
