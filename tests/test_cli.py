@@ -133,6 +133,23 @@ def test_convert_names_what_its_input_is_and_which_options_go_with_it(tmp_path, 
     assert json.loads(capsys.readouterr().out)["branches"] == 3
 
 
+def test_a_tracing_of_several_pieces_converts_without_a_flag(tmp_path, capsys):
+    from pathlib import Path
+
+    swc = Path(__file__).parent / "data" / "neuron_1734350788_pieces.swc"  # 4 pieces: see tests/data/README.md
+    largest, joined = tmp_path / "largest.npz", tmp_path / "joined.npz"
+    assert main(["convert", str(swc), "--out", str(largest), "--grid", "6", "6", "--json"]) == 0
+    said = json.loads(capsys.readouterr().out)["warnings"]
+    assert any("4 pieces (root nodes); kept the largest (665 of 903 nodes), left out 3 piece(s) with 238 node(s)" in w
+               for w in said)
+    assert main(["convert", str(swc), "--forest", "--out", str(joined), "--grid", "6", "6", "--json"]) == 0
+    assert not any("pieces" in w for w in json.loads(capsys.readouterr().out)["warnings"])
+    a, b = treegen.load(largest), treegen.load(joined)
+    assert int(b.mask.sum()) > int(a.mask.sum())  # the joined pieces bring their branches
+    assert main(["convert", str(swc), "--forest", "error", "--out", str(tmp_path / "e.npz")]) == 2
+    assert "neuron_1734350788_pieces.swc:" in capsys.readouterr().err and not (tmp_path / "e.npz").exists()
+
+
 def test_an_out_folder_that_is_a_file_is_named(tmp_path, capsys):
     path = treegen.save(tmp_path / "t.npz", treegen.example_tree(depth=2, children=2, grid=(8, 8)))
     (tmp_path / "afile").write_text("mine")

@@ -65,6 +65,23 @@ def test_fit_writes_a_run_and_sample_reads_it(tmp_path, capsys):
         "notes.txt", "sample_0000.glb", "sample_0000.npz", "sample_0000.obj", "samples.npz"]
 
 
+def test_fit_says_when_the_karcher_mean_did_not_converge(tmp_path, capsys):
+    from treegen.commands.fit import karcher_warning
+
+    cfg = {"karcher": {"tol": 1e-3}}
+    done = {"karcher_converged": True, "karcher_energies": [3.0, 2.0], "karcher_iterations": 2}
+    assert karcher_warning(done, cfg) is None
+    short = dict(done, karcher_converged=False, karcher_stalled=False)
+    assert karcher_warning(short, cfg) == ("the Karcher mean did not converge in 2 iteration(s) (energy 3 -> 2, "
+                                           "tol 0.001): raise karcher.iterations in the config and fit again")
+    assert "stalled after 2 iteration(s)" in karcher_warning(dict(short, karcher_stalled=True), cfg)
+    tiny = _tiny(tmp_path)
+    tiny.write_text(tiny.read_text().replace("karcher: {iterations: 2}", "karcher: {iterations: 1, tol: 1.0e-9}"))
+    assert main(["fit", "--config", str(tiny)]) == 0
+    err = capsys.readouterr().err
+    assert "warning: the Karcher mean did not converge in 1 iteration(s)" in err or "stalled" in err
+
+
 def test_a_failed_refit_leaves_the_last_complete_run(tmp_path, monkeypatch):
     from treegen.pipeline import run_fit
 

@@ -90,13 +90,18 @@ def test_write_read_round_trip(tmp_path):
         ("1 0 0 0 0 1 -1\n1e30 0 0 0 1 1 1\n", 2, r"column 1 \(id\) must be an integer below 2\^53, got '1e30'"),
         ("1 0 0 0 0 1 -1\n1 0 0 0 1 1 -1\n", 2, r"node id 1 is already defined at line 2"),
         ("1 -2 0 0 0 1 -1\n", 1, r"type code must be >= 0"),
-        ("1 0 0 0 0 1 -1\n2 0 0 0 1 1 -1\n", 2, r"2 root nodes \(parent -1\) at lines 2, 3.*forest='largest'.*forest='join'"),
     ],
 )
 def test_bad_files_name_the_file_and_line(tmp_path, text, line, message):
     path = write(tmp_path, "# header\n" + text, name="bad.swc")
     with pytest.raises(SWCError, match=re.escape(f"bad.swc:{line + 1}: ") + message):
         read_swc(path)
+
+
+def test_several_roots_are_refused_only_when_asked(tmp_path):
+    path = write(tmp_path, "# header\n1 0 0 0 0 1 -1\n2 0 0 0 1 1 -1\n", name="two.swc")
+    with pytest.raises(SWCError, match=r"two.swc:3: 2 root nodes \(parent -1\) at lines 2, 3.*forest='largest'.*forest='join'"):
+        read_swc(path, forest="error")
 
 
 def test_empty_file_and_missing_file(tmp_path):
@@ -118,10 +123,14 @@ FOREST = """1 0 0 0 0 1 -1
 """
 
 
-def test_forest_largest_keeps_the_biggest_tree(tmp_path):
-    skel = read_swc(write(tmp_path, FOREST), forest="largest")
-    assert sorted(skel.ids.tolist()) == [1, 2, 3]
-    assert (skel.parent < 0).sum() == 1
+def test_forest_largest_keeps_the_biggest_tree_by_default_and_says_what_it_left_out(tmp_path):
+    path = write(tmp_path, FOREST)
+    for kwargs in ({}, {"forest": "largest"}):
+        with pytest.warns(UserWarning, match=r"3 pieces \(root nodes\); kept the largest \(3 of 6 nodes\), left out "
+                                             r"2 piece\(s\) with 3 node\(s\); forest='join'"):
+            skel = read_swc(path, **kwargs)
+        assert sorted(skel.ids.tolist()) == [1, 2, 3]
+        assert (skel.parent < 0).sum() == 1
 
 
 def test_forest_join_attaches_each_tree_at_its_nearest_node(tmp_path):

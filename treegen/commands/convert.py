@@ -35,7 +35,9 @@ def add_commands(subparsers) -> None:
     )
     p.add_argument("--smooth", type=nonnegative, default=1.0, help="axis smoothing, in branch radii (default 1; 0 = none)")
     p.add_argument("--min-branch-nodes", type=at_least(1), default=2, help="drop side branches with fewer skeleton nodes (default 2)")
-    p.add_argument("--forest", choices=["error", "largest", "join"], default="error", help="several roots in the SWC file")
+    p.add_argument("--forest", nargs="?", choices=["error", "largest", "join"], default="largest", const="join",
+                   help="an SWC file of several pieces (roots): keep the largest (default, with a warning), "
+                        "join every piece (--forest alone, or join), or refuse (error)")
     p.add_argument("--root", choices=["thickest", "lowest"], default=None, help="root part with --parts (default thickest)")
     p.add_argument("--error", action="store_true", help="also measure the representation error against the mesh")
     p.add_argument("--json", action="store_true", help="print the result as JSON")

@@ -33,7 +33,26 @@ def cmd_fit(args) -> int:
         f"({summary['seconds']['total']:.1f} s)",
     ]
     emit(args, dict(summary, output=str(out)), lines)
+    warning = karcher_warning(summary, cfg)
+    if warning:
+        import sys
+
+        print(f"warning: {warning}", file=sys.stderr)
     return 0
+
+
+def karcher_warning(summary: dict, cfg: dict) -> str | None:
+    """What a user should know about a Karcher mean that did not converge (``None`` when it did)."""
+    if summary.get("karcher_converged", True):
+        return None
+    energies = summary["karcher_energies"]
+    change = f"{energies[-2]:.4g} -> {energies[-1]:.4g}" if len(energies) > 1 else f"{energies[-1]:.4g}, no step taken"
+    iterations = summary["karcher_iterations"]
+    if summary.get("karcher_stalled"):
+        return (f"the Karcher mean stalled after {iterations} iteration(s) (energy {change}): no halved step lowered "
+                "the energy, so running longer would not help; the mean is the best one found")
+    return (f"the Karcher mean did not converge in {iterations} iteration(s) (energy {change}, tol "
+            f"{cfg['karcher']['tol']:g}): raise karcher.iterations in the config and fit again")
 
 
 def cmd_sample(args) -> int:

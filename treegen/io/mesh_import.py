@@ -630,7 +630,7 @@ def mesh_to_tree(
     min_branch_nodes: int = 2,
     soma: bool = True,
     far: float = 2.5,
-    forest: str = "error",
+    forest: str = "largest",
     recenter: bool = True,
     attach: str = "blend",
     dtype: torch.dtype = torch.float32,
@@ -649,7 +649,7 @@ def mesh_to_tree(
         min_branch_nodes: side branches with fewer skeleton nodes are dropped.
         soma: collapse the soma (type-1 nodes) into the root.
         far: hits beyond ``far`` times the expected radius are refused.
-        forest: several roots in the SWC file: ``"error"``, ``"largest"`` or ``"join"``.
+        forest: several roots in the SWC file: ``"largest"`` (default, with a warning), ``"join"`` or ``"error"``.
         recenter: rings where most rays find no surface (the skeleton runs
             just outside the mesh, as on decimated meshes) are moved into
             the mesh, when it is within two radii, and cast again (see

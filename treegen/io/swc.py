@@ -184,15 +184,16 @@ def _bfs_order(parent: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 
 # --------------------------------------------------------------------------- reading
-def read_swc(path, *, forest: str = "error") -> Skeleton:
+def read_swc(path, *, forest: str = "largest") -> Skeleton:
     """Read an SWC file.
 
     Args:
         path: the ``.swc`` file.
-        forest: what to do with several roots (several trees in one file):
-            ``"error"`` (raise), ``"largest"`` (keep the component with the
-            most nodes), ``"join"`` (attach every other component, re-rooted
-            at its node closest to the rest, to that nearest node).
+        forest: what to do with several roots (several pieces in one file, as
+            many real tracings have): ``"largest"`` (the default: keep the
+            component with the most nodes, with a warning that says what was left
+            out), ``"join"`` (attach every other component, re-rooted at its node
+            closest to the rest, to that nearest node) or ``"error"`` (raise).
 
     Returns:
         a :class:`Skeleton`, one root.
@@ -328,6 +329,14 @@ def _check_structure(skel: Skeleton, forest: str) -> Skeleton:
     main = roots[np.argmax(sizes)]
     if forest == "largest":
         keep = np.nonzero(comp == main)[0]
+        where = str(skel.path) if skel.path else "skeleton"
+        warnings.warn(
+            f"{where}: {len(roots)} pieces (root nodes); kept the largest ({len(keep)} of {skel.num_nodes} nodes), "
+            f"left out {len(roots) - 1} piece(s) with {skel.num_nodes - len(keep)} node(s); forest='join' "
+            "(treegen convert --forest) keeps every piece",
+            UserWarning,
+            stacklevel=4,
+        )
         return _subset(skel, keep)
     return _join_forest(skel, comp, roots, sizes)
 
