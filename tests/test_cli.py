@@ -4,6 +4,7 @@ import subprocess
 import sys
 import time
 
+import numpy as np
 import pytest
 import trimesh
 
@@ -39,6 +40,13 @@ def test_info_export_and_errors(tmp_path, capsys):
     assert main(["export", str(path), "--out", str(tmp_path / "t.ply"), "--index", "1", "--json"]) == 0
     assert json.loads(capsys.readouterr().out)["tree"] == 1
     assert (tmp_path / "t.ply").is_file()
+    from treegen.io.mesh import branch_colors
+
+    colours = np.asarray(trimesh.load(tmp_path / "t.ply", process=False).visual.vertex_colors)
+    assert {tuple(c) for c in colours[:, :3]} <= {tuple(c) for c in branch_colors(t, 1)[:, :3]}  # by depth by default
+    assert len({tuple(c) for c in colours[:, :3]}) > 1
+    assert main(["export", str(path), "--out", str(tmp_path / "plain.ply"), "--color-by", "none"]) == 0
+    capsys.readouterr()
     assert main(["export", str(path), "--out", str(tmp_path / "u.ply"), "--index", "5"]) == 2
     assert "treegen export: error: --index must be in [-2, 1] for a file of 2 trees, got 5" in capsys.readouterr().err
     (tmp_path / "dir.obj").mkdir()
@@ -148,6 +156,45 @@ def test_a_tracing_of_several_pieces_converts_without_a_flag(tmp_path, capsys):
     assert int(b.mask.sum()) > int(a.mask.sum())  # the joined pieces bring their branches
     assert main(["convert", str(swc), "--forest", "error", "--out", str(tmp_path / "e.npz")]) == 2
     assert "neuron_1734350788_pieces.swc:" in capsys.readouterr().err and not (tmp_path / "e.npz").exists()
+
+
+def test_distances_writes_the_resumable_matrix_of_a_folder(tmp_path, capsys):
+    from treegen.data.species import generate_trees
+
+    folder = tmp_path / "trees"
+    folder.mkdir()
+    a = generate_trees("shrub", 2, seed=0, grid=(6, 6), max_branches=5)
+    b = generate_trees("shrub", 1, seed=7, grid=(6, 6), max_branches=5)
+    treegen.save(folder / "a.npz", a)
+    treegen.save(folder / "b.npz", b)
+    out = tmp_path / "D.npy"
+    argv = ["distances", str(folder), "--out", str(out), "--rotation", "upright", "--no-reparam", "--json"]
+    assert main(argv) == 0
+    payload = json.loads(capsys.readouterr().out)
+    D = np.load(out)
+    assert payload["trees"] == 3 and D.shape == (3, 3) and np.allclose(D, D.T) and (np.diag(D) == 0).all()
+    want = treegen.pairwise_distances([a[0], a[1], b[0]], rotation="upright", reparam=False, progress=False)
+    np.testing.assert_allclose(D, want.numpy(), rtol=1e-5, atol=1e-7)
+    assert main(argv) == 0  # resumed: nothing left to do, the same matrix
+    capsys.readouterr()
+    assert np.array_equal(np.load(out), D)
+    assert main(argv[:-2] + ["--json"]) == 2  # other options (reparam on): refused, the way out named
+    assert "pass --restart to start again" in capsys.readouterr().err
+    assert main(argv[:-2] + ["--restart", "--json"]) == 0
+
+
+def test_running_out_of_memory_is_one_line_not_a_traceback(tmp_path, capsys, monkeypatch):
+    import treegen.io.trees
+
+    path = treegen.save(tmp_path / "t.npz", treegen.example_tree(depth=1, grid=(5, 6)))
+
+    def huge(*args, **kwargs):
+        raise MemoryError("Unable to allocate 60.0 GiB for an array with shape (100000, 161061, 1) and data type float32")
+
+    monkeypatch.setattr(treegen.io.trees, "load", huge)
+    assert main(["info", str(path)]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("treegen info: error: out of memory: Unable to allocate 60.0 GiB") and err.count("\n") == 1
 
 
 def test_an_out_folder_that_is_a_file_is_named(tmp_path, capsys):

@@ -256,5 +256,8 @@ def test_every_shipped_config_is_valid():
     assert set(list_species()) <= names
     for p in configs:
         cfg = load_config(p)
-        assert cfg["data"]["species"] == p.stem
+        if p.stem == "own_trees":  # the example for one's own data: a folder, no species
+            assert cfg["data"]["folder"] == "my_trees" and cfg["data"]["species"] is None
+        else:
+            assert cfg["data"]["species"] == p.stem
     assert validate_config({})["data"]["species"] == "shrub"

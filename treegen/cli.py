@@ -150,7 +150,7 @@ def cmd_export(args) -> int:
 
     trees = _load(args.tree)
     index = _tree_index(trees, args.index)
-    path = export_mesh(trees, args.out, index=index, colors=args.color_by)
+    path = export_mesh(trees, args.out, index=index, colors=None if args.color_by == "none" else args.color_by)
     emit(args, {"mesh": str(path), "tree": index}, [f"wrote {path}"])
     return 0
 
@@ -238,7 +238,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("tree", type=Path)
     p.add_argument("--out", type=mesh_path, required=True, help="mesh file; the suffix picks the format")
     p.add_argument("--index", type=int, default=0, help="which tree of the file (default 0)")
-    p.add_argument("--color-by", choices=["depth", "branch"], default=None, help="vertex colours")
+    p.add_argument("--color-by", choices=["depth", "branch", "none"], default="depth",
+                   help="vertex colours: by branch depth (default), one hue per branch, or none")
     p.add_argument("--json", action="store_true", help="print the result as JSON")
     p.set_defaults(func=cmd_export)
 
@@ -287,6 +288,10 @@ def main(argv: list[str] | None = None) -> int:
         return args.func(args)
     except (ValueError, OSError, RuntimeError) as exc:
         print(f"treegen {args.command}: error: {exc}", file=sys.stderr)
+        return 2
+    except MemoryError as exc:  # numpy's says the size it asked for; torch's is a RuntimeError (above)
+        print(f"treegen {args.command}: error: out of memory: {exc or 'an allocation failed'} (smaller inputs, grids "
+              "or counts need less)", file=sys.stderr)
         return 2
     except KeyboardInterrupt as exc:
         print(f"treegen {args.command}: interrupted (files are written atomically: none is half-written)", file=sys.stderr)
