@@ -246,6 +246,72 @@ def test_a_config_that_is_not_utf8_is_named(tmp_path):
         load_config(path)
 
 
+def test_an_alias_bomb_is_refused_before_it_grows_and_errors_quote_values_briefly(tmp_path):
+    import time
+
+    levels = ["a0: &a0 [x, x, x, x, x, x, x, x, x, x]"]
+    for i in range(1, 9):  # 10^9 values once expanded
+        levels.append(f"a{i}: &a{i} [" + ", ".join([f"*a{i - 1}"] * 10) + "]")
+    bomb = tmp_path / "bomb.yaml"
+    bomb.write_text("\n".join(levels) + "\ngrid: *a8\n")
+    t0 = time.perf_counter()
+    with pytest.raises(ValueError, match=r"bomb.yaml line 1: not valid YAML .*expands to more than 10000 values"):
+        load_config(bomb)
+    assert time.perf_counter() - t0 < 5
+    long = tmp_path / "long.yaml"
+    long.write_text("grid: [" + ", ".join(["7"] * 5000) + "]\n")
+    with pytest.raises(ValueError) as caught:
+        load_config(long)
+    assert "grid must be [H, W]" in str(caught.value) and len(str(caught.value)) < 300
+    fine = tmp_path / "fine.yaml"  # anchors and merge keys of an ordinary size still work
+    fine.write_text("common: &w {lambda_m: 1.0, lambda_p: 2.0, lambda_s: 1.0}\n")
+    with pytest.raises(ValueError, match="unknown key 'common'"):
+        load_config(fine)
+    fine.write_text("weights: &w {lambda_m: 1.0, lambda_p: 2.0, lambda_s: 1.0}\n")
+    assert load_config(fine)["weights"]["lambda_p"] == 2.0
+
+
+def test_fit_removes_no_folder_of_the_users_that_stands_where_it_writes_a_file(tmp_path, capsys):
+    cfg = _tiny(tmp_path)
+    run = tmp_path / "run"
+    (run / "model.npz").mkdir(parents=True)
+    (run / "model.npz" / "mine.txt").write_text("keep me")
+    assert main(["fit", "--config", str(cfg)]) == 2
+    err = capsys.readouterr().err
+    assert f"{run / 'model.npz'} is a folder where this command writes its model.npz file; move it away" in err
+    assert (run / "model.npz" / "mine.txt").read_text() == "keep me"
+    assert sorted(p.name for p in run.iterdir()) == ["model.npz"]  # nothing staged, nothing fitted
+    (run / "model.npz" / "mine.txt").unlink()
+    (run / "model.npz").rmdir()
+    (run / "previews").write_text("a file of mine")
+    assert main(["fit", "--config", str(cfg)]) == 2
+    assert "is a file where this command writes its previews folder" in capsys.readouterr().err
+    assert (run / "previews").read_text() == "a file of mine"
+
+
+def test_staging_folders_of_killed_runs_are_removed_by_the_next_run_and_never_count_as_data(tmp_path):
+    import os
+
+    from treegen._atomic import staged_outputs
+    from treegen.datasets import TreeFolderDataset
+
+    out = tmp_path / "out"
+    out.mkdir()
+    tree = treegen.example_tree(depth=1, grid=(5, 6))
+    dead = out / ".stage-999999999-0123456789abcdef"  # no such process
+    older = out / ".stage-fedcba9876543210"  # named by an earlier version
+    live = out / f".stage-{os.getpid()}-00112233445566ff"  # a run still going (this process)
+    for folder in (dead, older, live):
+        folder.mkdir()
+        treegen.save(folder / "t.npz", tree)
+    treegen.save(out / "mine.npz", tree)
+    assert [p.name for p in TreeFolderDataset(out, pattern="**/*.npz").files] == ["mine.npz"]
+    with staged_outputs(out, lambda name: False) as stage:
+        treegen.save(stage / "new.npz", tree)
+    assert not dead.exists() and not older.exists() and live.exists()
+    assert sorted(p.name for p in out.iterdir() if not p.name.startswith(".")) == ["mine.npz", "new.npz"]
+
+
 def test_every_shipped_config_is_valid():
     from pathlib import Path
 

@@ -5,6 +5,7 @@ from __future__ import annotations
 import contextlib
 import hashlib
 import os
+import re
 import secrets
 import shutil
 from pathlib import Path
@@ -142,11 +143,14 @@ def staged_outputs(out: Path, owned: Callable[[str], bool]):
     """
     out = Path(out)
     made = make_folder(out)
-    stage = temp_name(out, ".stage-")
+    remove_stale_stages(out)
+    stage = temp_name(out, f".stage-{os.getpid()}-")
     try:
         stage.mkdir()
         yield stage
         written = {item.name for item in stage.iterdir()}
+        for item in sorted(stage.iterdir()):  # nothing of the user's is replaced by a thing of another kind
+            check_replaceable(out / item.name, item.is_dir())
         for old in sorted(out.iterdir()):
             if old != stage and owned(old.name) and old.name not in written:
                 _set_aside(old, stage)
@@ -166,6 +170,42 @@ def staged_outputs(out: Path, owned: Callable[[str], bool]):
         raise
     finally:
         shutil.rmtree(stage, ignore_errors=True)
+
+
+_STAGE = re.compile(r"^\.stage-(?:(\d+)-)?[0-9a-f]{16}$")
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except (PermissionError, OverflowError, OSError):
+        return True  # another user's process (or unknowable): leave its folder
+    return True
+
+
+def remove_stale_stages(out: Path) -> None:
+    """Remove staging folders in ``out`` that a killed run left: its process is gone (older, unnamed ones too)."""
+    for entry in Path(out).iterdir():
+        m = _STAGE.match(entry.name)
+        if m and entry.is_dir() and not entry.is_symlink() and (m.group(1) is None or not _alive(int(m.group(1)))):
+            shutil.rmtree(entry, ignore_errors=True)
+
+
+def check_replaceable(target: Path, folder: bool) -> None:
+    """Refuse (``FileExistsError`` naming it) a ``target`` that is a folder where a file goes, or the reverse.
+
+    A run replaces its own outputs; a folder standing where it writes a file
+    (or a file where it writes a folder) is not one of them.
+    """
+    if not (target.exists() or target.is_symlink()):
+        return
+    is_folder = target.is_dir() and not target.is_symlink()
+    if is_folder != folder:
+        there, goes = ("a folder", "file") if is_folder else ("a file", "folder")
+        raise FileExistsError(f"{target} is {there} where this command writes its {target.name} {goes}; "
+                              "move it away (nothing is removed that this command did not write)")
 
 
 def _set_aside(entry: Path, stage: Path) -> None:

@@ -177,7 +177,9 @@ class TreeFolderDataset(Dataset):
         self.compact = bool(compact)
         self.num_slots = None if num_slots is None else int(num_slots)
         self.transform = transform
-        self.files: list[Path] = sorted(p for p in folder.glob(pattern) if p.is_file())
+        # hidden entries (a command's staging folders, editors' files) are never data
+        self.files: list[Path] = sorted(p for p in folder.glob(pattern) if p.is_file()
+                                        and not any(part.startswith(".") for part in p.relative_to(folder).parts))
         if not self.files:
             raise ValueError(f"no tree files match {pattern!r} in folder {str(folder)!r}")
         self.counts: list[int] = [_trees_in_file(p) for p in self.files]

@@ -32,7 +32,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from ._atomic import atomic_write, staged_outputs
+from ._atomic import atomic_write, check_replaceable, staged_outputs
 from .structures import TreeBatch
 
 __all__ = ["DEFAULT_CONFIG", "load_config", "validate_config", "load_trees", "run_fit", "run_sample"]
@@ -59,7 +59,7 @@ def _merge(base: dict, extra: dict, where: str, source: str) -> dict:
     out = copy.deepcopy(base)
     for key, value in extra.items():
         if key not in base:
-            raise ValueError(f"{source}: unknown key {where}{key!r}; expected one of {sorted(base)}")
+            raise ValueError(f"{source}: unknown key {where}{_brief(key)}; expected one of {sorted(base)}")
         if isinstance(base[key], dict) and base[key] is not None:
             if not isinstance(value, dict):
                 raise ValueError(f"{source}: {where}{key} must be a mapping, got {type(value).__name__}")
@@ -96,37 +96,37 @@ def validate_config(cfg: dict, source: str = "config") -> dict:
     cfg["backend"] = {**DEFAULT_CONFIG["backend"], **backend}
     data = cfg["data"]
     if (data["species"] is None) == (data["folder"] is None):
-        raise ValueError(f"{source}: data needs exactly one of 'species' or 'folder', got species={data['species']!r}, folder={data['folder']!r}")
+        raise ValueError(f"{source}: data needs exactly one of 'species' or 'folder', got species={_brief(data['species'])}, folder={_brief(data['folder'])}")
     if data["species"] is not None:
         from .data.species import list_species
 
         if data["species"] not in list_species():
-            raise ValueError(f"{source}: data.species must be one of {list_species()}, got {data['species']!r}")
+            raise ValueError(f"{source}: data.species must be one of {list_species()}, got {_brief(data['species'])}")
     for key, low in (("n", 2), ("seed", 0)):
         if key == "n" and data["folder"] is not None and data["n"] is None:
             continue  # every tree of the folder
         if isinstance(data[key], bool) or not isinstance(data[key], int) or data[key] < low:
             whole = " (or null: the whole folder)" if key == "n" and data["folder"] is not None else ""
-            raise ValueError(f"{source}: data.{key} must be an integer >= {low}{whole}, got {data[key]!r}")
+            raise ValueError(f"{source}: data.{key} must be an integer >= {low}{whole}, got {_brief(data[key])}")
     g = cfg["grid"]
     if not (isinstance(g, (list, tuple)) and len(g) == 2 and all(isinstance(x, int) and x >= 3 for x in g)):
-        raise ValueError(f"{source}: grid must be [H, W] with integers >= 3, got {g!r}")
+        raise ValueError(f"{source}: grid must be [H, W] with integers >= 3, got {_brief(g)}")
     if data["max_branches"] is not None and (isinstance(data["max_branches"], bool) or not isinstance(data["max_branches"], int) or data["max_branches"] < 1):
-        raise ValueError(f"{source}: data.max_branches must be an integer >= 1 or null, got {data['max_branches']!r}")
+        raise ValueError(f"{source}: data.max_branches must be an integer >= 1 or null, got {_brief(data['max_branches'])}")
     for key, value in cfg["weights"].items():
         if not _finite_nonnegative(value):
-            raise ValueError(f"{source}: weights.{key} must be a finite number >= 0, got {value!r}")
+            raise ValueError(f"{source}: weights.{key} must be a finite number >= 0, got {_brief(value)}")
     reg = cfg["registration"]
     if reg["rotation"] not in ("so3", "upright", "none"):
-        raise ValueError(f"{source}: registration.rotation must be 'so3', 'upright' or 'none', got {reg['rotation']!r}")
+        raise ValueError(f"{source}: registration.rotation must be 'so3', 'upright' or 'none', got {_brief(reg['rotation'])}")
     if reg["strategy"] not in ("auto", "exhaustive", "pruned"):
-        raise ValueError(f"{source}: registration.strategy must be 'auto', 'exhaustive' or 'pruned', got {reg['strategy']!r}")
+        raise ValueError(f"{source}: registration.strategy must be 'auto', 'exhaustive' or 'pruned', got {_brief(reg['strategy'])}")
     k = cfg["karcher"]
     if not isinstance(k["iterations"], int) or k["iterations"] < 1:
-        raise ValueError(f"{source}: karcher.iterations must be an integer >= 1, got {k['iterations']!r}")
+        raise ValueError(f"{source}: karcher.iterations must be an integer >= 1, got {_brief(k['iterations'])}")
     tol = k["tol"]
     if not _finite_nonnegative(tol):
-        raise ValueError(f"{source}: karcher.tol must be a finite number >= 0, got {tol!r}")
+        raise ValueError(f"{source}: karcher.tol must be a finite number >= 0, got {_brief(tol)}")
     from .template import check_min_support
 
     try:
@@ -141,27 +141,27 @@ def validate_config(cfg: dict, source: str = "config") -> dict:
         raise ValueError(f"{source}: model.{exc}") from None
     for key in ("samples", "seed"):
         if isinstance(cfg[key], bool) or not isinstance(cfg[key], int) or cfg[key] < 0:
-            raise ValueError(f"{source}: {key} must be an integer >= 0, got {cfg[key]!r}")
+            raise ValueError(f"{source}: {key} must be an integer >= 0, got {_brief(cfg[key])}")
     if cfg["output"] is not None and (not isinstance(cfg["output"], str) or not cfg["output"].strip()):
-        raise ValueError(f"{source}: output must be a folder path (a string) or null (given by --out), got {cfg['output']!r}")
+        raise ValueError(f"{source}: output must be a folder path (a string) or null (given by --out), got {_brief(cfg['output'])}")
     for key, value in (("registration.reparam", reg["reparam"]), ("render", cfg["render"])):
         if not isinstance(value, bool):
-            raise ValueError(f"{source}: {key} must be true or false, got {value!r}")
+            raise ValueError(f"{source}: {key} must be true or false, got {_brief(value)}")
     backend = cfg["backend"]
     from .parallel.backends import BACKENDS
 
     if backend.get("name") not in BACKENDS:
-        raise ValueError(f"{source}: backend.name must be one of {BACKENDS}, got {backend.get('name')!r}")
+        raise ValueError(f"{source}: backend.name must be one of {BACKENDS}, got {_brief(backend.get('name'))}")
     workers = backend.get("workers")
     if workers is not None and (isinstance(workers, bool) or not isinstance(workers, int) or workers < 1):
-        raise ValueError(f"{source}: backend.workers must be an integer >= 1 or null, got {workers!r}")
+        raise ValueError(f"{source}: backend.workers must be an integer >= 1 or null, got {_brief(workers)}")
     if backend["name"] == "inprocess" and workers not in (None, 1):
-        raise ValueError(f"{source}: backend.workers must be null or 1 for the inprocess backend, got {workers!r}")
+        raise ValueError(f"{source}: backend.workers must be null or 1 for the inprocess backend, got {_brief(workers)}")
     options = backend_options(backend["name"])
     unknown = sorted(set(backend) - {"name", "workers"} - set(options))
     if unknown:
         raise ValueError(
-            f"{source}: unknown key backend.{unknown[0]!r} for the {backend['name']} backend; "
+            f"{source}: unknown key backend.{_brief(unknown[0])} for the {backend['name']} backend; "
             f"expected name, workers{''.join(', ' + o for o in options)}"
         )
     from .parallel.backends import check_backend_options
@@ -183,6 +183,19 @@ def backend_options(name: str) -> list[str]:
     if cls is None:
         return []
     return [p for p in inspect.signature(cls.__init__).parameters if p not in ("self", "workers")]
+
+
+def _brief(value) -> str:
+    """``repr`` of a config value cut short (a few items per level, short strings): errors never print a huge value."""
+    import reprlib
+
+    r = reprlib.Repr()
+    r.maxlevel, r.maxlist, r.maxtuple, r.maxdict, r.maxset = 3, 6, 6, 6, 6
+    r.maxstring, r.maxother, r.maxlong = 60, 60, 40
+    return r.repr(value)
+
+
+MAX_CONFIG_NODES = 10_000  # values in a config once its aliases are expanded (a config has a few dozen)
 
 
 def load_config(path) -> dict:
@@ -218,7 +231,30 @@ def _unique_key_loader():
     import yaml
 
     class UniqueKeyLoader(yaml.SafeLoader):
-        """A safe loader that refuses a key given twice in one mapping (YAML would keep the last silently)."""
+        """A safe loader that refuses a key given twice in one mapping (YAML would keep the last silently), and a
+        document whose aliases expand it beyond :data:`MAX_CONFIG_NODES` values (an alias bomb) before building it."""
+
+        def construct_document(self, node):
+            sizes = {}
+
+            def expanded(n):  # values once every alias is expanded; shared nodes are counted once per use
+                if id(n) not in sizes:
+                    sizes[id(n)] = 0  # (a node reached again through itself: recursion, refused by SafeLoader)
+                    children = n.value if isinstance(n, yaml.SequenceNode) else (
+                        [x for kv in n.value for x in kv] if isinstance(n, yaml.MappingNode) else [])
+                    total = 1
+                    for child in children:
+                        total += expanded(child)
+                        if total > MAX_CONFIG_NODES:
+                            break
+                    sizes[id(n)] = total
+                return sizes[id(n)]
+
+            if expanded(node) > MAX_CONFIG_NODES:
+                raise yaml.constructor.ConstructorError(
+                    None, None, f"the document expands to more than {MAX_CONFIG_NODES} values through its aliases "
+                    "(*name); a config has a few dozen", node.start_mark)
+            return super().construct_document(node)
 
         def construct_mapping(self, node, deep=False):
             seen = set()
@@ -285,6 +321,8 @@ def run_fit(cfg: dict, out: Path | None = None, progress: bool = True) -> dict:
         from .render import check_renderer
 
         check_renderer()  # before the fit, not after it
+    for name in _RUN_OUTPUTS + ("summary.json",):  # before the fit, not after it
+        check_replaceable(out / name, name in _RUN_FOLDERS)
     with staged_outputs(out, lambda name: name in _RUN_OUTPUTS) as stage:
         summary = _fit_into(cfg, out, stage, progress)
         # the mark of a completed run: gone while the outputs are moved, written after them
@@ -294,6 +332,7 @@ def run_fit(cfg: dict, out: Path | None = None, progress: bool = True) -> dict:
 
 
 _RUN_OUTPUTS = ("config.yaml", "model.npz", "mean.npz", "registered.npz", "previews", "tensorboard")
+_RUN_FOLDERS = ("previews", "tensorboard")
 
 
 def _fit_into(cfg: dict, out: Path, stage: Path, progress: bool) -> dict:
