@@ -243,14 +243,33 @@ def test_a_terminated_command_exits_cleanly_and_leaves_no_temporary_files(tmp_pa
     proc = subprocess.Popen([sys.executable, "-m", "treegen", "generate", "--species", "conifer", "-n", "500",
                              "--grid", "8", "8", "--out", str(out)], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                             preexec_fn=default_signals)
-    deadline = time.monotonic() + 120
-    while not (out.exists() and any(p.suffix == ".npz" for p in out.iterdir())):  # stop it in the middle of its work
-        assert proc.poll() is None and time.monotonic() < deadline, proc.communicate()
-        time.sleep(0.05)
+    _wait_for_staged_trees(proc, out)  # stop it in the middle of its work
     proc.send_signal(sig)
     _, err = proc.communicate(timeout=60)
     assert proc.returncode == code, err
     assert "interrupted (files are written atomically" in err and "Traceback" not in err
-    assert not [p.name for p in out.iterdir() if p.name.startswith(".")]
-    for path in out.iterdir():
-        treegen.load(path)  # every file there is whole
+    assert not out.exists()  # all the trees or none: the staged ones went with the stage, the folder it made too
+
+
+def _wait_for_staged_trees(proc, out):
+    deadline = time.monotonic() + 120
+    while not (out.exists() and any(p.suffix == ".npz" for stage in out.glob(".stage-*") for p in stage.iterdir())):
+        assert proc.poll() is None and time.monotonic() < deadline, proc.communicate()
+        time.sleep(0.05)
+
+
+@pytest.mark.skipif(sys.platform == "win32", reason="POSIX signals")
+def test_a_killed_generate_leaves_no_trees_that_look_complete_and_the_next_run_cleans_up(tmp_path):
+    out = tmp_path / "trees"
+    argv = [sys.executable, "-m", "treegen", "generate", "--species", "conifer", "--grid", "8", "8", "--out", str(out)]
+    proc = subprocess.Popen(argv + ["-n", "500"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    _wait_for_staged_trees(proc, out)
+    proc.kill()  # SIGKILL: no clean-up at all
+    proc.communicate(timeout=60)
+    assert [p.name for p in out.iterdir() if not p.name.startswith(".")] == []
+    assert len(list(out.glob(".stage-*"))) == 1
+    with pytest.raises(ValueError, match="no tree files match"):
+        treegen.TreeFolderDataset(out, pattern="**/*.npz")  # the staged trees are never data
+    subprocess.run(argv + ["-n", "3"], check=True, capture_output=True)
+    assert sorted(p.name for p in out.iterdir()) == ["conifer_0000.npz", "conifer_0001.npz", "conifer_0002.npz"]
+    assert len(treegen.TreeFolderDataset(out)) == 3

@@ -49,17 +49,22 @@ def cmd_generate(args) -> int:
 
     from tqdm import tqdm
 
+    from .._atomic import staged_outputs
     from ..io.trees import save
 
     out = Path(args.out)
     digits = max(4, len(str(args.n - 1)))
     files, branches = [], []
     t0 = time.perf_counter()
-    for i in tqdm(range(args.n), desc=f"generate {params.name}", unit="tree"):
-        tree = generate_tree(params, tree_seed(args.seed, i), grid=grid, max_branches=args.max_branches)
-        path = save(out / f"{params.name}_{i:0{digits}d}.npz", tree)
-        files.append(str(path))
-        branches.append(int(tree.num_branches_per_tree()[0]))
+    # all the trees or none: they are written into a hidden staging folder (never read as data, removed by the
+    # next run when this one is killed) and moved into place at the end; other files in the folder stay
+    with staged_outputs(out, lambda name: False) as stage:
+        for i in tqdm(range(args.n), desc=f"generate {params.name}", unit="tree"):
+            tree = generate_tree(params, tree_seed(args.seed, i), grid=grid, max_branches=args.max_branches)
+            name = f"{params.name}_{i:0{digits}d}.npz"
+            save(stage / name, tree)
+            files.append(str(out / name))
+            branches.append(int(tree.num_branches_per_tree()[0]))
     seconds = time.perf_counter() - t0
     payload = {
         "species": params.name,
