@@ -197,6 +197,23 @@ def test_running_out_of_memory_is_one_line_not_a_traceback(tmp_path, capsys, mon
     assert err.startswith("treegen info: error: out of memory: Unable to allocate 60.0 GiB") and err.count("\n") == 1
 
 
+def test_sizes_beyond_the_documented_limits_are_refused_naming_the_argument(tmp_path, capsys, monkeypatch):
+    t = str(treegen.save(tmp_path / "t.npz", treegen.example_tree(depth=1, grid=(5, 6))))
+    cases = [
+        (["generate", "--species", "herb", "--grid", "3", "3000000", "--out", str(tmp_path / "g")],
+         "--grid 3 3000000 is 9000000 points per branch, above the limit of 65536 (set TREEGEN_MAX_GRID_POINTS"),
+        (["geodesic", t, t, "--steps", "100000", "--out", str(tmp_path / "geo"), "--no-render"],
+         "--steps 100000 is above the limit of 1000 trees along a path (set TREEGEN_MAX_STEPS"),
+    ]
+    for argv, message in cases:
+        assert main(argv) == 2
+        assert message in capsys.readouterr().err
+    assert not (tmp_path / "g").exists() and not (tmp_path / "geo").exists()
+    monkeypatch.setenv("TREEGEN_MAX_STEPS", "2")
+    assert main(["geodesic", t, t, "--steps", "3", "--out", str(tmp_path / "geo"), "--no-render"]) == 2
+    assert "above the limit of 2 trees" in capsys.readouterr().err
+
+
 def test_an_out_folder_that_is_a_file_is_named(tmp_path, capsys):
     path = treegen.save(tmp_path / "t.npz", treegen.example_tree(depth=2, children=2, grid=(8, 8)))
     (tmp_path / "afile").write_text("mine")

@@ -54,6 +54,32 @@ def test_malformed_files_are_rejected_naming_the_file(tmp_path, edit, message):
     assert str(path) in str(info.value)
 
 
+def test_a_header_that_declares_more_than_the_file_holds_is_refused_before_allocating(tmp_path, monkeypatch):
+    import io
+    import zipfile
+
+    path = treegen.save(tmp_path / "t.npz", make_batch(1, dtype=torch.float32))
+    lying = tmp_path / "lying.npz"
+    with zipfile.ZipFile(path) as src, zipfile.ZipFile(lying, "w", zipfile.ZIP_DEFLATED) as dst:
+        for info in src.infolist():
+            data = src.read(info)
+            if info.filename == "points.npy":  # the same bytes under a header claiming 60 GiB
+                header = io.BytesIO()
+                np.lib.format.write_array_header_1_0(
+                    header, {"descr": "<f4", "fortran_order": False, "shape": (1, 40000, 1000, 100, 4)})
+                data = header.getvalue() + data[len(header.getvalue()):]
+            dst.writestr(info.filename, data)
+    with pytest.raises(TreeFileError, match=r"lying.npz: key 'points' declares an array of shape \(1, 40000, 1000, "
+                                            r"100, 4\) \(59.6 GiB\), more than the .* it holds can give"):
+        treegen.load(lying)
+    monkeypatch.setenv("TREEGEN_MAX_ARRAY_BYTES", "1000")
+    with pytest.raises(TreeFileError, match=r"t.npz: key '\w+' is an array of shape .* above the limit of 1000 bytes "
+                                            r"\(set TREEGEN_MAX_ARRAY_BYTES to allow more\)"):
+        treegen.load(path)
+    monkeypatch.setenv("TREEGEN_MAX_ARRAY_BYTES", "1e12")
+    assert treegen.load(path).batch_size == 1
+
+
 def test_float64_trees_keep_their_dtype_and_values_in_a_file(tmp_path):
     batch = make_batch(2, dtype=torch.float64)
     back = treegen.load(treegen.save(tmp_path / "t64.npz", batch), dtype=None)

@@ -312,6 +312,19 @@ def test_staging_folders_of_killed_runs_are_removed_by_the_next_run_and_never_co
     assert sorted(p.name for p in out.iterdir() if not p.name.startswith(".")) == ["mine.npz", "new.npz"]
 
 
+def test_a_damaged_checkpoint_is_kept_aside_and_the_fit_starts_afresh(tmp_path, capsys):
+    cfg = _tiny(tmp_path)
+    assert main(["fit", "--config", str(cfg)]) == 0
+    (folder,) = (tmp_path / "run" / "checkpoint").iterdir()
+    for step in folder.glob("step-*"):  # every kept step damaged: nothing to resume from
+        (step / "state.json").write_text("{garbage")
+    with pytest.warns(RuntimeWarning, match=r"the Karcher checkpoint could not be read .*kept as .*damaged-.* computed afresh"):
+        assert main(["fit", "--config", str(cfg)]) == 0
+    names = sorted(p.name for p in (tmp_path / "run" / "checkpoint").iterdir())
+    assert len(names) == 2 and names[0] == folder.name and names[1].startswith(folder.name + ".damaged-")
+    assert json.loads((tmp_path / "run" / "summary.json").read_text())["trees"] == 5
+
+
 def test_every_shipped_config_is_valid():
     from pathlib import Path
 

@@ -10,6 +10,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import os
 import signal
 import sys
 import threading
@@ -79,6 +80,30 @@ def at_least(low: int, high: int | None = None):
 
 
 count = at_least(1)
+
+
+def limit(name: str, default: int) -> int:
+    """A documented bound of the command line, overridable by the environment variable ``name``."""
+    text = os.environ.get(name)
+    if text is None:
+        return default
+    try:
+        value = int(text)
+    except ValueError:
+        value = 0
+    if value < 1:
+        raise ValueError(f"{name} must be an integer >= 1, got {text!r}")
+    return value
+
+
+def check_grid(grid, option: str = "--grid") -> tuple[int, int]:
+    """``(H, W)`` of a command's grid within ``TREEGEN_MAX_GRID_POINTS`` points per branch (default 65536: 256 x 256)."""
+    H, W = (int(v) for v in grid)
+    bound = limit("TREEGEN_MAX_GRID_POINTS", 65536)
+    if H * W > bound:
+        raise ValueError(f"{option} {H} {W} is {H * W} points per branch, above the limit of {bound} "
+                         "(set TREEGEN_MAX_GRID_POINTS to allow more)")
+    return H, W
 
 
 def positive(text: str) -> float:

@@ -27,6 +27,7 @@ import copy
 import json
 import re
 import time
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -340,6 +341,7 @@ def _fit_into(cfg: dict, out: Path, stage: Path, progress: bool) -> dict:
     from torch.utils.tensorboard import SummaryWriter
 
     from .karcher import CheckpointMismatch, karcher_mean
+    from .parallel import CheckpointError
     from .models import PCAGaussian
 
     torch.manual_seed(cfg["seed"])
@@ -368,6 +370,12 @@ def _fit_into(cfg: dict, out: Path, stage: Path, progress: bool) -> dict:
             from .parallel import Checkpoint
 
             Checkpoint(folder).clear()
+            km = karcher_mean(trees, checkpoint=folder, **run, **reg)
+        except CheckpointError as exc:  # damaged beyond the step kept before it: kept aside, the fit starts afresh
+            aside = folder.with_name(f"{folder.name}.damaged-{time.strftime('%Y%m%d-%H%M%S')}")
+            folder.rename(aside)
+            warnings.warn(f"the Karcher checkpoint could not be read ({exc}); it is kept as {aside} and the mean "
+                          "is computed afresh", RuntimeWarning, stacklevel=2)
             km = karcher_mean(trees, checkpoint=folder, **run, **reg)
     except BaseException:
         if backend is not None:

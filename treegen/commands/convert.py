@@ -49,7 +49,7 @@ def _is_skeleton(path: Path) -> bool:
 
 
 def cmd_convert(args) -> int:
-    from ..cli import emit
+    from ..cli import check_grid, emit
     from ..io.trees import save
 
     t0 = time.perf_counter()
@@ -60,7 +60,7 @@ def cmd_convert(args) -> int:
         raise IsADirectoryError(f"{src}: a folder, not an input file")
     if not src.is_file():
         raise FileNotFoundError(f"{src}: no such input file")
-    grid = tuple(args.grid)
+    grid = check_grid(args.grid)
     swc_input = _is_skeleton(src)
     readable = sorted(trimesh.available_formats())
     if not swc_input and not any(src.name.lower().endswith("." + f) for f in readable):

@@ -28,7 +28,7 @@ def add_commands(subparsers) -> None:
 
 
 def cmd_generate(args) -> int:
-    from ..cli import emit
+    from ..cli import check_grid, emit
     from ..data.species import SPECIES, generate_tree, get_species, tree_seed
 
     if args.list:
@@ -46,6 +46,7 @@ def cmd_generate(args) -> int:
     grid = tuple(args.grid)
     if min(grid) < 3:
         raise ValueError(f"--grid must be at least 3 3, got {grid[0]} {grid[1]}")
+    grid = check_grid(grid)
 
     from tqdm import tqdm
 

@@ -7,6 +7,7 @@ and an integer ``version``.
 
 from __future__ import annotations
 
+import os
 import zipfile
 import zlib
 from pathlib import Path
@@ -82,10 +83,72 @@ def read_arrays(archive, path, error: type[Exception]) -> dict[str, np.ndarray]:
     return read_arrays_of(archive, sorted(archive.files), path, error)
 
 
+# Deflate expands at most about 1032 times: a member that declares more than this says more than it holds.
+_DEFLATE_MAX_RATIO = 1100
+_MAX_ARRAY_BYTES = 16 * 2**30  # default of TREEGEN_MAX_ARRAY_BYTES
+
+
+def max_array_bytes() -> int:
+    """The largest array a file may declare, in bytes: ``TREEGEN_MAX_ARRAY_BYTES`` (default 16 GiB)."""
+    text = os.environ.get("TREEGEN_MAX_ARRAY_BYTES")
+    if text is None:
+        return _MAX_ARRAY_BYTES
+    try:
+        value = int(float(text))
+    except ValueError:
+        value = 0
+    if value <= 0:
+        raise ValueError(f"TREEGEN_MAX_ARRAY_BYTES must be a number of bytes > 0, got {text!r}")
+    return value
+
+
+def _size(nbytes: float) -> str:
+    for unit in ("bytes", "KiB", "MiB", "GiB", "TiB"):
+        if nbytes < 1024 or unit == "TiB":
+            return f"{nbytes:.0f} {unit}" if unit == "bytes" else f"{nbytes:.1f} {unit}"
+        nbytes /= 1024
+    return ""
+
+
+def _check_declared_size(archive, key: str, path, error: type[Exception]) -> None:
+    """Refuse, before anything is allocated, a member whose header declares more than its file holds or the limit."""
+    zf = getattr(archive, "zip", None)
+    if zf is None:
+        return
+    try:
+        info = zf.getinfo(f"{key}.npy")
+        if info.compress_type not in (zipfile.ZIP_STORED, zipfile.ZIP_DEFLATED):
+            raise error(f"{path}: key {key!r} is compressed with zip method {info.compress_type}; tree and model "
+                        "files use deflate (numpy's savez_compressed) or none")
+        with zf.open(info) as f:
+            major, _ = np.lib.format.read_magic(f)
+            read = np.lib.format.read_array_header_1_0 if major == 1 else np.lib.format.read_array_header_2_0
+            shape, _, dtype = read(f)
+    except (KeyError, ValueError, zipfile.BadZipFile, zlib.error, EOFError, OSError):
+        return  # not a plain .npy member: the read below says what is wrong
+    if dtype.hasobject:
+        return  # refused as pickled below
+    nbytes = int(np.prod(shape, dtype=np.float64)) * dtype.itemsize
+    held = info.file_size if info.compress_type == zipfile.ZIP_STORED else info.compress_size * _DEFLATE_MAX_RATIO
+    if nbytes > held + 4096:
+        raise error(f"{path}: key {key!r} declares an array of shape {tuple(shape)} ({_size(nbytes)}), more than the "
+                    f"{_size(info.compress_size)} it holds can give; the file is corrupt")
+    limit = max_array_bytes()
+    if nbytes > limit:
+        raise error(f"{path}: key {key!r} is an array of shape {tuple(shape)} ({_size(nbytes)}), above the limit of "
+                    f"{_size(limit)} (set TREEGEN_MAX_ARRAY_BYTES to allow more)")
+
+
 def read_arrays_of(archive, keys, path, error: type[Exception]) -> dict[str, np.ndarray]:
-    """The arrays ``keys`` of an open ``.npz`` archive, read as :func:`read_arrays` reads them."""
+    """The arrays ``keys`` of an open ``.npz`` archive, read as :func:`read_arrays` reads them.
+
+    Each member's declared size is checked first (:func:`_check_declared_size`),
+    so a header that lies, or asks for more than ``TREEGEN_MAX_ARRAY_BYTES``,
+    fails naming the file and key instead of allocating.
+    """
     data = {}
     for key in keys:
+        _check_declared_size(archive, key, path, error)
         try:
             data[key] = archive[key]
         except ValueError as exc:
