@@ -416,3 +416,21 @@ def test_flat_section_edges_are_not_cut_off():
     width = np.linalg.norm(p - p.mean(1, keepdims=True), axis=2).max(1)
     assert width[1:-1].min() > 0.95 * a  # the edges are kept (fixed rays reach about a third of it)
     assert representation_error(mesh, tree, samples=5000)["max"] < 0.02
+
+
+def test_a_mesh_file_with_non_finite_vertices_is_refused_naming_the_vertex(tmp_path):
+    import trimesh
+
+    from treegen.io.mesh_import import MeshImportError, load_mesh, load_parts
+
+    m = trimesh.creation.cylinder(radius=0.1, height=1.0)
+    v = m.vertices.copy()
+    v[3] = [np.nan, 0.0, np.inf]
+    path = tmp_path / "nan.obj"
+    path.write_text("".join(f"v {x} {y} {z}\n" for x, y, z in v) + "".join(f"f {a} {b} {c}\n" for a, b, c in m.faces + 1))
+    for load in (load_mesh, load_parts):  # trimesh would drop the vertex on load: it is checked before
+        with pytest.raises(MeshImportError, match=r"nan.obj: the mesh has non-finite vertex coordinates \(NaN or inf\) "
+                                                  r"at 1 of 66 vertices \(the first: vertex 3"):
+            load(path)
+    m.export(tmp_path / "ok.obj")
+    assert len(load_mesh(tmp_path / "ok.obj").faces) == len(m.faces)

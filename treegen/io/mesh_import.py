@@ -161,6 +161,22 @@ def _z_up(obj, name: str):
     return obj
 
 
+def _load_file(path: str, **kwargs):
+    """``trimesh.load`` of a file, its vertices checked before trimesh's processing would drop the non-finite ones."""
+    import trimesh
+
+    try:
+        obj = trimesh.load(path, process=False, **kwargs)
+    except Exception as exc:  # trimesh raises many kinds for unreadable files
+        raise MeshImportError(f"{path}: cannot read as a mesh ({type(exc).__name__}: {exc})") from exc
+    geometries = list(obj.geometry.values()) if isinstance(obj, trimesh.Scene) else [obj]
+    for geometry in geometries:
+        if isinstance(geometry, trimesh.Trimesh):
+            _check_vertices(geometry, path)
+            geometry.process()  # what the default load does: merge duplicate vertices
+    return _z_up(obj, path)
+
+
 def load_mesh(mesh):
     """A ``trimesh.Trimesh`` from a mesh, a scene or a file (OBJ, PLY, STL, GLB, OFF, ...).
 
@@ -174,10 +190,7 @@ def load_mesh(mesh):
         name = str(mesh)
         if not Path(mesh).is_file():
             raise FileNotFoundError(f"{mesh}: no such mesh file")
-        try:
-            mesh = _z_up(trimesh.load(mesh), name)
-        except Exception as exc:  # trimesh raises many kinds for unreadable files
-            raise MeshImportError(f"{name}: cannot read as a mesh ({type(exc).__name__}: {exc})") from exc
+        mesh = _load_file(name)
     if isinstance(mesh, trimesh.Scene):
         mesh = mesh.to_mesh() if len(mesh.geometry) else trimesh.Trimesh()
     if not isinstance(mesh, trimesh.Trimesh):
@@ -189,10 +202,11 @@ def load_mesh(mesh):
 
 
 def _check_vertices(mesh, name: str) -> None:
-    bad = int((~np.isfinite(mesh.vertices)).any(1).sum())
-    if bad:
-        raise MeshImportError(f"{name}: the mesh has non-finite vertex coordinates (NaN or inf) at {bad} of "
-                              f"{len(mesh.vertices)} vertices; expected all finite")
+    rows = np.nonzero((~np.isfinite(mesh.vertices)).any(1))[0]
+    if len(rows):
+        raise MeshImportError(f"{name}: the mesh has non-finite vertex coordinates (NaN or inf) at {len(rows)} of "
+                              f"{len(mesh.vertices)} vertices (the first: vertex {int(rows[0])}, counted from 0 in "
+                              "file order); expected all finite")
 
 
 def load_parts(mesh_or_scene, min_faces: int = 8) -> list:
@@ -214,10 +228,7 @@ def load_parts(mesh_or_scene, min_faces: int = 8) -> list:
         if not Path(obj).is_file():
             raise FileNotFoundError(f"{obj}: no such mesh file")
         kwargs = {"split_objects": True, "split_groups": True, "group_material": False} if name.lower().endswith(".obj") else {}
-        try:
-            obj = _z_up(trimesh.load(obj, **kwargs), name)
-        except Exception as exc:
-            raise MeshImportError(f"{name}: cannot read as a mesh ({type(exc).__name__}: {exc})") from exc
+        obj = _load_file(name, **kwargs)
     if isinstance(obj, trimesh.Scene):
         parts = [g for g in obj.dump() if isinstance(g, trimesh.Trimesh) and len(g.faces)]
         if len(parts) == 1:
