@@ -80,6 +80,13 @@ def test_a_header_that_declares_more_than_the_file_holds_is_refused_before_alloc
     assert treegen.load(path).batch_size == 1
 
 
+def test_coordinates_too_large_to_square_are_refused_naming_the_file(tmp_path):
+    batch = make_batch(1, dtype=torch.float32)
+    path = treegen.save(tmp_path / "huge.npz", batch.with_points(batch.points * 1e37))
+    with pytest.raises(TreeFileError, match=r"huge.npz: points reach .*e\+3\d; coordinates beyond 1e\+15 overflow"):
+        treegen.load(path)
+
+
 def test_float64_trees_keep_their_dtype_and_values_in_a_file(tmp_path):
     batch = make_batch(2, dtype=torch.float64)
     back = treegen.load(treegen.save(tmp_path / "t64.npz", batch), dtype=None)

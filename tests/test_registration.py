@@ -353,3 +353,18 @@ def test_one_computation_has_one_record_however_its_options_are_spelled():
 
     assert settled_options({"basis": (4, 2), "lambda_m": 1, "rotation": "so3"}) == settled_options({})
     assert settled_options({"basis": (3, 2)}) != settled_options({})
+
+
+def test_degenerate_trees_and_overflowing_weights_are_refused_by_name():
+    from treegen.data.species import generate_tree
+
+    a = generate_tree("shrub", 0, grid=(6, 6), max_branches=5)
+    b = generate_tree("shrub", 1, grid=(6, 6), max_branches=5)
+    with pytest.raises(ValueError, match=r"the distance of pair 0 overflowed .* with lambda_m=1e\+308"):
+        treegen.register(a, b, lambda_m=1e308)
+    flat = a.with_points(torch.full_like(a.points, 2.5) * a.mask[..., None, None, None])
+    with pytest.raises(ValueError, match=r"source is degenerate: every point of its real branches is the same point "
+                                         r"\[2.5, 2.5, 2.5\]"):
+        treegen.register(b, flat)
+    with pytest.raises(ValueError, match=r"t1 is degenerate"):  # (geodesic names its first tree t1)
+        treegen.geodesic(flat, b, steps=3)

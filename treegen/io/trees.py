@@ -83,6 +83,8 @@ def read_arrays(archive, path, error: type[Exception]) -> dict[str, np.ndarray]:
     return read_arrays_of(archive, sorted(archive.files), path, error)
 
 
+MAX_COORDINATE = 1e15  # |x| of any point: squares of differences stay far from float32's 3.4e38
+
 # Deflate expands at most about 1032 times: a member that declares more than this says more than it holds.
 _DEFLATE_MAX_RATIO = 1100
 _MAX_ARRAY_BYTES = 16 * 2**30  # default of TREEGEN_MAX_ARRAY_BYTES
@@ -197,6 +199,12 @@ def load(path, device=None, dtype: torch.dtype = torch.float32) -> TreeBatch:
             raise TreeFileError(f"{path}: {key} must have {kind_name} dtype, got {a.dtype}")
         if a.ndim != ndim:
             raise TreeFileError(f"{path}: {key} must have {ndim} dimensions, got shape {a.shape}")
+    points = data["points"]
+    if points.size:
+        reach = float(np.abs(points[np.isfinite(points)]).max(initial=0.0))
+        if reach > MAX_COORDINATE:
+            raise TreeFileError(f"{path}: points reach {reach:.3g}; coordinates beyond {MAX_COORDINATE:.0e} overflow "
+                                "the squared lengths the SRNF is made of: rescale the trees (any unit will do)")
     try:
         return TreeBatch(
             torch.from_numpy(data["points"]).to(device=device, dtype=dtype),

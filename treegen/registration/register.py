@@ -171,6 +171,10 @@ def check_one_tree(trees, name: str) -> None:
         raise TypeError(f"{name} must be a TreeBatch, got {type(trees).__name__}")
     if trees.batch_size != 1:
         raise ValueError(f"{name} must hold one tree (B = 1), got B = {trees.batch_size}; index it, e.g. {name}[0]")
+    real = trees.points[trees.mask]
+    if real.numel() and bool((real == real.reshape(-1, 3)[:1]).all()):
+        raise ValueError(f"{name} is degenerate: every point of its real branches is the same point "
+                         f"{[round(float(x), 6) for x in real.reshape(-1, 3)[0]]} (no surface to register)")
 
 
 def _depth_weights(depth: np.ndarray, lambda_s: float, device, dtype) -> torch.Tensor:
@@ -500,7 +504,14 @@ def register_pairs(
     with torch_threads(None if n_pairs >= LARGE_BATCH else 1):
         coefs = _reparameterise(stages, basis, reparam, reparam_iterations, refine_rounds, rotation, w)
     with torch_threads(1):
-        return [_finish(st, c, basis, w) for st, c in zip(stages, coefs)]
+        results = [_finish(st, c, basis, w) for st, c in zip(stages, coefs)]
+    for i, r in enumerate(results):
+        if not (math.isfinite(r.distance) and math.isfinite(r.distance_before)):
+            raise ValueError(
+                f"the distance of pair {i} overflowed ({r.distance_before:.3g} before, {r.distance:.3g} after) with "
+                f"lambda_m={w.lambda_m:g}, lambda_p={w.lambda_p:g}, lambda_s={w.lambda_s:g}: use weights of a "
+                "moderate size (the energy is their sum of products with squared SRNF norms)")
+    return results
 
 
 def settled_options(options: dict) -> dict:
