@@ -204,6 +204,8 @@ def test_sizes_beyond_the_documented_limits_are_refused_naming_the_argument(tmp_
          "--grid 3 3000000 is 9000000 points per branch, above the limit of 65536 (set TREEGEN_MAX_GRID_POINTS"),
         (["geodesic", t, t, "--steps", "100000", "--out", str(tmp_path / "geo"), "--no-render"],
          "--steps 100000 is above the limit of 1000 trees along a path (set TREEGEN_MAX_STEPS"),
+        (["generate", "--species", "herb", "-n", "99999999999", "--out", str(tmp_path / "g")],
+         "-n 99999999999 is above the limit of 100000 trees per command (set TREEGEN_MAX_TREES"),
     ]
     for argv, message in cases:
         assert main(argv) == 2

@@ -96,6 +96,15 @@ def limit(name: str, default: int) -> int:
     return value
 
 
+def check_count(n: int, option: str = "-n") -> int:
+    """A command's number of trees within ``TREEGEN_MAX_TREES`` (default 100000)."""
+    bound = limit("TREEGEN_MAX_TREES", 100_000)
+    if n > bound:
+        raise ValueError(f"{option} {n} is above the limit of {bound} trees per command (set TREEGEN_MAX_TREES "
+                         "to allow more)")
+    return n
+
+
 def check_grid(grid, option: str = "--grid") -> tuple[int, int]:
     """``(H, W)`` of a command's grid within ``TREEGEN_MAX_GRID_POINTS`` points per branch (default 65536: 256 x 256)."""
     H, W = (int(v) for v in grid)

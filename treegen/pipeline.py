@@ -217,7 +217,10 @@ def load_config(path) -> dict:
     except yaml.YAMLError as exc:
         mark = getattr(exc, "problem_mark", None)
         where = f" line {mark.line + 1}" if mark is not None else ""
-        raise ValueError(f"{path}{where}: not valid YAML ({exc})") from exc
+        # PyYAML's own text quotes the source over several lines: one line, its problem and context
+        parts = [getattr(exc, "context", None), getattr(exc, "problem", None)]
+        what = "; ".join(str(x) for x in parts if x) or str(exc)
+        raise ValueError(f"{path}{where}: not valid YAML ({' '.join(what.split())[:200]})") from exc
     if raw is None:  # an empty or truncated file must not start the default job
         raise ValueError(f"{path}: the config is empty; write at least the keys that differ from the defaults "
                          "(e.g. data: {species: shrub}), as in configs/")

@@ -56,9 +56,10 @@ def karcher_warning(summary: dict, cfg: dict) -> str | None:
 
 
 def cmd_sample(args) -> int:
-    from ..cli import emit
+    from ..cli import check_count, emit
     from ..pipeline import run_sample
 
+    check_count(args.n)
     payload = run_sample(args.model, args.n, args.seed, args.out, truncation=args.truncation,
                          render=not args.no_render, meshes=not args.no_meshes)
     emit(args, payload, [f"wrote {args.n} sampled trees to {args.out}" + (f" and {payload['preview']}" if "preview" in payload else "")])

@@ -28,7 +28,7 @@ def add_commands(subparsers) -> None:
 
 
 def cmd_generate(args) -> int:
-    from ..cli import check_grid, emit
+    from ..cli import check_count, check_grid, emit
     from ..data.species import SPECIES, generate_tree, get_species, tree_seed
 
     if args.list:
@@ -47,6 +47,7 @@ def cmd_generate(args) -> int:
     if min(grid) < 3:
         raise ValueError(f"--grid must be at least 3 3, got {grid[0]} {grid[1]}")
     grid = check_grid(grid)
+    check_count(args.n)
 
     from tqdm import tqdm
 

@@ -202,11 +202,18 @@ def load_mesh(mesh):
 
 
 def _check_vertices(mesh, name: str) -> None:
+    from .trees import MAX_COORDINATE
+
     rows = np.nonzero((~np.isfinite(mesh.vertices)).any(1))[0]
     if len(rows):
         raise MeshImportError(f"{name}: the mesh has non-finite vertex coordinates (NaN or inf) at {len(rows)} of "
                               f"{len(mesh.vertices)} vertices (the first: vertex {int(rows[0])}, counted from 0 in "
                               "file order); expected all finite")
+    rows = np.nonzero((np.abs(mesh.vertices) > MAX_COORDINATE).any(1))[0]
+    if len(rows):
+        raise MeshImportError(f"{name}: {len(rows)} vertices lie beyond {MAX_COORDINATE:.0e} (the first: vertex "
+                              f"{int(rows[0])}, {mesh.vertices[rows[0]].tolist()}); their squares overflow: rescale "
+                              "the mesh")
 
 
 def load_parts(mesh_or_scene, min_faces: int = 8) -> list:

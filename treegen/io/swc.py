@@ -282,6 +282,13 @@ def _check_values(skel: Skeleton) -> None:
     if len(bad_xyz):
         k = bad_xyz[0]
         raise SWCError(f"{skel.where(k)}: coordinates must be finite, got {skel.xyz[k].tolist()}")
+    from .trees import MAX_COORDINATE
+
+    far = np.nonzero((np.abs(skel.xyz) > MAX_COORDINATE).any(1) | (skel.radius > MAX_COORDINATE))[0]
+    if len(far):
+        k = far[0]
+        raise SWCError(f"{skel.where(k)}: coordinates and radii must be within {MAX_COORDINATE:.0e} (their squares "
+                       f"overflow beyond it: rescale the file), got {skel.xyz[k].tolist()} and radius {skel.radius[k]}")
     bad_r = np.nonzero(~np.isfinite(skel.radius) | (skel.radius < 0))[0]
     if len(bad_r):
         k = bad_r[0]
