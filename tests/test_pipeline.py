@@ -340,3 +340,45 @@ def test_every_shipped_config_is_valid():
         else:
             assert cfg["data"]["species"] == p.stem
     assert validate_config({})["data"]["species"] == "shrub"
+
+
+def _kill_when(proc, ready, what: str) -> None:
+    """SIGKILL ``proc`` as soon as ``ready()`` holds (the command is in the middle of its work)."""
+    import time
+
+    deadline = time.monotonic() + 180
+    while not ready():
+        assert proc.poll() is None, f"the command ended before {what}: {proc.communicate()}"
+        assert time.monotonic() < deadline, f"no {what} within 180 s"
+        time.sleep(0.02)
+    proc.kill()
+    proc.communicate(timeout=60)
+
+
+@pytest.mark.skipif(__import__("sys").platform == "win32", reason="POSIX signals")
+def test_fit_and_sample_killed_outright_then_run_again_finish_and_leave_nothing_behind(tmp_path):
+    import subprocess
+    import sys
+
+    cfg = _tiny(tmp_path)
+    cfg.write_text(cfg.read_text().replace("karcher: {iterations: 2}", "karcher: {iterations: 3}"))
+    run = tmp_path / "run"
+    fit = [sys.executable, "-m", "treegen", "fit", "--config", str(cfg)]
+    proc = subprocess.Popen(fit, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    # killed once the first Karcher iteration is checkpointed: the next fit resumes from it
+    _kill_when(proc, lambda: any(run.glob("checkpoint/*/step-*")), "a checkpoint")
+    assert not (run / "summary.json").exists()
+    done = subprocess.run(fit, capture_output=True, text=True)
+    assert done.returncode == 0, done.stderr
+    assert (run / "summary.json").is_file() and not list(run.glob(".stage-*"))
+    samples = tmp_path / "samples"
+    sample = [sys.executable, "-m", "treegen", "sample", "--model", str(run), "-n", "400", "--seed", "1",
+              "--out", str(samples), "--no-render"]
+    proc = subprocess.Popen(sample, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    _kill_when(proc, lambda: any(f.suffix == ".obj" for s in samples.glob(".stage-*") for f in s.iterdir()), "staged meshes")
+    assert [p.name for p in samples.iterdir() if not p.name.startswith(".")] == []  # nothing that looks complete
+    again = sample[:7] + ["3"] + sample[8:]
+    done = subprocess.run(again, capture_output=True, text=True)
+    assert done.returncode == 0, done.stderr
+    assert not list(samples.glob(".stage-*"))  # the killed run's stage removed
+    assert treegen.load(samples / "samples.npz").batch_size == 3
