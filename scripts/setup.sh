@@ -15,5 +15,7 @@ say "upgrading pip"
 say "installing torch 2.13.0 (the CPU build; about a minute the first time)"
 .venv/bin/python -m pip install --quiet torch==2.13.0
 say "installing treegen and its test extra (numpy, scipy, trimesh, pyrender, tensorboard, pytest, hypothesis, dask)"
-.venv/bin/python -m pip install --quiet -e ".[test]"
+# (setuptools says, for every editable install of a flat layout, that a folder named like the package may shadow
+# it: that folder is this checkout, on purpose)
+PYTHONWARNINGS="ignore:Editable installation" .venv/bin/python -m pip install --quiet -e ".[test]"
 say "done: $(.venv/bin/python -c 'import torch, treegen; print("treegen", treegen.__version__, "with torch", torch.__version__)')"
