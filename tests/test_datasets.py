@@ -85,6 +85,11 @@ def test_a_fixed_slot_count_from_the_collate_or_the_dataset():
     assert batch.num_slots == largest + 5 and same_trees(batch, collate_trees(items).pad_to(largest + 5))
     trees, labels = collate_trees([(t, i) for i, t in enumerate(items)], pad_to=40)
     assert trees.num_slots == 40 and labels.tolist() == [0, 1, 2, 3]
+    from collections import namedtuple
+
+    Pair = namedtuple("Pair", "source target")
+    pair = collate_trees([Pair(t, t) for t in items], pad_to=40)  # every tree field padded; the namedtuple kept
+    assert isinstance(pair, Pair) and pair.source.num_slots == pair.target.num_slots == 40
     with pytest.raises(ValueError, match=f"pad_to=2 is smaller than the slot count of items\\[\\d\\]: {largest}"):
         collate_trees(items, pad_to=2)
     with pytest.raises(ValueError, match="pad_to must be an integer >= 1 .* got 0"):
@@ -110,10 +115,14 @@ def test_a_tree_batch_in_a_checkpoint_loads_with_weights_only_and_is_checked(tmp
     back = torch.load(path, weights_only=True)  # no safe_globals needed
     assert back["step"] == 3 and same_trees(back["trees"], trees)
     bad = TreeBatch(trees.points, trees.parent, trees.s, trees.mask, validate=False)
-    bad.s = trees.s + 5.0  # outside [0, 1]
+    bad.parent = trees.parent.to(torch.float32)  # the structure is checked on loading
     torch.save({"trees": bad}, path)
-    with pytest.raises(Exception, match="s must lie in \\[0, 1\\]"):
+    with pytest.raises(Exception, match=r"a pickled TreeBatch must hold .* parent \(B, N\) integer"):
         torch.load(path, weights_only=True)
+    import copy
+
+    empty = TreeBatch(trees.points[:, :0], trees.parent[:, :0], trees.s[:, :0], trees.mask[:, :0], validate=False)
+    assert copy.deepcopy(empty).num_slots == 0  # a copy of any batch works, unusual ones included
 
 
 # ------------------------------------------------------------- folder data

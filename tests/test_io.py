@@ -80,6 +80,19 @@ def test_a_header_that_declares_more_than_the_file_holds_is_refused_before_alloc
     assert treegen.load(path).batch_size == 1
 
 
+def test_members_compressed_without_a_bound_are_refused(tmp_path):
+    import zipfile
+
+    path = treegen.save(tmp_path / "t.npz", make_batch(1, dtype=torch.float32))
+    bz = tmp_path / "bz.npz"
+    with zipfile.ZipFile(path) as src, zipfile.ZipFile(bz, "w", zipfile.ZIP_BZIP2) as dst:
+        for info in src.infolist():
+            dst.writestr(info.filename, src.read(info))
+    with pytest.raises(TreeFileError, match=r"bz.npz: key '\w+' is compressed with zip method 12; tree and model files "
+                                            r"use deflate"):
+        treegen.load(bz)
+
+
 def test_coordinates_too_large_to_square_are_refused_naming_the_file(tmp_path):
     batch = make_batch(1, dtype=torch.float32)
     path = treegen.save(tmp_path / "huge.npz", batch.with_points(batch.points * 1e37))

@@ -645,6 +645,19 @@ def test_checkpoint_keeps_a_model_and_an_optimiser_state_dict_nested(tmp_path):
         ck.save(8, {3: torch.zeros(1)})
 
 
+def test_a_checkpoint_step_whose_arrays_are_garbled_falls_back_to_the_step_before(tmp_path):
+    ck = Checkpoint(tmp_path / "ck")
+    ck.save(1, {"x": torch.arange(5000.0)})
+    ck.save(2, {"x": torch.arange(5000.0) + 1})
+    arrays = ck.folder / "step-000000000002" / "arrays.npz"
+    data = bytearray(arrays.read_bytes())
+    data[300:600] = bytes(300)  # inside the member: a CRC error on reading, not on opening
+    arrays.write_bytes(bytes(data))
+    with pytest.warns(UserWarning, match=r"arrays.npz: array of key 'x' missing or unreadable .*resuming from the step before"):
+        step, state = ck.load_latest()
+    assert step == 1 and torch.equal(state["x"], torch.arange(5000.0))
+
+
 def test_checkpoint_failed_save_leaves_latest(tmp_path):
     ck = Checkpoint(tmp_path / "ck")
     ck.save(1, _state(1))

@@ -222,6 +222,21 @@ def test_samples_reproducible_and_batched_decode_equals_blocks(model, monkeypatc
     torch.testing.assert_close(single.points, whole.points[:3], rtol=0, atol=1e-12)
 
 
+def test_a_model_pickled_before_templates_were_kept_stays_fitted_and_pickles_carry_no_cache(trees):
+    import pickle
+
+    model = PCAGaussian(n_components=3, presence="continuous").fit(trees)
+    model.decode(model.sample_latent(2, gen(0)))  # fills the decode cache
+    blob = pickle.dumps(model)
+    assert b"_packed" not in blob
+    old = pickle.loads(blob)
+    for name in ("template_points_", "template_s_", "template_mask_"):  # as a pickle of an earlier version
+        del old._buffers[name]
+    old = pickle.loads(pickle.dumps(old))
+    assert old.is_fitted and old.template_points_.shape[0] == 0
+    torch.testing.assert_close(old.sample(3, gen(4)).points, model.sample(3, gen(4)).points)
+
+
 def test_the_kept_decode_columns_follow_the_buffers(trees):
     a = PCAGaussian(n_components=3, presence="continuous").fit(trees[:15])
     b = PCAGaussian(n_components=3, presence="continuous").fit(trees[15:])

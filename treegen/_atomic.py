@@ -176,6 +176,8 @@ _STAGE = re.compile(r"^\.stage-(?:(\d+)-)?[0-9a-f]{16}$")
 
 
 def _alive(pid: int) -> bool:
+    if os.name == "nt":  # signal 0 is no liveness probe there: keep the folder
+        return True
     try:
         os.kill(pid, 0)
     except ProcessLookupError:

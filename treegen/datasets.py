@@ -67,9 +67,14 @@ def collate_trees(items: Sequence, pad_to: int | None = None):
                                 f"got {type(item).__name__}" + (f" of {len(item)}" if isinstance(item, (tuple, list)) else ""))
         from torch.utils.data import default_collate
 
-        trees = collate_trees([item[0] for item in items], pad_to)
-        rest = [default_collate([item[f] for item in items]) for f in range(1, width)]
-        return type(items[0])([trees, *rest]) if isinstance(items[0], list) else (trees, *rest)
+        fields = []
+        for f in range(width):  # trees padded (to pad_to), anything else by torch's default collate
+            column = [item[f] for item in items]
+            fields.append(collate_trees(column, pad_to) if isinstance(column[0], TreeBatch) else default_collate(column))
+        kind = type(items[0])
+        if hasattr(kind, "_fields"):  # a namedtuple stays one
+            return kind(*fields)
+        return fields if isinstance(items[0], list) else tuple(fields)
     for i, item in enumerate(items):
         if not isinstance(item, TreeBatch):
             first = "" if i else " or a tuple whose first element is one"

@@ -33,7 +33,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from ._atomic import atomic_write, check_replaceable, staged_outputs
+from ._atomic import atomic_write, check_replaceable, staged_outputs, temp_name
 from .structures import TreeBatch
 
 __all__ = ["DEFAULT_CONFIG", "load_config", "validate_config", "load_trees", "run_fit", "run_sample"]
@@ -243,7 +243,7 @@ def _unique_key_loader():
 
             def expanded(n):  # values once every alias is expanded; shared nodes are counted once per use
                 if id(n) not in sizes:
-                    sizes[id(n)] = 0  # (a node reached again through itself: recursion, refused by SafeLoader)
+                    sizes[id(n)] = 0  # (a node reached again through itself counts 0: validation refuses such values)
                     children = n.value if isinstance(n, yaml.SequenceNode) else (
                         [x for kv in n.value for x in kv] if isinstance(n, yaml.MappingNode) else [])
                     total = 1
@@ -375,7 +375,7 @@ def _fit_into(cfg: dict, out: Path, stage: Path, progress: bool) -> dict:
             Checkpoint(folder).clear()
             km = karcher_mean(trees, checkpoint=folder, **run, **reg)
         except CheckpointError as exc:  # damaged beyond the step kept before it: kept aside, the fit starts afresh
-            aside = folder.with_name(f"{folder.name}.damaged-{time.strftime('%Y%m%d-%H%M%S')}")
+            aside = temp_name(folder.parent, f"{folder.name}.damaged-{time.strftime('%Y%m%d-%H%M%S')}-")
             folder.rename(aside)
             warnings.warn(f"the Karcher checkpoint could not be read ({exc}); it is kept as {aside} and the mean "
                           "is computed afresh", RuntimeWarning, stacklevel=2)

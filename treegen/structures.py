@@ -76,13 +76,27 @@ class TreeBatch:
         return {"points": self.points, "parent": self.parent, "s": self.s, "mask": self.mask}
 
     def __setstate__(self, state: dict) -> None:
-        """Unpickling (``torch.load``, DataLoader workers) checks the conventions as the constructor does."""
+        """Unpickling (``torch.load``, copies, DataLoader workers) checks the structure: four tensors of matching
+        shapes and kinds. Values are not checked again (a copy of any batch must work, and workers' batches are many):
+        ``TreeBatch(t.points, t.parent, t.s, t.mask)`` checks them all, :func:`treegen.metrics.tree_validity` the geometry."""
         # (pickles of earlier versions also hold the cached "_depth", which is rebuilt)
         if not isinstance(state, dict) or not {"points", "parent", "s", "mask"} <= set(state) <= {
                 "points", "parent", "s", "mask", "_depth"}:
             keys = sorted(state) if isinstance(state, dict) else type(state).__name__
             raise ValueError(f"a pickled TreeBatch must hold points, parent, s and mask, got {keys}")
-        self.__init__(state["points"], state["parent"], state["s"], state["mask"])
+        points, parent, s, mask = (state[k] for k in ("points", "parent", "s", "mask"))
+        for name, value in (("points", points), ("parent", parent), ("s", s), ("mask", mask)):
+            if not isinstance(value, torch.Tensor):
+                raise TypeError(f"a pickled TreeBatch's {name} must be a tensor, got {type(value).__name__}")
+        lead = tuple(points.shape[:2])
+        if points.dim() != 5 or points.shape[-1] != 3 or not points.is_floating_point() or tuple(s.shape) != lead \
+                or tuple(parent.shape) != lead or tuple(mask.shape) != lead or not _is_integer(parent.dtype) \
+                or mask.dtype != torch.bool or not s.is_floating_point():
+            raise ValueError(
+                "a pickled TreeBatch must hold points (B, N, H, W, 3) float, parent (B, N) integer, s (B, N) float "
+                f"and mask (B, N) bool, got {tuple(points.shape)} {points.dtype}, {tuple(parent.shape)} "
+                f"{parent.dtype}, {tuple(s.shape)} {s.dtype}, {tuple(mask.shape)} {mask.dtype}")
+        self.__init__(points, parent, s, mask, validate=False)
 
     # ------------------------------------------------------------------ checks
     def _validate(self) -> None:

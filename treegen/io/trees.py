@@ -119,9 +119,12 @@ def _check_declared_size(archive, key: str, path, error: type[Exception]) -> Non
         return
     try:
         info = zf.getinfo(f"{key}.npy")
-        if info.compress_type not in (zipfile.ZIP_STORED, zipfile.ZIP_DEFLATED):
-            raise error(f"{path}: key {key!r} is compressed with zip method {info.compress_type}; tree and model "
-                        "files use deflate (numpy's savez_compressed) or none")
+    except KeyError:
+        return  # not a plain .npy member: the read below says what is wrong
+    if info.compress_type not in (zipfile.ZIP_STORED, zipfile.ZIP_DEFLATED):  # (no bound on what they expand to)
+        raise error(f"{path}: key {key!r} is compressed with zip method {info.compress_type}; tree and model "
+                    "files use deflate (numpy's savez_compressed) or none")
+    try:
         with zf.open(info) as f:
             major, _ = np.lib.format.read_magic(f)
             read = np.lib.format.read_array_header_1_0 if major == 1 else np.lib.format.read_array_header_2_0

@@ -33,6 +33,7 @@ from __future__ import annotations
 
 import math
 import numbers
+import weakref
 
 import numpy as np
 import torch
@@ -426,7 +427,7 @@ class PCAGaussian(TreeGenerator):
         self.ground_ = torch.tensor(_ground_bound(trees), dtype=torch.float64, device=x.device)
         self.template_points_ = template.points[0].to(x)
         self.template_s_ = template.s[0].to(x)
-        self.template_mask_ = template.mask[0].clone()
+        self.template_mask_ = template.mask[0].to(x.device, copy=True)
         return self
 
     def fit_transform(self, X, branch_counts=None, template: TreeBatch | None = None) -> torch.Tensor:
@@ -907,12 +908,13 @@ class PCAGaussian(TreeGenerator):
         For the last two run sizes asked for (large batches and one small size, typically): each is a copy of the
         components.
         """
-        key = tuple((t.data_ptr(), t._version, t.shape, t.dtype, t.device) for t in (self.mean_, self.components_))
-        cached = self.__dict__.get("_packed")
-        if cached is None or cached[0] != key:
-            cached = (key, {})
+        buffers = (self.mean_, self.components_)
+        versions = tuple(t._version for t in buffers)
+        cached = self.__dict__.get("_packed")  # (weak references to the buffers, their versions, runs by size)
+        if cached is None or any(ref() is not t for ref, t in zip(cached[0], buffers)) or cached[1] != versions:
+            cached = (tuple(weakref.ref(t) for t in buffers), versions, {})
             self.__dict__["_packed"] = cached
-        runs = cached[1]
+        runs = cached[2]
         if size not in runs:
             if len(runs) >= 2:
                 runs.pop(next(iter(runs)))
@@ -970,8 +972,20 @@ class PCAGaussian(TreeGenerator):
         # a whole module pickled by a version before lambda_p_ (torch.save(model)) stays fitted
         super().__setstate__(state)
         buffers = self.__dict__.get("_buffers", {})
-        if "lambda_p_" not in buffers and buffers.get("mean_") is not None:
-            buffers["lambda_p_"] = torch.tensor(float(self.lambda_p), dtype=torch.float64, device=buffers["mean_"].device)
+        mean = buffers.get("mean_")
+        if "lambda_p_" not in buffers and mean is not None:
+            buffers["lambda_p_"] = torch.tensor(float(self.lambda_p), dtype=torch.float64, device=mean.device)
+        if "template_points_" not in buffers and mean is not None and buffers.get("grid_") is not None:
+            H, W = (int(v) for v in buffers["grid_"].tolist())  # pickled before models kept a template: an empty one
+            buffers["template_points_"] = mean.new_zeros(0, H, W, 3)
+            buffers["template_s_"] = mean.new_zeros(0)
+            buffers["template_mask_"] = torch.zeros(0, dtype=torch.bool, device=mean.device)
+
+    def __getstate__(self) -> dict:
+        state = super().__getstate__() if hasattr(super(), "__getstate__") else self.__dict__
+        state = dict(state)
+        state.pop("_packed", None)  # a cache, rebuilt on the next decode
+        return state
 
     @classmethod
     def _check_state(cls, arrays: dict[str, np.ndarray], params: dict) -> None:

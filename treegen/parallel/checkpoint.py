@@ -26,6 +26,7 @@ import re
 import shutil
 import warnings
 import zipfile
+import zlib
 from pathlib import Path
 
 import numpy as np
@@ -344,8 +345,9 @@ def _decode_dict(kinds: dict, values: dict, archive, folder: Path, path: Path, a
         elif kind in ("tensor", "ndarray"):
             try:
                 a = archive[info["array"]]
-            except (KeyError, ValueError) as exc:
-                raise CheckpointError(f"{apath}: array of key {key!r} missing or unreadable ({exc})") from exc
+            except (KeyError, ValueError, zipfile.BadZipFile, zlib.error, EOFError, OSError) as exc:
+                raise CheckpointError(f"{apath}: array of key {key!r} missing or unreadable "
+                                      f"({type(exc).__name__}: {exc})") from exc
             if kind == "ndarray":
                 state[key] = a
             else:
@@ -356,7 +358,10 @@ def _decode_dict(kinds: dict, values: dict, archive, folder: Path, path: Path, a
         elif kind == "trees":
             from ..io.trees import load as load_trees
 
-            state[key] = load_trees(folder / str(info.get("file")), dtype=None)
+            try:
+                state[key] = load_trees(folder / str(info.get("file")), dtype=None)
+            except (ValueError, OSError) as exc:  # a damaged or missing tree file: this step does not load
+                raise CheckpointError(f"trees of key {key!r}: {exc}") from exc
         elif kind == "dict":
             state[key] = _decode_dict(info.get("keys"), info.get("values"), archive, folder, path, apath)
         else:
