@@ -481,8 +481,12 @@ def check_samples(model, trees: TreeBatch, seed: int = 0, n: int = CHECK_SAMPLES
             "fidelity": {"samples": n, "ks": {k: ks_distance(a[k], b[k]) for k in a}}}
 
 
-def run_sample(model_dir, n: int, seed: int, out, truncation: float | None = None, render: bool = True, meshes: bool = True) -> dict:
-    """Sample ``n`` trees from a fitted run (or a model file) into ``out``: tree files, OBJ and GLB meshes, a preview grid."""
+def run_sample(model_dir, n: int, seed: int, out, truncation: float | None = None, render: bool = True,
+               meshes: bool = True, progress: bool = False) -> dict:
+    """Sample ``n`` trees from a fitted run (or a model file) into ``out``: tree files, OBJ and GLB meshes, a preview grid.
+
+    ``progress``: a tqdm bar over the trees written (off where stderr is not a terminal).
+    """
     from .io.mesh import export_mesh
     from .io.trees import save
     from .models import TreeGenerator
@@ -503,7 +507,9 @@ def run_sample(model_dir, n: int, seed: int, out, truncation: float | None = Non
     names = ["samples.npz"]
     with staged_outputs(out, _is_sample_output) as stage:
         save(stage / "samples.npz", trees)
-        for i in range(n):
+        from tqdm.auto import tqdm
+
+        for i in tqdm(range(n), desc="write samples", unit="tree", disable=not progress or None):
             one = trees[i]
             names.append(save(stage / f"sample_{i:04d}.npz", one).name)
             if meshes:

@@ -61,7 +61,7 @@ def cmd_sample(args) -> int:
 
     check_count(args.n)
     payload = run_sample(args.model, args.n, args.seed, args.out, truncation=args.truncation,
-                         render=not args.no_render, meshes=not args.no_meshes)
+                         render=not args.no_render, meshes=not args.no_meshes, progress=not args.json)
     emit(args, payload, [f"wrote {args.n} sampled trees to {args.out}" + (f" and {payload['preview']}" if "preview" in payload else "")])
     return 0
 

@@ -38,7 +38,9 @@ def cmd_geodesic(args) -> int:
     png = out / "geodesic.png"
     with staged_outputs(out, _is_geodesic_output) as stage:  # a re-run replaces every file of the last one
         save(stage / "geodesic.npz", path.trees)
-        for k in range(len(path.trees)):
+        from tqdm.auto import tqdm
+
+        for k in tqdm(range(len(path.trees)), desc="write steps", unit="tree", disable=args.json or None):
             save(stage / f"step_{k:02d}.npz", path.trees[k])
         if not args.no_render:
             from ..render import render_trees
