@@ -23,7 +23,7 @@ import numpy as np
 import torch
 from torch.utils.data import Dataset
 
-from ._checks import check_float_dtype
+from ._checks import check_float_dtype, check_int
 from .data.species import (
     SpeciesParams,
     check_options,
@@ -57,8 +57,7 @@ def collate_trees(items: Sequence, pad_to: int | None = None):
     items = list(items)
     if not items:
         raise ValueError("items must hold at least one TreeBatch, got an empty list")
-    if pad_to is not None and (isinstance(pad_to, bool) or not isinstance(pad_to, (int, np.integer)) or pad_to < 1):
-        raise ValueError(f"pad_to must be an integer >= 1 (the slot count N of the batch), got {pad_to!r}")
+    check_int("pad_to", pad_to, 1, allow_none=True)
     if isinstance(items[0], (tuple, list)):
         width = len(items[0])
         for i, item in enumerate(items):
@@ -98,9 +97,7 @@ def _item(tree: TreeBatch, num_slots: int | None, transform, index: int):
 
 
 def _check_item_options(num_slots, transform) -> None:
-    if num_slots is not None and (isinstance(num_slots, bool) or not isinstance(num_slots, (int, np.integer))
-                                  or num_slots < 1):
-        raise ValueError(f"num_slots must be an integer >= 1 or None, got {num_slots!r}")
+    check_int("num_slots", num_slots, 1, allow_none=True)
     if transform is not None and not callable(transform):
         raise TypeError(f"transform must be callable (a TreeBatch of one tree -> an item) or None, "
                         f"got {type(transform).__name__}")

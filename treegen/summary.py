@@ -14,6 +14,7 @@ import warnings
 
 import numpy as np
 
+from ._checks import check_int
 from .structures import TreeBatch
 
 __all__ = ["log_trees"]
@@ -52,8 +53,7 @@ def log_trees(
         raise TypeError(f"trees must be a TreeBatch, got {type(trees).__name__}")
     if not isinstance(tag, str) or not tag:
         raise ValueError(f"tag must be a non-empty string, got {tag!r}")
-    if isinstance(max_trees, bool) or not isinstance(max_trees, int) or max_trees < 1:
-        raise ValueError(f"max_trees must be an integer >= 1, got {max_trees!r}")
+    check_int("max_trees", max_trees, 1)
     for name in ("add_mesh", "add_image"):
         if not callable(getattr(writer, name, None)):
             raise TypeError(f"writer must be a tensorboard SummaryWriter (with {name}), got {type(writer).__name__}")

@@ -483,20 +483,18 @@ class PCAGaussian(TreeGenerator):
                 raise ValueError(f"trees[{i}] has a {item.grid_size[0]}x{item.grid_size[1]} grid; the model's is {H}x{W}")
         items = [item.to(device=template.device, dtype=template.dtype) for item in items]
         options = {"lambda_p": float(self.lambda_p_), **registration}  # the fit's weight of s, unless given
-        starts = range(0, len(items), int(batch_size))
-        if progress:
-            from tqdm.auto import tqdm
-
-            starts = tqdm(starts, desc="transform", unit="batch")
-        results = []
         if backend is not None:
             from ..karcher import _register_all
 
             results = _register_all(template, items, backend, options)
-            starts = ()
-        for start in starts:
-            chunk = items[start : start + int(batch_size)]
-            results += register_pairs([template] * len(chunk), chunk, **options)
+        else:
+            from tqdm.auto import tqdm
+
+            results = []
+            for start in tqdm(range(0, len(items), int(batch_size)), desc="transform", unit="batch",
+                              disable=not progress):
+                chunk = items[start : start + int(batch_size)]
+                results += register_pairs([template] * len(chunk), chunk, **options)
         layout = project(template, results, self.parent_, self._borrowed_s())
         codes = self.encode(layout.trees)
         return (codes, layout.coverage) if return_coverage else codes
@@ -696,7 +694,7 @@ class PCAGaussian(TreeGenerator):
         from ..metrics.validity import branch_measures, faults_of
 
         every = self.mask_.expand(z.shape[0], -1)
-        if torch.is_grad_enabled() and any(t.requires_grad for t in (z, self.mean_, self.components_)):
+        if self._needs_grad(z):
             full = self.decode(z, every)
             measures = branch_measures(full, full.dtype)  # in float32 too: faults_of leaves room for its rounding
         else:
@@ -880,8 +878,7 @@ class PCAGaussian(TreeGenerator):
             if mask.shape != (z.shape[0], self.parent_.shape[0]) or mask.dtype != torch.bool:
                 raise ValueError(f"mask must be ({z.shape[0]}, {self.parent_.shape[0]}) bool, got "
                                  f"{tuple(mask.shape)} of {mask.dtype}")
-        needs_grad = torch.is_grad_enabled() and any(t.requires_grad for t in (z, self.mean_, self.components_))
-        if not needs_grad:
+        if not self._needs_grad(z):
             return self._decode_fused(z, mask)
         B = z.shape[0]
         D = self.mean_.shape[0]
@@ -889,6 +886,10 @@ class PCAGaussian(TreeGenerator):
         blocks = [(z[i : i + block], None if mask is None else mask[i : i + block]) for i in range(0, B, block)]
         out = [self._decode_block(zb, mb) for zb, mb in blocks]
         return out[0] if len(out) == 1 else TreeBatch.cat(out)
+
+    def _needs_grad(self, z: torch.Tensor) -> bool:
+        """Whether a decode of ``z`` must keep the graph (``z`` or the model requires gradients)."""
+        return torch.is_grad_enabled() and any(t.requires_grad for t in (z, self.mean_, self.components_))
 
     def _decode_fused(self, z: torch.Tensor, mask, with_measures: bool = False):
         """:func:`~treegen.stats.decoding.decode_trees` of ``z`` (no autograd), with the sized model's log sizes."""
