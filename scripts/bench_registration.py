@@ -10,7 +10,12 @@ Prints:
    branches under 0.5 s, 15,000 under 60 s and 8 GiB;
 2. one 32x32 surface pair's local reparameterisation, amortised over a
    batch of pairs (target: under 10 ms);
-3. the cycle-consistency error (points with ``||x - x'|| > eps`` after
+3. accuracy at the limit of the grid: continuous trees against copies
+   sampled at smooth warps with sub-cell shifts (turned, siblings
+   permuted), at 32x24 and 32x32, for every rotation mode: distance after /
+   before, rotation error, worst mapped point, and the relative difference
+   of ``d(a, b)`` and ``d(b, a)`` (targets: 1%, 0.5 degrees, 1%);
+4. the cycle-consistency error (points with ``||x - x'|| > eps`` after
    source -> target -> source, trees in the unit sphere): over the points
    mapped both ways, and over all points with the unmapped ones counted as
    errors (the paper's "percentage of points"), with the share mapped;
@@ -19,13 +24,13 @@ Prints:
    diffeomorphism from a basis other than the registration's), where the
    error against the true correspondence is printed too. Target: under 1%
    at eps = 0.01 on the synthetic pairs;
-4. the geodesic length after / before registration, as the paper's ratio
+5. the geodesic length after / before registration, as the paper's ratio
    of mean lengths (0.49) and as the mean of the per-pair ratios, with the
    mean lengths; for the random pairs as generated and for the same pairs
    with each source stored as a scan would store it (random sibling order,
    ring starts and turn about z: the same shapes), which shows how much the
    generator's stored order helps "before";
-5. the loss of the pruned (large-tree) matching against the exhaustive one.
+6. the loss of the pruned (large-tree) matching against the exhaustive one.
 """
 
 from __future__ import annotations
@@ -246,6 +251,36 @@ def _quality(pairs, label: str, truth: bool = False) -> None:
           f"{statistics.mean(ratios):.3f}, median {statistics.median(ratios):.3f}, std {statistics.pstdev(ratios):.3f}")
 
 
+def _continuous_table(n: int) -> None:
+    """Continuous trees against copies sampled at warped, sub-cell shifted points (tests/continuous.py)."""
+    import numpy as np
+    from continuous import continuous_pair, mapped_point_errors, rotation_error_degrees
+
+    from treegen.registration import register
+
+    print(f"\ncontinuous surfaces vs copies sampled at smooth warps with sub-cell shifts, turned and sibling-permuted "
+          f"({n} seeds per row; targets: after/before <= 1%, rotation <= 0.5 deg, every point within 1% of the tree)")
+    print(f"{'grid':>7} {'rotation':>9} {'after/before %':>15} {'max':>7} {'rotation deg':>13} {'max':>7} "
+          f"{'points max %':>13} {'d(a,b) vs d(b,a)':>17} {'s/pair':>7}  ok")
+    for grid in ((32, 24), (32, 32)):
+        for rotation in ("none", "upright", "so3"):
+            ratio, angle, worst, asym, secs = [], [], [], [], []
+            for seed in range(n):
+                target, source, truth = continuous_pair(grid, seed=seed, rotation=rotation)
+                t0 = time.perf_counter()
+                r = register(target, source, rotation=rotation)
+                secs.append(time.perf_counter() - t0)
+                back = register(source, target, rotation=rotation)
+                ratio.append(100 * r.distance / r.distance_before)
+                angle.append(rotation_error_degrees(r, truth))
+                worst.append(100 * float(np.max(mapped_point_errors(target, source, truth, r))))
+                asym.append(abs(r.distance - back.distance) / r.distance)
+            ok = max(ratio) <= 1.0 and max(angle) <= 0.5 and max(worst) <= 1.0
+            print(f"{grid[0]}x{grid[1]:<4} {rotation:>9} {statistics.mean(ratio):>15.3f} {max(ratio):>7.3f} "
+                  f"{statistics.mean(angle):>13.3f} {max(angle):>7.3f} {max(worst):>13.3f} {max(asym):>17.1e} "
+                  f"{statistics.median(secs):>7.2f}  {_verdict(ok)}")
+
+
 def _strategy_loss(pairs) -> None:
     from treegen.registration import register
 
@@ -272,6 +307,7 @@ def main() -> None:
     ap.add_argument("--amplitudes", type=float, nargs="*", default=[0.02, 0.05],
                     help="warp amplitudes of the synthetic pairs (the tests use 0.02 and 0.05)")
     ap.add_argument("--reparam-pairs", type=int, default=256)
+    ap.add_argument("--continuous", type=int, default=4, help="seeds per row of the continuous-surface table")
     ap.add_argument("--one-size", type=int, help=argparse.SUPPRESS)
     add_allocator_option(ap)
     args = ap.parse_args()
@@ -288,6 +324,8 @@ def main() -> None:
         _time_table(args)
     if args.reparam_pairs:
         _reparam_speed(args.reparam_pairs, 3)
+    if args.continuous:
+        _continuous_table(args.continuous)
     if args.pairs:
         pairs = _pairs(args.species, args.pairs, (32, 32))
         _quality(pairs, f"random pairs of '{args.species}'")

@@ -60,9 +60,11 @@ def test_on_a_registered_layout_it_is_the_squared_registered_distance():
 
     trees = generate_trees("herb", n=2, seed=1, grid=(8, 8), max_branches=4, dtype=torch.float64)
     for lambda_p in (1.0, 2.5):
-        r = treegen.register(trees[0], trees[1], rotation="none", lambda_p=lambda_p)
-        d = elastic_distance(r.layout[0], r.layout[1], lambda_p=lambda_p)
-        assert float(d) == pytest.approx(r.distance**2, rel=1e-9)
+        for a, b in ((0, 1), (1, 0)):
+            r = treegen.register(trees[a], trees[b], rotation="none", lambda_p=lambda_p)
+            d = elastic_distance(r.layout[0], r.layout[1], lambda_p=lambda_p)
+            # an inverted result's layout is resampled through the inverse warps (8x8: coarse)
+            assert float(d) == pytest.approx(r.distance**2, rel=0.1 if r.inverted else 1e-9)
 
 
 def test_one_tree_against_many(pair):

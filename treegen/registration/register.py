@@ -20,10 +20,15 @@ Stages, each batched over branches (and over tree pairs in
    matched SRNFs; keep the best;
 2. matching: exact dynamic programming when the trees are small enough,
    else the pruned top-down matching (``strategy``);
-3. local reparameterisation of every matched pair (one batched graph);
+3. local reparameterisation of every matched pair and the rotation,
+   jointly (one batched Levenberg-Marquardt problem);
 4. the common layout: target slots first, then the source's unmatched
    branches; the source moved onto the target (rotated, shifted,
    reparameterised, re-attached).
+
+Every pair is registered in one canonical order (the smaller tree as the
+target) and the result inverted where the caller's order is the other:
+``register(b, a)`` is the inverse of ``register(a, b)``, at the same distance.
 """
 
 from __future__ import annotations
@@ -41,7 +46,8 @@ from ..metrics.registration import layout_tangent_distance
 from ..runtime import torch_threads
 from ..structures import TreeBatch
 from .costs import srnf_sq_norms
-from .reparam import ReparamBasis, invert_gamma, mean_u_map, optimize_reparam, sample_surface, warp_srnf
+from .reparam import (ReparamBasis, apply_gamma, invert_gamma, mean_u_at, mean_u_map, optimize_registration,
+                      sample_surface, sample_surface_inverse, warp_srnf)
 from .rotation import procrustes, start_rotations
 from .tree import Matching, Tree, Weights, match_exhaustive, match_in_order, match_pruned
 
@@ -69,6 +75,12 @@ class RegistrationResult:
         distance: registered elastic (SRNF) distance, between the two trees of ``layout``.
         tangent_distance: the same pair's distance in the tangent representation
             (paper eq. 8): the length of the geodesic between them.
+        inverted: the pair was registered in the other order (see :func:`register`) and
+            this is the inverse: ``coef`` and ``shift`` then warp the target's
+            branches onto the source's (``source o gamma^-1`` faces the target),
+            and ``distance`` is the other order's, to which the layout's own
+            agrees to resampling accuracy (``tangent_distance`` is the layout's,
+            the length of its geodesic).
         layout: ``TreeBatch`` of 2 trees in one common layout: ``[target, source moved onto it]``.
         target_slot: ``(N_layout,)`` input slot of the target branch in each layout slot (``-1``: none).
         source_slot: ``(N_layout,)`` input slot of the source branch in each layout slot (``-1``: none).
@@ -88,6 +100,7 @@ class RegistrationResult:
     strategy: str
     seconds: float = 0.0
     energy_terms: dict = field(default_factory=dict)
+    inverted: bool = False
     _grid: tuple = (0, 0)
     _source_slots: int = 0  # N of the source as given (map_points refuses slots beyond it)
 
@@ -148,7 +161,8 @@ class RegistrationResult:
         p = torch.where(inside, pair_of[branch.clamp(0, len(pair_of) - 1)], -1)
         matched = p >= 0
         ps = p.clamp(min=0)
-        uu, vv = invert_gamma(self.coef[ps], self.shift[ps], self.basis, self._grid[1], u, v)
+        to_target = apply_gamma if self.inverted else invert_gamma
+        uu, vv = to_target(self.coef[ps], self.shift[ps], self.basis, self._grid[1], u, v)
         target = pairs[:, 0][ps]
         return (torch.where(matched, target, -1), torch.where(matched, uu, u), torch.where(matched, vv, v), matched)
 
@@ -280,8 +294,7 @@ class _Stage:
     O_search: torch.Tensor  # the rotation before the refinement through the reparameterisations
 
 
-def _prepare(target, source, w, rotation, strategy, scale, rotation_iterations, max_exhaustive_pairs, rotation_depth) -> _Stage:
-    t0 = time.perf_counter()
+def _check_pair(target, source, rotation) -> None:
     check_one_tree(target, "target")
     check_one_tree(source, "source")
     if target.grid_size != source.grid_size:
@@ -293,6 +306,10 @@ def _prepare(target, source, w, rotation, strategy, scale, rotation_iterations, 
         )
     if rotation not in ROTATIONS:
         raise ValueError(f"rotation must be one of {ROTATIONS}, got {rotation!r}")
+
+
+def _prepare(target, source, w, rotation, strategy, scale, rotation_iterations, max_exhaustive_pairs, rotation_depth) -> _Stage:
+    t0 = time.perf_counter()
     t1, t2 = Tree(target, scale=scale), Tree(source, scale=scale)
     in_order = match_in_order(t1, t2)
     a, b = torch.as_tensor(in_order[:, 0]), torch.as_tensor(in_order[:, 1])
@@ -400,8 +417,12 @@ def _finish(st: _Stage, coef: torch.Tensor, basis: ReparamBasis, w: Weights) -> 
 
 
 def _layout_result(st: _Stage, O: torch.Tensor, coef: torch.Tensor, s2: torch.Tensor, basis: ReparamBasis,
-                   w: Weights) -> RegistrationResult:
-    """The common layout and result of rotation ``O``, the stage's matching and ``coef``; ``s2`` the carried ``s``."""
+                   w: Weights, moved: torch.Tensor | None = None) -> RegistrationResult:
+    """The common layout and result of rotation ``O``, the stage's matching and ``coef``; ``s2`` the carried ``s``.
+
+    ``moved``: the source's branches already rotated and resampled (default:
+    rotated by ``O``, matched ones resampled through ``coef``).
+    """
     t1, t2, m = st.t1, st.t2, st.matching
     n1, n2 = len(t1), len(t2)
     pairs = m.pairs
@@ -419,11 +440,12 @@ def _layout_result(st: _Stage, O: torch.Tensor, coef: torch.Tensor, s2: torch.Te
     dev = t1.q.device
     H, W = t1.points.shape[1:3]
     # source geometry: rotated; matched branches shifted and reparameterised
-    p2 = t2.points @ O.T
-    moved = p2.clone()
-    b = torch.as_tensor(pairs[:, 1], device=dev)
-    if len(pairs):
-        moved[b] = sample_surface(p2[b], coef, m.shift, basis)
+    if moved is None:
+        p2 = t2.points @ O.T
+        moved = p2.clone()
+        b = torch.as_tensor(pairs[:, 1], device=dev)
+        if len(pairs):
+            moved[b] = sample_surface(p2[b], coef, m.shift, basis)
     has2 = torch.as_tensor(src_of_slot >= 0, device=dev)
     src = torch.as_tensor(src_of_slot.clip(min=0), device=dev)
     has1 = torch.zeros(N, dtype=torch.bool, device=dev)
@@ -466,6 +488,72 @@ def _layout_result(st: _Stage, O: torch.Tensor, coef: torch.Tensor, s2: torch.Te
     )
 
 
+def _fingerprint(tree: TreeBatch) -> tuple[float, bytes]:
+    """``(surface area, digest of the arrays)``: orders two trees the same way whichever is passed first."""
+    import hashlib
+
+    from ..geometry import normals
+
+    mask = tree.mask[0].cpu().numpy()
+    real = np.nonzero(mask)[0]
+    area = float(torch.linalg.vector_norm(normals(tree.points[0][tree.mask[0]].double()), dim=-1).sum())
+    compact = np.full(len(mask), -1, dtype=np.int64)  # null slots (padding) change nothing
+    compact[real] = np.arange(len(real))
+    parent = tree.parent[0].cpu().numpy()[real]
+    digest = hashlib.blake2b(digest_size=16)
+    for x in (tree.points[0][tree.mask[0]], tree.s[0][tree.mask[0]], np.where(parent >= 0, compact[parent.clip(min=0)], -1)):
+        digest.update(np.ascontiguousarray(x.detach().cpu().numpy() if torch.is_tensor(x) else x).tobytes())
+    return area, digest.digest()
+
+
+def _registers_swapped(target: TreeBatch, source: TreeBatch) -> bool:
+    """Whether the pair is registered as ``(source, target)``: the smaller tree (by area) is always the target
+    (a Karcher mean, smaller than the trees it averages, then stays the target).
+
+    Areas within ``1e-9`` of each other (a tree and its own moved copy) are
+    ordered by their arrays' digest instead, so the order is the same for
+    ``(a, b)`` and ``(b, a)`` and never depends on rounding.
+    """
+    (area_t, key_t), (area_s, key_s) = _fingerprint(target), _fingerprint(source)
+    if abs(area_t - area_s) > 1e-9 * max(area_t, area_s):
+        return area_s < area_t
+    return key_s > key_t
+
+
+def _inverse(st: _Stage, r: RegistrationResult, basis: ReparamBasis, w: Weights) -> RegistrationResult:
+    """``r`` (the stage's source onto its target) turned into the registration of the target onto the source.
+
+    The rotation is transposed, the matching transposed, and every matched
+    branch of the new source resampled through its pair's ``gamma^-1``; the
+    distances are ``r``'s (the SRNF metric is invariant under the joint
+    action, so the inverse maps realise the same distance); the tangent distance is
+    the new layout's, so that a geodesic along it is as long as it says.
+    """
+    X, Y = st.t1, st.t2  # the new source and target
+    m = st.matching
+    O = r.rotation.T
+    pairs = np.ascontiguousarray(m.pairs[:, ::-1])
+    dev = X.q.device
+    moved = X.points @ O.T
+    a = torch.as_tensor(m.pairs[:, 0], device=dev)
+    if len(pairs):
+        moved[a] = sample_surface_inverse(moved[a], r.coef, m.shift, basis)
+    # a child at s on a matched branch sits at the ring-averaged image of s on the resampled one
+    s_new = X.s.clone()
+    pair_of_x = np.full(len(X.parent), -1, dtype=np.int64)
+    pair_of_x[m.pairs[:, 0]] = np.arange(len(m.pairs))
+    kids = np.nonzero((X.parent >= 0) & (pair_of_x[X.parent.clip(min=0)] >= 0))[0]
+    if len(kids):
+        k = torch.as_tensor(kids, device=dev)
+        coef = r.coef[torch.as_tensor(pair_of_x[X.parent[kids]], device=dev)]
+        s_new[k] = mean_u_at(coef, basis, X.s[k]).clamp(0.0, 1.0)
+    stage = _Stage(Y, X, O, Matching(pairs, m.shift, m.branch_cost), st.strategy, st.before, st.t0, O)
+    out = _layout_result(stage, O, r.coef, s_new, basis, w, moved=moved)
+    out.distance, out.inverted = r.distance, True  # the layout's own tangent distance: its geodesic's length
+    out.seconds = time.perf_counter() - st.t0
+    return out
+
+
 def register_pairs(
     targets,
     sources,
@@ -496,15 +584,22 @@ def register_pairs(
     basis = _check_counts(basis, reparam_iterations, rotation_iterations, refine_rounds)
     _check_options(reparam, scale, rotation_depth, max_exhaustive_pairs)
     with torch_threads(1):  # many small tensors: see treegen.runtime.torch_threads
+        for t, s in zip(targets, sources):
+            _check_pair(t, s, rotation)
+        # each pair in one canonical order, so that (b, a) gives the inverse of (a, b)
+        swapped = [_registers_swapped(t, s) for t, s in zip(targets, sources)]
         stages = [
+            _prepare(s, t, w, rotation, strategy, scale, rotation_iterations, max_exhaustive_pairs, rotation_depth)
+            if swap else
             _prepare(t, s, w, rotation, strategy, scale, rotation_iterations, max_exhaustive_pairs, rotation_depth)
-            for t, s in zip(targets, sources)
+            for t, s, swap in zip(targets, sources, swapped)
         ]
     n_pairs = sum(len(st.matching.pairs) for st in stages)
     with torch_threads(None if n_pairs >= LARGE_BATCH else 1):
         coefs = _reparameterise(stages, basis, reparam, reparam_iterations, refine_rounds, rotation, w)
     with torch_threads(1):
         results = [_finish(st, c, basis, w) for st, c in zip(stages, coefs)]
+        results = [_inverse(st, r, basis, w) if swap else r for st, r, swap in zip(stages, results, swapped)]
     for i, r in enumerate(results):
         if not (math.isfinite(r.distance) and math.isfinite(r.distance_before)):
             raise ValueError(
@@ -563,12 +658,15 @@ def _check_counts(basis, reparam_iterations, rotation_iterations, refine_rounds)
 
 
 def _reparameterise(stages, basis, reparam, reparam_iterations, refine_rounds, rotation, w: Weights):
-    """Local reparameterisations of every matched pair of every stage, batched; refines rotations.
+    """Local reparameterisations of every matched pair of every stage, and each stage's rotation, jointly.
 
-    Trees with ``LARGE_TREE`` or more matched pairs get one refinement round and
-    the energy on every other cell along ``u`` and ``v`` (4 times less work);
-    they are batched apart from the others, so that a pair's result does not
-    depend on what it is registered with.
+    One batched Levenberg-Marquardt problem: each tree's pairs share its
+    rotation (refined from the search's, within ``rotation``'s group).
+    Trees with ``LARGE_TREE`` or more matched pairs are evaluated on every
+    other cell along ``u`` and ``v`` (4 times less work) and batched apart
+    from the others, so that a pair's result does not depend on what it is
+    registered with. ``refine_rounds`` runs the optimisation that many
+    times, each from where the last one stopped (with fresh damping).
     """
     large = [len(st.matching.pairs) >= LARGE_TREE for st in stages]
     if any(large) and not all(large):
@@ -579,34 +677,30 @@ def _reparameterise(stages, basis, reparam, reparam_iterations, refine_rounds, r
                                                    refine_rounds, rotation, w)):
                 coefs[i] = c
         return coefs
-    large_trees = bool(stages) and large[0]
-    if refine_rounds is None:
-        refine_rounds = 1 if large_trees else 2
-    coefs = []
-    if stages:
-        qt = [st.t1.q[torch.as_tensor(st.matching.pairs[:, 0])] for st in stages]
-        qs = [_rotate_q(st.t2.q[torch.as_tensor(st.matching.pairs[:, 1])], st.O) for st in stages]
-        sh = torch.cat([st.matching.shift for st in stages])
-        qt_all, qs_all = torch.cat(qt), torch.cat(qs)
-        sizes = [len(st.matching.pairs) for st in stages]
-        coef_all = qt_all.new_zeros(len(sh), basis.num_coefficients)
-        for round_ in range(refine_rounds if reparam else 0):
-            coef_all, _, _ = optimize_reparam(qt_all, qs_all, sh, basis, iterations=reparam_iterations, init=coef_all,
-                                              stride=2 if large_trees else 1)
-            if rotation == "none" or round_ == refine_rounds - 1:
-                break
-            # the rotation seen through the reparameterised branches (warping commutes with rotation)
-            qs = []
-            for st, c in zip(stages, torch.split(coef_all, sizes)):
-                raw = st.t2.q[torch.as_tensor(st.matching.pairs[:, 1])]
-                warped = warp_srnf(raw, c, st.matching.shift, basis)
-                q1 = st.t1.q[torch.as_tensor(st.matching.pairs[:, 0])]
-                st.O = procrustes(q1, warped, torch.zeros_like(st.matching.shift), upright=rotation == "upright",
-                                  weights=_pair_weights(st.t1, st.matching, w))
-                qs.append(_rotate_q(raw, st.O))
-            qs_all = torch.cat(qs)
-        coefs = torch.split(coef_all, sizes)
-    return coefs
+    if not stages:
+        return []
+    large_trees = large[0]
+    sizes = [len(st.matching.pairs) for st in stages]
+    coef_all = stages[0].t1.q.new_zeros(sum(sizes), basis.num_coefficients)
+    if not reparam:
+        return list(torch.split(coef_all, sizes))
+    dev = stages[0].t1.q.device
+    qt_all = torch.cat([st.t1.q[torch.as_tensor(st.matching.pairs[:, 0], device=dev)] for st in stages])
+    raw = torch.cat([st.t2.q[torch.as_tensor(st.matching.pairs[:, 1], device=dev)] for st in stages])
+    shift = torch.cat([st.matching.shift for st in stages])
+    tree_of_pair = torch.repeat_interleave(torch.arange(len(stages), device=dev), torch.as_tensor(sizes, device=dev))
+    weights = torch.cat([_pair_weights(st.t1, st.matching, w) if float(w.lambda_s) != 1.0
+                         else st.t1.q.new_ones(n) for st, n in zip(stages, sizes)])
+    rotate = None if rotation == "none" else rotation
+    for _ in range(refine_rounds or 1):
+        O = torch.stack([st.O for st in stages])
+        qs_all = torch.einsum("pij,prwj->prwi", O[tree_of_pair].to(raw.dtype), raw)
+        coef_all, _, _, turn = optimize_registration(
+            qt_all, qs_all, shift, basis, group=tree_of_pair, rotate=rotate, weights=weights,
+            iterations=reparam_iterations, init=coef_all, stride=2 if large_trees else 1)
+        for st, t in zip(stages, turn if rotate else ()):
+            st.O = t.to(st.O.dtype) @ st.O
+    return list(torch.split(coef_all, sizes))
 
 
 def unregistered_layout(target: TreeBatch, source: TreeBatch, scale: bool = False) -> TreeBatch:
@@ -640,13 +734,14 @@ def register(target: TreeBatch, source: TreeBatch, **options) -> RegistrationRes
         reparam: optimise local reparameterisations of matched branches.
         basis, reparam_iterations: size of the reparameterisation basis (a ``ReparamBasis`` or a
             pair ``(u_modes, v_harmonics)``) and the number of steps.
-        refine_rounds: rounds of (reparameterisation, then Procrustes through the
-            reparameterised branches); default 2, or 1 for trees of more than
-            ``LARGE_TREE`` matched branches.
+        refine_rounds: runs of the joint optimisation of the reparameterisations and the
+            rotation, each from where the last stopped (default 1).
         scale: scale both trees into the unit sphere first.
 
     Returns:
-        a :class:`RegistrationResult`.
+        a :class:`RegistrationResult`; where the pair was registered in the other
+        order (the smaller tree is always the target), its inverse, with
+        ``inverted`` set.
     """
     check_registration_options(options, "register")
     return register_pairs([target], [source], **options)[0]

@@ -9,10 +9,12 @@ with smooth displacement fields from a small basis:
   (``f_n`` in ``1, cos v, sin v, ..., cos Kv, sin Kv``), in units of turns.
 
 It acts on an SRNF by ``(q o gamma) * sqrt(det D gamma)``. Coefficients are
-optimised for many branch pairs at once by gradient descent with autograd,
-with a per-pair step that backs off whenever a step would not lower that
-pair's energy or would fold the grid (``det D gamma <= det_min`` at any cell
-or node), so every accepted ``gamma`` is orientation preserving on the grid.
+optimised for many branch pairs at once, with one rotation per tree, by
+Levenberg-Marquardt with a closed-form Jacobian; a step is cut back per pair
+whenever it would fold the grid (``det D gamma <= det_min`` at any cell or
+node), so every accepted ``gamma`` is orientation preserving on the grid.
+Rings are resampled through their trigonometric interpolant (exact for
+band-limited rings, so sub-cell shifts lose nothing).
 """
 
 from __future__ import annotations
@@ -24,6 +26,7 @@ import torch
 import torch.nn.functional as F
 
 from ..geometry._cache import tensor_cache
+from ..runtime import torch_threads
 
 __all__ = ["ReparamBasis", "warp_srnf", "sample_surface", "optimize_reparam", "jacobian_det"]
 
@@ -152,6 +155,41 @@ def invert_gamma(coef: torch.Tensor, shift: torch.Tensor, basis: ReparamBasis, W
     return x_u, torch.remainder(x_v, 2.0 * math.pi)
 
 
+def apply_gamma(coef: torch.Tensor, shift: torch.Tensor, basis: ReparamBasis, W: int, u: torch.Tensor, v: torch.Tensor):
+    """``gamma(u, v)``, one ``gamma`` per point: ``coef (P, C)``, ``shift, u, v (P,)``; ``u`` clamped, ``v`` in ``[0, 2 pi)``."""
+    a, b = _split(coef, basis)
+    t = basis_at(basis, u, v)
+    gu = (u + (a * t["du"]).sum(1)).clamp(0.0, 1.0)
+    gv = v + 2.0 * math.pi * (shift.to(u.dtype) / W + (b * t["dv"]).sum(1))
+    return gu, torch.remainder(gv, 2.0 * math.pi)
+
+
+def sample_surface_inverse(points: torch.Tensor, coef: torch.Tensor, shift: torch.Tensor, basis: ReparamBasis,
+                           chunk: int = 64) -> torch.Tensor:
+    """Surfaces ``F o gamma^-1`` on the nodes: ``points (P, H, W, 3)`` -> ``(P, H, W, 3)``.
+
+    ``gamma`` (with its shift) inverted by Newton's method at every node,
+    ``chunk`` pairs at a time (bounded memory).
+    """
+    P, H, W = points.shape[:3]
+    u = (torch.arange(H, dtype=points.dtype, device=points.device) / (H - 1)).repeat_interleave(W)
+    v = (torch.arange(W, dtype=points.dtype, device=points.device) * (2.0 * math.pi / W)).repeat(H)
+    out = []
+    for i in range(0, P, chunk):
+        c, k = coef[i : i + chunk], shift[i : i + chunk]
+        n = c.shape[0]
+        xu, xv = invert_gamma(c.repeat_interleave(H * W, 0), k.repeat_interleave(H * W), basis, W, u.repeat(n), v.repeat(n))
+        out.append(_sample(points[i : i + chunk], xu.reshape(n, H, W), xv.reshape(n, H, W), on_cells=False))
+    return torch.cat(out) if out else points.clone()
+
+
+def mean_u_at(coef: torch.Tensor, basis: ReparamBasis, u: torch.Tensor) -> torch.Tensor:
+    """Ring-averaged ``u``-component of ``gamma`` at ``u (P,)``, one ``gamma`` per point: ``(P,)``."""
+    a, _ = _split(coef, basis)
+    m_u = torch.arange(1, basis.u_modes + 1, dtype=coef.dtype, device=coef.device)
+    return u + (a[:, :: basis.n_v] * torch.sin(math.pi * m_u * u[:, None])).sum(1)
+
+
 def mean_u_map(coef: torch.Tensor, basis: ReparamBasis, samples: int = 257) -> tuple[torch.Tensor, torch.Tensor]:
     """Ring-averaged ``u``-component of ``gamma``: grid ``u (S,)`` and ``mean_v gamma_u (P, S)``, increasing."""
     u = torch.linspace(0.0, 1.0, samples, dtype=coef.dtype, device=coef.device)
@@ -195,21 +233,76 @@ def jacobian_det(coef: torch.Tensor, basis: ReparamBasis, H: int, W: int) -> tor
     return torch.minimum(cells, _node_det_min(coef, basis, H, W))
 
 
-def _sample(field: torch.Tensor, gu: torch.Tensor, gv: torch.Tensor, on_cells: bool, mode: str = "bilinear") -> torch.Tensor:
-    """Samples of ``field (P, R, W, 3)`` at ``(gu, gv) (P, r, w)``, periodic in ``v``, clamped in ``u``.
+V_UPSAMPLING = 4  # columns of the fine ring per grid column (trigonometric interpolation)
+_PAD = 2  # wrapped columns each side of the fine ring
 
-    ``mode``: ``grid_sample``'s, ``"bilinear"`` or ``"bicubic"``.
+
+def _upsample_rings(field: torch.Tensor, factor: int = V_UPSAMPLING) -> torch.Tensor:
+    """``field (P, R, W, C)`` -> ``(P, R, factor W, C)``: each ring's trigonometric interpolant, sampled finer.
+
+    Fine column ``factor j`` is grid column ``j``. Exact for rings of fewer
+    than ``W / 2`` harmonics (the Nyquist term split evenly between ``+-W/2``),
+    so a shift by a fraction of a column loses nothing that the grid held.
     """
-    P, R, W, _ = field.shape
-    H = R + 1 if on_cells else R
-    x = field.permute(0, 3, 1, 2)
-    x = torch.cat([x[..., -2:], x, x[..., :2]], dim=-1)  # wrap two columns each side (four taps for bicubic)
+    W = field.shape[2]
+    spectrum = torch.fft.rfft(field, dim=2)
+    fine = spectrum.new_zeros(*spectrum.shape[:2], factor * W // 2 + 1, spectrum.shape[3])
+    fine[:, :, : W // 2 + 1] = spectrum
+    if W % 2 == 0:
+        fine[:, :, W // 2] = 0.5 * spectrum[:, :, W // 2]
+    return torch.fft.irfft(fine, n=factor * W, dim=2) * factor
+
+
+def _ring_derivative(fine: torch.Tensor) -> torch.Tensor:
+    """``d/dv`` (per radian) of upsampled rings ``(P, R, Wf, C)``, exact for their band-limited interpolant."""
+    Wf = fine.shape[2]
+    spectrum = torch.fft.rfft(fine, dim=2)
+    k = torch.arange(spectrum.shape[2], device=fine.device, dtype=fine.dtype)
+    return torch.fft.irfft(spectrum * (1j * k)[None, None, :, None], n=Wf, dim=2)
+
+
+def _row_derivative(field: torch.Tensor, H: int) -> torch.Tensor:
+    """``d/du`` of ``field (P, R, W, C)`` along its rows (spacing ``1 / (H - 1)``), central differences."""
+    if field.shape[1] < 2:
+        return torch.zeros_like(field)
+    return torch.gradient(field, dim=1)[0] * (H - 1)
+
+
+def prepare_field(field: torch.Tensor, on_cells: bool, derivatives: bool = False) -> torch.Tensor:
+    """``field (P, R, W, C)`` made ready for :func:`sample_prepared`: ``(P, C', R, V_UPSAMPLING W + 2 _PAD)``.
+
+    With ``derivatives``, ``C' = 3 C``: the values, ``d/du`` and ``d/dv`` (per radian).
+    """
+    H = field.shape[1] + 1 if on_cells else field.shape[1]
+    # on one thread: the transforms' rounding would depend on how threads split them
+    with torch_threads(1):
+        fine = _upsample_rings(field)
+        if derivatives:
+            fine = torch.cat([fine, _upsample_rings(_row_derivative(field, H)), _ring_derivative(fine)], dim=-1)
+    x = fine.permute(0, 3, 1, 2)
+    return torch.cat([x[..., -_PAD:], x, x[..., :_PAD]], dim=-1)
+
+
+def sample_prepared(prepared: torch.Tensor, gu: torch.Tensor, gv: torch.Tensor, on_cells: bool, H: int, W: int) -> torch.Tensor:
+    """Samples ``(P, r, w, C')`` of a :func:`prepare_field` result at ``(gu, gv) (P, r, w)``.
+
+    Periodic in ``v`` (trigonometric interpolation, then linear between fine
+    columns), linear along ``u`` and clamped at the end rings.
+    """
+    R, padded = prepared.shape[2], prepared.shape[3]
+    off = 0.5 if on_cells else 0.0
     turns = torch.remainder(gv / (2.0 * math.pi), 1.0)
-    col = turns * W - (0.5 if on_cells else 0.0) + 2.0  # index into the padded columns
-    row = gu * (H - 1) - (0.5 if on_cells else 0.0)
-    grid = torch.stack([2.0 * col / (W + 3) - 1.0, 2.0 * row / max(R - 1, 1) - 1.0], dim=-1)
-    out = F.grid_sample(x, grid, mode=mode, padding_mode="border", align_corners=True)
+    col = (turns * W - off) * V_UPSAMPLING + _PAD
+    row = gu * (H - 1) - off
+    grid = torch.stack([2.0 * col / (padded - 1) - 1.0, 2.0 * row / max(R - 1, 1) - 1.0], dim=-1)
+    out = F.grid_sample(prepared, grid, mode="bilinear", padding_mode="border", align_corners=True)
     return out.permute(0, 2, 3, 1)
+
+
+def _sample(field: torch.Tensor, gu: torch.Tensor, gv: torch.Tensor, on_cells: bool) -> torch.Tensor:
+    """Samples of ``field (P, R, W, 3)`` at ``(gu, gv) (P, r, w)``; see :func:`sample_prepared`."""
+    H = field.shape[1] + 1 if on_cells else field.shape[1]
+    return sample_prepared(prepare_field(field, on_cells), gu, gv, on_cells, H, field.shape[2])
 
 
 def _roll(field: torch.Tensor, shift: torch.Tensor) -> torch.Tensor:
@@ -239,124 +332,238 @@ def sample_surface(points: torch.Tensor, coef: torch.Tensor, shift: torch.Tensor
     return _sample(_roll(points, shift), gu, gv, on_cells=False)
 
 
+ROTATION_DIMS = {None: 0, "upright": 1, "so3": 3}
+
+
 def optimize_reparam(q_target: torch.Tensor, q_source: torch.Tensor, shift: torch.Tensor, basis: "ReparamBasis" = None,
-                     *, chunk: int = 4096, **kw) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """Local reparameterisations of ``q_source`` onto ``q_target`` for ``P`` pairs at once.
+                     **kw) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Local reparameterisations of ``q_source`` onto ``q_target`` for ``P`` independent pairs.
 
-    Pairs are independent, so they are optimised in chunks of ``chunk`` pairs
-    (bounded memory, same result); see :func:`_optimize_block` for the arguments.
+    :func:`optimize_registration` with no rotation and every pair on its own:
+    returns ``coef (P, C)``, ``energy (P,)`` and ``energy_start (P,)``.
     """
-    basis = ReparamBasis() if basis is None else basis
-    init = kw.pop("init", None)
-    P = q_target.shape[0]
-    if P <= chunk:
-        return _optimize_block(q_target, q_source, shift, basis, init=init, **kw)
-    parts = [
-        _optimize_block(q_target[i : i + chunk], q_source[i : i + chunk], shift[i : i + chunk], basis,
-                        init=None if init is None else init[i : i + chunk], **kw)
-        for i in range(0, P, chunk)
-    ]
-    return tuple(torch.cat(x) for x in zip(*parts))
+    coef, energy, start, _ = optimize_registration(q_target, q_source, shift, basis, **kw)
+    return coef, energy, start
 
 
-def _optimize_block(
+@tensor_cache(64)
+def _jacobian_tables(basis: ReparamBasis, H: int, W: int, stride: int, dtype: torch.dtype, device: torch.device):
+    """Basis tables at every ``stride``-th cell along ``u`` and ``v``: ``(u, v (Q,), {name: (C_part, Q)})``.
+
+    Names as :func:`basis_at`'s; ``dv`` is in radians here (``2 pi`` times the turns).
+    """
+    u = (torch.arange(H - 1, dtype=torch.float64)[::stride] + 0.5) / (H - 1)
+    v = (torch.arange(W, dtype=torch.float64)[::stride] + 0.5) * (2 * math.pi / W)
+    uu, vv = (x.flatten() for x in torch.meshgrid(u, v, indexing="ij"))
+    t = basis_at(basis, uu, vv)
+    t["dv"] = 2.0 * math.pi * t["dv"]
+    tables = {k: x.T.contiguous().to(dtype=dtype, device=device) for k, x in t.items()}
+    return uu.to(dtype=dtype, device=device), vv.to(dtype=dtype, device=device), tables
+
+
+def _per_pair(x: torch.Tensor, table: torch.Tensor) -> torch.Tensor:
+    """``x (P, C) @ table (C, Q)`` as one product per pair (see :func:`_fields`): ``(P, Q)``."""
+    return torch.bmm(x[:, None, :], table.expand(x.shape[0], *table.shape))[:, 0]
+
+
+def _skew(w: torch.Tensor) -> torch.Tensor:
+    """``[w]_x (..., 3, 3)`` of ``w (..., 3)``: ``[w]_x x = w x x``."""
+    z = torch.zeros_like(w[..., 0])
+    x, y, t = w.unbind(-1)
+    return torch.stack([z, -t, y, t, z, -x, -y, x, z], -1).reshape(*w.shape, 3)
+
+
+def _turn(step: torch.Tensor, rotate: str) -> torch.Tensor:
+    """Rotations ``(G, 3, 3)`` (float64) of steps ``(G, k)``: ``exp([w]_x)``, or about ``z`` for ``"upright"``."""
+    if rotate == "upright":
+        w = torch.zeros(step.shape[0], 3, dtype=step.dtype, device=step.device)
+        w[:, 2] = step[:, 0]
+        step = w
+    # Rodrigues' formula, matrix by matrix (matrix_exp picks its expansion by the whole batch's norms)
+    angle = torch.linalg.vector_norm(step, dim=-1)[:, None, None]
+    small = angle < 1e-4
+    safe = torch.where(small, torch.ones_like(angle), angle)
+    a = torch.where(small, 1.0 - angle**2 / 6.0, torch.sin(safe) / safe)
+    b = torch.where(small, 0.5 - angle**2 / 24.0, (1.0 - torch.cos(safe)) / safe**2)
+    K = _skew(step)
+    return torch.eye(3, dtype=step.dtype, device=step.device) + a * K + b * (K @ K)
+
+
+def optimize_registration(
     q_target: torch.Tensor,
     q_source: torch.Tensor,
     shift: torch.Tensor,
-    basis: ReparamBasis = ReparamBasis(),
-    iterations: int = 60,
-    step: float = 0.02,
+    basis: ReparamBasis | None = None,
+    *,
+    group: torch.Tensor | None = None,
+    rotate: str | None = None,
+    weights: torch.Tensor | None = None,
+    iterations: int = 30,
     det_min: float = 0.05,
-    tol: float = 1e-4,
+    tol: float = 1e-6,
     init: torch.Tensor | None = None,
     stride: int = 1,
-) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """Local reparameterisations of ``q_source`` onto ``q_target`` for ``P`` pairs at once.
+    chunk: int | None = None,
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Local reparameterisations of ``P`` branch pairs, and one rotation per group of pairs, jointly.
+
+    Minimises ``sum_p weights_p ||q_t,p - O_g(p) (q_s,p o gamma_p) sqrt(det D gamma_p)||^2``
+    by Levenberg-Marquardt with the Jacobian in closed form (the interpolant's
+    derivatives sampled like its values). A group (the matched pairs of one
+    tree) shares its rotation ``O_g``; its normal equations are solved
+    through the Schur complement of the rotation, so the cost is that of the
+    pairs alone. Each step is cut back, pair by pair, until it folds no grid
+    (``det D gamma > det_min`` on every cell and node), and is kept for a
+    group when it lowers the group's energy. Every decision is taken per
+    group in float64, so a group's result does not depend on the other
+    groups in the batch.
 
     Args:
         q_target, q_source: ``(P, H-1, W, 3)`` SRNFs (the source already rotated).
         shift: ``(P,)`` best cyclic shifts around ``v`` (grid steps), kept fixed.
-        iterations: gradient steps; ``step``: initial step length in coefficient space.
+        group: ``(P,) int64`` group of each pair (default: each pair its own).
+        rotate: ``None`` (no rotation), ``"upright"`` (about ``z``) or ``"so3"``.
+        weights: ``(P,)`` weights of the pairs in their group's energy (default 1).
+        iterations: at most this many steps.
         det_min: smallest accepted ``det D gamma`` on cells and nodes.
-        tol: stop when no pair lowered its energy by more than ``tol`` (relative) in a step.
+        tol: a group stops when a kept step lowers its energy by less than
+            ``tol`` of its starting energy.
         init: ``(P, C)`` starting coefficients (a warm start; must be fold-free).
         stride: evaluate the energy on every ``stride``-th cell along ``u`` and ``v``
             (a coarser quadrature, for very large trees); the fold check always
             uses every cell and node.
+        chunk: pairs evaluated at a time (bounded memory, same result; by
+            default as many as keep a chunk's float64 Jacobian near 64 MiB).
 
     Returns:
-        ``coef (P, C)``, ``energy (P,)`` (the weighted ``||q_t - (q_s, gamma)||^2``),
-        ``energy_start (P,)`` at ``init`` (shift only by default). Every pair's
-        energy is at most its starting energy, and ``det D gamma > det_min``
-        on the grid.
+        ``coef (P, C)``, ``energy (P,)`` (the weighted ``||q_t - O (q_s, gamma)||^2``),
+        ``energy_start (P,)`` at ``init`` (shift only by default), and ``rotation
+        (G, 3, 3)``: the turn of each group's source, applied after the given
+        one. Every group's energy is at most its starting energy.
     """
+    basis = ReparamBasis() if basis is None else basis
+    if rotate not in ROTATION_DIMS:
+        raise ValueError(f"rotate must be one of {list(ROTATION_DIMS)}, got {rotate!r}")
     P, R, W, _ = q_target.shape
     H = R + 1
-    weight = (1.0 / (H - 1)) * (2.0 * math.pi / W)
     dtype, device = q_target.dtype, q_target.device
+    C = basis.num_coefficients
+    k = ROTATION_DIMS[rotate]
+    if group is None or k == 0:
+        group = torch.arange(P, device=device)
+    group = torch.as_tensor(group, dtype=torch.int64, device=device)
+    G = int(group.max()) + 1 if P else 0
+    eye3 = torch.eye(3, dtype=torch.float64, device=device)
     if P == 0:
         empty = torch.zeros(0, dtype=dtype, device=device)
-        return torch.zeros(0, basis.num_coefficients, dtype=dtype, device=device), empty, empty
-    qt, qs = q_target.detach(), _roll(q_source.detach(), shift)
-    no_shift = torch.zeros_like(shift)
-    qt_eval = qt[:, ::stride, ::stride]
+        return torch.zeros(0, C, dtype=dtype, device=device), empty, empty, eye3.to(dtype).expand(0, 3, 3)
+    cell = (1.0 / (H - 1)) * (2.0 * math.pi / W) * stride**2
+    pair_weight = cell * (torch.ones(P, dtype=torch.float64, device=device) if weights is None
+                          else weights.detach().to(device=device, dtype=torch.float64))
+    qt_all = q_target.detach()[:, ::stride, ::stride].reshape(P, -1, 3)
+    source = _roll(q_source.detach(), shift)
+    u, v, T = _jacobian_tables(basis, H, W, stride, dtype, device)
+    T = {name: x.T for name, x in T.items()}  # (Q, C_part)
+    n_u = basis.u_modes * basis.n_v
+    Q = u.shape[0]
+    if chunk is None:
+        chunk = max(16, 2**23 // max(1, 3 * Q * (C + k)))
+    blocks = [slice(i, min(P, i + chunk)) for i in range(0, P, chunk)]
+    fields = {} if P * 9 * R * (V_UPSAMPLING * W + 2 * _PAD) <= 2**26 else None  # keep the fine fields when small
 
-    def energy(c, mode):
-        """Energy ``(P,)`` (on every ``stride``-th cell) and the smallest ``det D gamma`` over all cells and nodes ``(P,)``."""
-        gu, gv, det = gamma_at(c, no_shift, basis, "cell", H, W)
-        low = torch.minimum(det.detach().flatten(1).amin(1), _node_det_min(c.detach(), basis, H, W))
-        gu, gv, det = gu[:, ::stride, ::stride], gv[:, ::stride, ::stride], det[:, ::stride, ::stride]
-        warped = _sample(qs, gu, gv, on_cells=True, mode=mode) * det.clamp(min=0).sqrt()[..., None]
-        return weight * stride**2 * (qt_eval - warped).square().sum((1, 2, 3)), low
+    def prepared(i, block):
+        if fields is None:
+            return prepare_field(source[block], on_cells=True, derivatives=True)
+        if i not in fields:
+            fields[i] = prepare_field(source[block], on_cells=True, derivatives=True)
+        return fields[i]
 
-    def descend(coef, mode, iterations):
-        """Preconditioned descent with per-pair step control: ``(coef, energy, start energy)``."""
-        with torch.enable_grad():
-            c = coef.clone().requires_grad_(True)
-            e, _ = energy(c, mode)
-            (g,) = torch.autograd.grad(e.sum(), c)
-        e0 = e.detach()
-        e_cur, g_cur = e0.clone(), g
-        # per-coefficient RMS of past gradients: weakly determined modes (sliding
-        # along a near-cylinder) get steps as long as the strongly determined ones;
-        # one value per cos/sin pair, so that where the rings start changes nothing
-        rms = _share_harmonic_pairs(g.square(), basis)
-        lr = torch.full((P,), step, dtype=dtype, device=device)
-        done = torch.zeros(P, dtype=torch.bool, device=device)
-        for _ in range(iterations):
-            scaled = g_cur / (rms.sqrt() + 1e-12 * rms.sqrt().amax(1, keepdim=True) + 1e-30)
-            direction = scaled / scaled.norm(dim=1, keepdim=True).clamp(min=1e-30)
-            trial = coef - lr[:, None] * direction
-            with torch.enable_grad():
-                c = trial.clone().requires_grad_(True)
-                e, low = energy(c, mode)
-                (g,) = torch.autograd.grad(e.sum(), c)
-            e = e.detach()
-            accept = (low > det_min) & (e < e_cur) & ~done
-            gain = torch.where(accept, (e_cur - e) / e0.clamp(min=1e-30), torch.zeros_like(e))
-            coef = torch.where(accept[:, None], trial, coef)
-            e_cur = torch.where(accept, e, e_cur)
-            g_cur = torch.where(accept[:, None], g, g_cur)
-            rms = torch.where(accept[:, None], 0.9 * rms + 0.1 * _share_harmonic_pairs(g.square(), basis), rms)
-            lr = torch.where(accept, lr * 1.3, lr * 0.5)
-            # a pair that stopped improving and whose step has shrunk is frozen, so
-            # each pair's result does not depend on the others in the batch
-            done = done | ((gain <= tol) & (lr <= step * 1e-2))
-            if bool(done.all()):
+    def evaluate(c, rot):
+        """Energy ``(P,)``, normal matrix ``(P, C+k, C+k)`` and right side ``(P, C+k)``, float64."""
+        energy = torch.empty(P, dtype=torch.float64, device=device)
+        normal = torch.empty(P, C + k, C + k, dtype=torch.float64, device=device)
+        rhs = torch.empty(P, C + k, dtype=torch.float64, device=device)
+        for i, blk in enumerate(blocks):
+            a, b = c[blk, :n_u], c[blk, n_u:]
+            n = a.shape[0]
+            du, du_u, du_v = (_per_pair(a, T[name].T) for name in ("du", "du_u", "du_v"))
+            dv, dv_u, dv_v = (_per_pair(b, T[name].T) for name in ("dv", "dv_u", "dv_v"))
+            det = (1.0 + du_u) * (1.0 + dv_v) - du_v * dv_u
+            sampled = sample_prepared(prepared(i, blk), (u + du)[:, :, None], (v + dv)[:, :, None], True, H, W)[:, :, 0]
+            S, S_u, S_v = sampled.reshape(n, Q, 3, 3).unbind(2)  # (n, Q, 3) each: value, d/du, d/dv
+            root = det.clamp(min=1e-12).sqrt()
+            half = S / (2.0 * root[..., None])
+            ddet_a = T["du_u"][None] * (1.0 + dv_v)[..., None] - T["du_v"][None] * dv_u[..., None]  # (n, Q, C_du)
+            ddet_b = (1.0 + du_u)[..., None] * T["dv_v"][None] - du_v[..., None] * T["dv_u"][None]
+            J_a = root[..., None, None] * S_u[..., None] * T["du"][None, :, None, :] + half[..., None] * ddet_a[:, :, None, :]
+            J_b = root[..., None, None] * S_v[..., None] * T["dv"][None, :, None, :] + half[..., None] * ddet_b[:, :, None, :]
+            J = torch.cat([J_a, J_b], -1)  # (n, Q, 3, C) of the unrotated warp
+            warped = S * root[..., None]
+            if k:
+                O = rot[group[blk]].to(dtype)  # (n, 3, 3)
+                warped = torch.einsum("nij,nqj->nqi", O, warped)
+                J = torch.einsum("nij,nqjc->nqic", O, J)
+                turn = -_skew(warped)  # d(w x warped)/dw
+                J = torch.cat([J, turn[..., 2:] if k == 1 else turn], -1)
+            # float64 products: their sums then round alike whatever the thread count splits them into
+            residual = (qt_all[blk] - warped).reshape(n, 3 * Q).double()
+            J = J.reshape(n, 3 * Q, C + k).double()
+            wt = pair_weight[blk]
+            energy[blk] = wt * residual.square().sum(1)
+            normal[blk] = wt[:, None, None] * torch.bmm(J.transpose(1, 2), J)
+            rhs[blk] = wt[:, None] * torch.bmm(J.transpose(1, 2), residual[..., None])[..., 0]
+        return energy, normal, rhs
+
+    def per_group(x):
+        return torch.zeros(G, *x.shape[1:], dtype=x.dtype, device=device).index_add_(0, group, x)
+
+    coef = torch.zeros(P, C, dtype=dtype, device=device) if init is None else init.detach().clone()
+    rot = eye3.expand(G, 3, 3).clone()
+    e_pair, normal, rhs = evaluate(coef, rot)
+    e_start = e_pair.clone()
+    E, E0 = per_group(e_pair), per_group(e_pair)
+    damping = torch.full((G,), 1e-3, dtype=torch.float64, device=device)
+    done = torch.zeros(G, dtype=torch.bool, device=device)
+    for _ in range(iterations):
+        mu = damping[group]
+        A, B = normal[:, :C, :C], normal[:, :C, C:]
+        # Marquardt scaling, one value per cos/sin pair, so that where the rings start changes nothing
+        scale = _share_harmonic_pairs(torch.diagonal(A, dim1=1, dim2=2), basis)
+        scale = scale + 1e-9 * scale.mean(1, keepdim=True) + 1e-30  # null directions (sliding along a cylinder) damped too
+        X = torch.linalg.solve(A + torch.diag_embed(mu[:, None] * scale), torch.cat([B, rhs[:, :C, None]], -1))
+        step_c = X[..., -1]
+        if k:
+            D = per_group(normal[:, C:, C:])
+            D = D + torch.diag_embed(damping[:, None] * (torch.diagonal(D, dim1=1, dim2=2) + 1e-30))
+            schur = D - per_group(B.transpose(1, 2) @ X[..., :k])
+            side = per_group(rhs[:, C:] - (B.transpose(1, 2) @ X[..., -1:])[..., 0])
+            step_r = torch.linalg.solve(schur, side)
+            step_c = step_c - (X[..., :k] @ step_r[group][..., None])[..., 0]
+            trial_rot = _turn(step_r, rotate) @ rot
+        else:
+            trial_rot = rot
+        step_c = step_c.to(dtype)
+        for _ in range(8):  # halve the steps that fold a grid
+            folds = jacobian_det(coef + step_c, basis, H, W) <= det_min
+            if not bool(folds.any()):
                 break
-        return coef, e_cur, e0
-
-    coef = torch.zeros(P, basis.num_coefficients, dtype=dtype, device=device) if init is None else init.detach().clone()
-    # At gamma = id every sample sits on a grid point, where the bilinear interpolant has a kink:
-    # its energy can be a local minimum in every direction there, so a pair could stall at the start
-    # registered one way and not the other. A third of the steps descend a bicubic (smooth) energy
-    # first; the rest the bilinear one (torch's bicubic kernel is only first-order accurate), from
-    # wherever the first phase got to, if that is better in the bilinear energy.
-    e0 = energy(coef, "bilinear")[0]
-    first = iterations // 3
-    if first:
-        moved = descend(coef, "bicubic", first)[0]
-        better = energy(moved, "bilinear")[0] < e0
-        coef = torch.where(better[:, None], moved, coef)
-    coef, e_cur, _ = descend(coef, "bilinear", iterations - first)
-    return coef, e_cur, e0
+            step_c = torch.where(folds[:, None], 0.5 * step_c, step_c)
+        else:
+            step_c = torch.where((jacobian_det(coef + step_c, basis, H, W) <= det_min)[:, None], 0.0, step_c)
+        trial = coef + step_c
+        e_trial, n_trial, r_trial = evaluate(trial, trial_rot)
+        E_trial = per_group(e_trial)
+        keep = (E_trial < E) & ~done
+        gain = torch.where(keep, (E - E_trial) / E0.clamp(min=1e-300), torch.zeros_like(E))
+        kp = keep[group]
+        coef = torch.where(kp[:, None], trial, coef)
+        rot = torch.where(keep[:, None, None], trial_rot, rot)
+        e_pair = torch.where(kp, e_trial, e_pair)
+        normal = torch.where(kp[:, None, None], n_trial, normal)
+        rhs = torch.where(kp[:, None], r_trial, rhs)
+        E = torch.where(keep, E_trial, E)
+        damping = torch.where(keep, (damping * 0.3).clamp(min=1e-7), damping * 10.0)
+        done = done | (keep & (gain <= tol)) | (damping > 1e6)
+        if bool(done.all()):
+            break
+    return coef, e_pair.to(dtype), e_start.to(dtype), rot.to(dtype)
