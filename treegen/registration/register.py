@@ -565,7 +565,7 @@ def register_pairs(
     strategy: str = "auto",
     reparam: bool = True,
     basis: ReparamBasis = ReparamBasis(),
-    reparam_iterations: int = 30,
+    reparam_iterations: int = 10,
     scale: bool = False,
     rotation_iterations: int = 4,
     rotation_depth: int | None = None,
@@ -733,7 +733,7 @@ def register(target: TreeBatch, source: TreeBatch, **options) -> RegistrationRes
             cost, for large trees) or ``"auto"`` (exhaustive below ``max_exhaustive_pairs``).
         reparam: optimise local reparameterisations of matched branches.
         basis, reparam_iterations: size of the reparameterisation basis (a ``ReparamBasis`` or a
-            pair ``(u_modes, v_harmonics)``) and the number of steps.
+            pair ``(u_modes, v_harmonics)``) and the most Levenberg-Marquardt steps (default 10).
         refine_rounds: runs of the joint optimisation of the reparameterisations and the
             rotation, each from where the last stopped (default 1).
         scale: scale both trees into the unit sphere first.

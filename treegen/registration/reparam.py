@@ -132,26 +132,43 @@ def _fields(coef: torch.Tensor, basis: ReparamBasis, tables: dict, values: bool 
     return tuple(out)
 
 
-def invert_gamma(coef: torch.Tensor, shift: torch.Tensor, basis: ReparamBasis, W: int, u: torch.Tensor, v: torch.Tensor, steps: int = 12):
+def invert_gamma(coef: torch.Tensor, shift: torch.Tensor, basis: ReparamBasis, W: int, u: torch.Tensor, v: torch.Tensor, steps: int = 40):
     """Points ``x`` with ``gamma(x) = (u, v)``, one ``gamma`` per point: ``coef (P, C)``, ``shift, u, v (P,)``.
 
-    Newton's method from ``(u, v - shift)``; ``u`` clamped to ``[0, 1]``, ``v`` in ``[0, 2 pi)``.
+    Damped Newton's method from ``(u, v - shift)``: a point's step is halved
+    while it would not shrink that point's residual (plain Newton's method
+    can cycle on strong warps near the fold limit), and grows back after.
+    ``u`` clamped to ``[0, 1]``, ``v`` in ``[0, 2 pi)``.
     """
     a, b = _split(coef, basis)
-    x_u = u.clone()
-    x_v = v - 2.0 * math.pi * shift.to(u.dtype) / W
-    for _ in range(steps):
+    turns = shift.to(u.dtype) / W
+
+    def residual(x_u, x_v):
         t = basis_at(basis, x_u, x_v)
         ru = x_u + (a * t["du"]).sum(1) - u
-        rv = x_v + 2.0 * math.pi * (shift.to(u.dtype) / W + (b * t["dv"]).sum(1)) - v
-        rv = torch.remainder(rv + math.pi, 2.0 * math.pi) - math.pi
-        j11 = 1.0 + (a * t["du_u"]).sum(1)
-        j12 = (a * t["du_v"]).sum(1)
-        j21 = (b * t["dv_u"]).sum(1)
-        j22 = 1.0 + (b * t["dv_v"]).sum(1)
+        rv = torch.remainder(x_v + 2.0 * math.pi * (turns + (b * t["dv"]).sum(1)) - v + math.pi, 2.0 * math.pi) - math.pi
+        jac = (1.0 + (a * t["du_u"]).sum(1), (a * t["du_v"]).sum(1), (b * t["dv_u"]).sum(1), 1.0 + (b * t["dv_v"]).sum(1))
+        return ru, rv, jac
+
+    x_u, x_v = u.clone(), v - 2.0 * math.pi * turns
+    ru, rv, (j11, j12, j21, j22) = residual(x_u, x_v)
+    norm = ru.square() + rv.square()
+    alpha = torch.ones_like(u)
+    floor = (8.0 * torch.finfo(u.dtype).eps) ** 2
+    for _ in range(steps):
         det = j11 * j22 - j12 * j21
-        x_u = (x_u - (j22 * ru - j12 * rv) / det).clamp(0.0, 1.0)
-        x_v = x_v - (-j21 * ru + j11 * rv) / det
+        t_u = (x_u - alpha * (j22 * ru - j12 * rv) / det).clamp(0.0, 1.0)
+        t_v = x_v - alpha * (-j21 * ru + j11 * rv) / det
+        tu_r, tv_r, t_jac = residual(t_u, t_v)
+        t_norm = tu_r.square() + tv_r.square()
+        better = t_norm < norm
+        x_u, x_v = torch.where(better, t_u, x_u), torch.where(better, t_v, x_v)
+        ru, rv, norm = torch.where(better, tu_r, ru), torch.where(better, tv_r, rv), torch.where(better, t_norm, norm)
+        j11, j12, j21, j22 = (torch.where(better, new, old) for new, old in zip(t_jac, (j11, j12, j21, j22)))
+        alpha = torch.where(better, (2.0 * alpha).clamp(max=1.0), 0.5 * alpha)
+        # done where converged to rounding, or where the step has shrunk to nothing (at the rounding floor)
+        if bool(((norm < floor) | (alpha < 1e-4)).all()):
+            break
     return x_u, torch.remainder(x_v, 2.0 * math.pi)
 
 
@@ -366,6 +383,38 @@ def _per_pair(x: torch.Tensor, table: torch.Tensor) -> torch.Tensor:
     return torch.bmm(x[:, None, :], table.expand(x.shape[0], *table.shape))[:, 0]
 
 
+def _product(x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
+    """``x @ y`` for small matrices ``(..., m, n) @ (..., n, p)``, as an elementwise sum.
+
+    A batched ``@`` of small or sliced matrices picks its kernel, and so its
+    rounding, by the batch size; this rounds alike for every batch (the
+    inner dimension is small: 3, or the basis size).
+    """
+    out = x[..., :, :1] * y[..., :1, :]
+    for j in range(1, x.shape[-1]):  # in a fixed order (a reduction's order can follow the shape)
+        out = out + x[..., :, j : j + 1] * y[..., j : j + 1, :]
+    return out
+
+
+def _solve(A: torch.Tensor, B: torch.Tensor) -> torch.Tensor:
+    """``A^-1 B`` for a batch of square ``A (P, n, n)`` and ``B (P, n, m)`` or ``(P, n)``, each alike wherever it sits.
+
+    The systems are padded with an identity block to a multiple of 8 rows:
+    LAPACK's kernels round by the alignment of each matrix in memory, which
+    would otherwise follow its position in the batch.
+    """
+    P, n = A.shape[0], A.shape[-1]
+    size = -(-n // 8) * 8
+    vector = B.dim() == 2
+    B = B[..., None] if vector else B
+    padded = torch.eye(size, dtype=A.dtype, device=A.device).repeat(P, 1, 1)
+    padded[:, :n, :n] = A
+    rhs = B.new_zeros(P, size, B.shape[-1])
+    rhs[:, :n] = B
+    out = torch.linalg.solve(padded, rhs)[:, :n]
+    return out[..., 0] if vector else out
+
+
 def _skew(w: torch.Tensor) -> torch.Tensor:
     """``[w]_x (..., 3, 3)`` of ``w (..., 3)``: ``[w]_x x = w x x``."""
     z = torch.zeros_like(w[..., 0])
@@ -386,7 +435,7 @@ def _turn(step: torch.Tensor, rotate: str) -> torch.Tensor:
     a = torch.where(small, 1.0 - angle**2 / 6.0, torch.sin(safe) / safe)
     b = torch.where(small, 0.5 - angle**2 / 24.0, (1.0 - torch.cos(safe)) / safe**2)
     K = _skew(step)
-    return torch.eye(3, dtype=step.dtype, device=step.device) + a * K + b * (K @ K)
+    return torch.eye(3, dtype=step.dtype, device=step.device) + a * K + b * _product(K, K)
 
 
 def optimize_registration(
@@ -398,9 +447,9 @@ def optimize_registration(
     group: torch.Tensor | None = None,
     rotate: str | None = None,
     weights: torch.Tensor | None = None,
-    iterations: int = 30,
+    iterations: int = 10,
     det_min: float = 0.05,
-    tol: float = 1e-6,
+    tol: float = 1e-4,
     init: torch.Tensor | None = None,
     stride: int = 1,
     chunk: int | None = None,
@@ -495,23 +544,28 @@ def optimize_registration(
             half = S / (2.0 * root[..., None])
             ddet_a = T["du_u"][None] * (1.0 + dv_v)[..., None] - T["du_v"][None] * dv_u[..., None]  # (n, Q, C_du)
             ddet_b = (1.0 + du_u)[..., None] * T["dv_v"][None] - du_v[..., None] * T["dv_u"][None]
-            J_a = root[..., None, None] * S_u[..., None] * T["du"][None, :, None, :] + half[..., None] * ddet_a[:, :, None, :]
-            J_b = root[..., None, None] * S_v[..., None] * T["dv"][None, :, None, :] + half[..., None] * ddet_b[:, :, None, :]
-            J = torch.cat([J_a, J_b], -1)  # (n, Q, 3, C) of the unrotated warp
+            # the Jacobian (n, Q, 3, C + k), written in place: d/da, d/db of the unrotated warp, then the turn
+            J = torch.empty(n, Q, 3, C + k, dtype=dtype, device=device)
+            J_a, J_b = J[..., :n_u], J[..., n_u:C]
+            torch.mul((root[..., None] * S_u)[..., None], T["du"][None, :, None, :], out=J_a)
+            J_a.addcmul_(half[..., None], ddet_a[:, :, None, :])
+            torch.mul((root[..., None] * S_v)[..., None], T["dv"][None, :, None, :], out=J_b)
+            J_b.addcmul_(half[..., None], ddet_b[:, :, None, :])
             warped = S * root[..., None]
+            qt = qt_all[blk]
             if k:
+                # in the source's frame: ||q_t - O w|| = ||O^T q_t - w||, and d(exp([x]) O w)/dx = O (-[w] O^T)
                 O = rot[group[blk]].to(dtype)  # (n, 3, 3)
-                warped = torch.einsum("nij,nqj->nqi", O, warped)
-                J = torch.einsum("nij,nqjc->nqic", O, J)
-                turn = -_skew(warped)  # d(w x warped)/dw
-                J = torch.cat([J, turn[..., 2:] if k == 1 else turn], -1)
-            # float64 products: their sums then round alike whatever the thread count splits them into
-            residual = (qt_all[blk] - warped).reshape(n, 3 * Q).double()
-            J = J.reshape(n, 3 * Q, C + k).double()
+                qt = _product(qt, O)
+                turn = -_product(_skew(warped), O.transpose(1, 2)[:, None])  # (n, Q, 3, 3)
+                J[..., C:] = turn[..., 2:] if k == 1 else turn
+            residual = (qt - warped).reshape(n, 3 * Q)
+            J = J.reshape(n, 3 * Q, C + k)
             wt = pair_weight[blk]
-            energy[blk] = wt * residual.square().sum(1)
-            normal[blk] = wt[:, None, None] * torch.bmm(J.transpose(1, 2), J)
-            rhs[blk] = wt[:, None] * torch.bmm(J.transpose(1, 2), residual[..., None])[..., 0]
+            energy[blk] = wt * residual.double().square().sum(1)
+            normal[blk] = wt[:, None, None] * torch.bmm(J.transpose(1, 2), J).double()
+            # (not a batched matrix-vector product: see _product)
+            rhs[blk] = wt[:, None] * (J * residual[..., None]).sum(1).double()
         return energy, normal, rhs
 
     def per_group(x):
@@ -530,16 +584,16 @@ def optimize_registration(
         # Marquardt scaling, one value per cos/sin pair, so that where the rings start changes nothing
         scale = _share_harmonic_pairs(torch.diagonal(A, dim1=1, dim2=2), basis)
         scale = scale + 1e-9 * scale.mean(1, keepdim=True) + 1e-30  # null directions (sliding along a cylinder) damped too
-        X = torch.linalg.solve(A + torch.diag_embed(mu[:, None] * scale), torch.cat([B, rhs[:, :C, None]], -1))
+        X = _solve(A + torch.diag_embed(mu[:, None] * scale), torch.cat([B, rhs[:, :C, None]], -1))
         step_c = X[..., -1]
         if k:
             D = per_group(normal[:, C:, C:])
             D = D + torch.diag_embed(damping[:, None] * (torch.diagonal(D, dim1=1, dim2=2) + 1e-30))
-            schur = D - per_group(B.transpose(1, 2) @ X[..., :k])
-            side = per_group(rhs[:, C:] - (B.transpose(1, 2) @ X[..., -1:])[..., 0])
-            step_r = torch.linalg.solve(schur, side)
-            step_c = step_c - (X[..., :k] @ step_r[group][..., None])[..., 0]
-            trial_rot = _turn(step_r, rotate) @ rot
+            schur = D - per_group(_product(B.transpose(1, 2), X[..., :k]))
+            side = per_group(rhs[:, C:] - _product(B.transpose(1, 2), X[..., -1:])[..., 0])
+            step_r = _solve(schur, side)
+            step_c = step_c - _product(X[..., :k], step_r[group][..., None])[..., 0]
+            trial_rot = _product(_turn(step_r, rotate), rot)
         else:
             trial_rot = rot
         step_c = step_c.to(dtype)
