@@ -56,6 +56,7 @@ __all__ = ["register", "register_pairs", "RegistrationResult", "layout_energy", 
 STRATEGIES = ("auto", "exhaustive", "pruned")
 LARGE_BATCH = 2000  # matched pairs from which the reparameterisation uses every intra-op thread
 LARGE_TREE = 2000  # matched pairs of one registration from which the large-tree settings apply
+LARGE_TREE_STEPS = 3  # Levenberg-Marquardt steps at most for such trees
 ROTATIONS = ("so3", "upright", "none")
 
 
@@ -662,7 +663,8 @@ def _reparameterise(stages, basis, reparam, reparam_iterations, refine_rounds, r
 
     One batched Levenberg-Marquardt problem: each tree's pairs share its
     rotation (refined from the search's, within ``rotation``'s group).
-    Trees with ``LARGE_TREE`` or more matched pairs are evaluated on every
+    Trees with ``LARGE_TREE`` or more matched pairs keep the search's rotation,
+    take at most ``LARGE_TREE_STEPS`` steps, are evaluated on every
     other cell along ``u`` and ``v`` (4 times less work) and batched apart
     from the others, so that a pair's result does not depend on what it is
     registered with. ``refine_rounds`` runs the optimisation that many
@@ -691,7 +693,9 @@ def _reparameterise(stages, basis, reparam, reparam_iterations, refine_rounds, r
     tree_of_pair = torch.repeat_interleave(torch.arange(len(stages), device=dev), torch.as_tensor(sizes, device=dev))
     weights = torch.cat([_pair_weights(st.t1, st.matching, w) if float(w.lambda_s) != 1.0
                          else st.t1.q.new_ones(n) for st, n in zip(stages, sizes)])
-    rotate = None if rotation == "none" else rotation
+    rotate = None if rotation == "none" or large_trees else rotation
+    if large_trees:  # thousands of pairs: the search's rotation, and a few steps (each costs seconds)
+        reparam_iterations = min(reparam_iterations, LARGE_TREE_STEPS)
     for _ in range(refine_rounds or 1):
         O = torch.stack([st.O for st in stages])
         qs_all = torch.einsum("pij,prwj->prwi", O[tree_of_pair].to(raw.dtype), raw)

@@ -135,7 +135,7 @@ def _fields(coef: torch.Tensor, basis: ReparamBasis, tables: dict, values: bool 
 def invert_gamma(coef: torch.Tensor, shift: torch.Tensor, basis: ReparamBasis, W: int, u: torch.Tensor, v: torch.Tensor, steps: int = 40):
     """Points ``x`` with ``gamma(x) = (u, v)``, one ``gamma`` per point: ``coef (P, C)``, ``shift, u, v (P,)``.
 
-    Damped Newton's method from ``(u, v - shift)``: a point's step is halved
+    Damped Newton's method from the first-order inverse: a point's step is halved
     while it would not shrink that point's residual (plain Newton's method
     can cycle on strong warps near the fold limit), and grows back after.
     ``u`` clamped to ``[0, 1]``, ``v`` in ``[0, 2 pi)``.
@@ -150,7 +150,10 @@ def invert_gamma(coef: torch.Tensor, shift: torch.Tensor, basis: ReparamBasis, W
         jac = (1.0 + (a * t["du_u"]).sum(1), (a * t["du_v"]).sum(1), (b * t["dv_u"]).sum(1), 1.0 + (b * t["dv_v"]).sum(1))
         return ru, rv, jac
 
-    x_u, x_v = u.clone(), v - 2.0 * math.pi * turns
+    # start from the first-order inverse, x = y - d(y), which Newton's method then refines
+    t = basis_at(basis, u, v - 2.0 * math.pi * turns)
+    x_u = (u - (a * t["du"]).sum(1)).clamp(0.0, 1.0)
+    x_v = v - 2.0 * math.pi * (turns + (b * t["dv"]).sum(1))
     ru, rv, (j11, j12, j21, j22) = residual(x_u, x_v)
     norm = ru.square() + rv.square()
     alpha = torch.ones_like(u)
