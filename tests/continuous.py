@@ -14,7 +14,7 @@ import math
 import numpy as np
 import torch
 
-__all__ = ["ContinuousTree", "continuous_pair", "mapped_point_errors"]
+__all__ = ["ContinuousTree", "continuous_pair", "mapped_point_errors", "rotation_error_degrees"]
 
 
 class ContinuousTree:

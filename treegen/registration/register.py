@@ -47,7 +47,7 @@ from ..runtime import torch_threads
 from ..structures import TreeBatch
 from .costs import srnf_sq_norms
 from .reparam import (ReparamBasis, apply_gamma, invert_gamma, mean_u_at, mean_u_map, optimize_registration,
-                      sample_surface, sample_surface_inverse, warp_srnf)
+                      sample_surface, sample_surface_inverse, small_product, warp_srnf)
 from .rotation import procrustes, start_rotations
 from .tree import Matching, Tree, Weights, match_exhaustive, match_in_order, match_pruned
 
@@ -691,14 +691,13 @@ def _reparameterise(stages, basis, reparam, reparam_iterations, refine_rounds, r
     raw = torch.cat([st.t2.q[torch.as_tensor(st.matching.pairs[:, 1], device=dev)] for st in stages])
     shift = torch.cat([st.matching.shift for st in stages])
     tree_of_pair = torch.repeat_interleave(torch.arange(len(stages), device=dev), torch.as_tensor(sizes, device=dev))
-    weights = torch.cat([_pair_weights(st.t1, st.matching, w) if float(w.lambda_s) != 1.0
-                         else st.t1.q.new_ones(n) for st, n in zip(stages, sizes)])
+    weights = None if float(w.lambda_s) == 1.0 else torch.cat([_pair_weights(st.t1, st.matching, w) for st in stages])
     rotate = None if rotation == "none" or large_trees else rotation
     if large_trees:  # thousands of pairs: the search's rotation, and a few steps (each costs seconds)
         reparam_iterations = min(reparam_iterations, LARGE_TREE_STEPS)
     for _ in range(refine_rounds or 1):
         O = torch.stack([st.O for st in stages])
-        qs_all = torch.einsum("pij,prwj->prwi", O[tree_of_pair].to(raw.dtype), raw)
+        qs_all = small_product(raw, O[tree_of_pair].transpose(1, 2).to(raw.dtype)[:, None])  # q @ O^T, batch-free
         coef_all, _, _, turn = optimize_registration(
             qt_all, qs_all, shift, basis, group=tree_of_pair, rotate=rotate, weights=weights,
             iterations=reparam_iterations, init=coef_all, stride=2 if large_trees else 1)

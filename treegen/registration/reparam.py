@@ -132,6 +132,16 @@ def _fields(coef: torch.Tensor, basis: ReparamBasis, tables: dict, values: bool 
     return tuple(out)
 
 
+def _gamma_points(a: torch.Tensor, b: torch.Tensor, turns: torch.Tensor, basis: ReparamBasis, u: torch.Tensor,
+                  v: torch.Tensor):
+    """``gamma(u, v)`` (``u`` unclamped, ``v`` unwrapped) and its Jacobian ``(j11, j12, j21, j22)``, one ``gamma`` per point."""
+    t = basis_at(basis, u, v)
+    gu = u + (a * t["du"]).sum(1)
+    gv = v + 2.0 * math.pi * (turns + (b * t["dv"]).sum(1))
+    jac = (1.0 + (a * t["du_u"]).sum(1), (a * t["du_v"]).sum(1), (b * t["dv_u"]).sum(1), 1.0 + (b * t["dv_v"]).sum(1))
+    return gu, gv, jac
+
+
 def invert_gamma(coef: torch.Tensor, shift: torch.Tensor, basis: ReparamBasis, W: int, u: torch.Tensor, v: torch.Tensor, steps: int = 40):
     """Points ``x`` with ``gamma(x) = (u, v)``, one ``gamma`` per point: ``coef (P, C)``, ``shift, u, v (P,)``.
 
@@ -144,16 +154,13 @@ def invert_gamma(coef: torch.Tensor, shift: torch.Tensor, basis: ReparamBasis, W
     turns = shift.to(u.dtype) / W
 
     def residual(x_u, x_v):
-        t = basis_at(basis, x_u, x_v)
-        ru = x_u + (a * t["du"]).sum(1) - u
-        rv = torch.remainder(x_v + 2.0 * math.pi * (turns + (b * t["dv"]).sum(1)) - v + math.pi, 2.0 * math.pi) - math.pi
-        jac = (1.0 + (a * t["du_u"]).sum(1), (a * t["du_v"]).sum(1), (b * t["dv_u"]).sum(1), 1.0 + (b * t["dv_v"]).sum(1))
-        return ru, rv, jac
+        gu, gv, jac = _gamma_points(a, b, turns, basis, x_u, x_v)
+        return gu - u, torch.remainder(gv - v + math.pi, 2.0 * math.pi) - math.pi, jac
 
     # start from the first-order inverse, x = y - d(y), which Newton's method then refines
-    t = basis_at(basis, u, v - 2.0 * math.pi * turns)
-    x_u = (u - (a * t["du"]).sum(1)).clamp(0.0, 1.0)
-    x_v = v - 2.0 * math.pi * (turns + (b * t["dv"]).sum(1))
+    y_v = v - 2.0 * math.pi * turns
+    gu, gv, _ = _gamma_points(a, b, turns, basis, u, y_v)
+    x_u, x_v = (2.0 * u - gu).clamp(0.0, 1.0), 2.0 * y_v - gv + 2.0 * math.pi * turns
     ru, rv, (j11, j12, j21, j22) = residual(x_u, x_v)
     norm = ru.square() + rv.square()
     alpha = torch.ones_like(u)
@@ -178,10 +185,8 @@ def invert_gamma(coef: torch.Tensor, shift: torch.Tensor, basis: ReparamBasis, W
 def apply_gamma(coef: torch.Tensor, shift: torch.Tensor, basis: ReparamBasis, W: int, u: torch.Tensor, v: torch.Tensor):
     """``gamma(u, v)``, one ``gamma`` per point: ``coef (P, C)``, ``shift, u, v (P,)``; ``u`` clamped, ``v`` in ``[0, 2 pi)``."""
     a, b = _split(coef, basis)
-    t = basis_at(basis, u, v)
-    gu = (u + (a * t["du"]).sum(1)).clamp(0.0, 1.0)
-    gv = v + 2.0 * math.pi * (shift.to(u.dtype) / W + (b * t["dv"]).sum(1))
-    return gu, torch.remainder(gv, 2.0 * math.pi)
+    gu, gv, _ = _gamma_points(a, b, shift.to(u.dtype) / W, basis, u, v)
+    return gu.clamp(0.0, 1.0), torch.remainder(gv, 2.0 * math.pi)
 
 
 def sample_surface_inverse(points: torch.Tensor, coef: torch.Tensor, shift: torch.Tensor, basis: ReparamBasis,
@@ -204,20 +209,20 @@ def sample_surface_inverse(points: torch.Tensor, coef: torch.Tensor, shift: torc
 
 
 def mean_u_at(coef: torch.Tensor, basis: ReparamBasis, u: torch.Tensor) -> torch.Tensor:
-    """Ring-averaged ``u``-component of ``gamma`` at ``u (P,)``, one ``gamma`` per point: ``(P,)``."""
+    """Ring-averaged ``u``-component of ``gamma`` at ``u``: ``coef (P, C)``, ``u (P, S)`` or ``(P,)`` -> like ``u``."""
     a, _ = _split(coef, basis)
     m_u = torch.arange(1, basis.u_modes + 1, dtype=coef.dtype, device=coef.device)
-    return u + (a[:, :: basis.n_v] * torch.sin(math.pi * m_u * u[:, None])).sum(1)
+    # the mean over v keeps only the constant v-function (index 0 of each u-mode block)
+    a0 = a[:, :: basis.n_v]  # (P, M)
+    uu = u if u.dim() == 2 else u[:, None]
+    out = uu + (a0[:, None, :] * torch.sin(math.pi * m_u * uu[..., None])).sum(-1)
+    return out if u.dim() == 2 else out[:, 0]
 
 
 def mean_u_map(coef: torch.Tensor, basis: ReparamBasis, samples: int = 257) -> tuple[torch.Tensor, torch.Tensor]:
     """Ring-averaged ``u``-component of ``gamma``: grid ``u (S,)`` and ``mean_v gamma_u (P, S)``, increasing."""
     u = torch.linspace(0.0, 1.0, samples, dtype=coef.dtype, device=coef.device)
-    a, _ = _split(coef, basis)
-    m_u = torch.arange(1, basis.u_modes + 1, dtype=coef.dtype, device=coef.device)
-    # the mean over v keeps only the constant v-function (index 0 of each u-mode block)
-    a0 = a[:, :: basis.n_v]  # (P, M)
-    return u, u + a0 @ torch.sin(math.pi * m_u[:, None] * u[None, :])
+    return u, mean_u_at(coef, basis, u.expand(coef.shape[0], samples))
 
 
 def _split(coef: torch.Tensor, basis: ReparamBasis) -> tuple[torch.Tensor, torch.Tensor]:
@@ -330,8 +335,8 @@ def _roll(field: torch.Tensor, shift: torch.Tensor) -> torch.Tensor:
 
     The integer shift is applied by index, not added to the sampling
     coordinates: at ``gamma = id`` every sample then sits exactly on a grid
-    point whatever the shift, so the (one-sided) bilinear gradient there, and
-    with it the whole optimisation, does not depend on where a ring starts.
+    point whatever the shift, so the samples, their derivatives and with them
+    the whole optimisation do not depend on where a ring starts.
     """
     P, R, W, C = field.shape
     cols = torch.remainder(torch.arange(W, device=field.device) + shift.to(field.device, torch.int64)[:, None], W)
@@ -386,7 +391,7 @@ def _per_pair(x: torch.Tensor, table: torch.Tensor) -> torch.Tensor:
     return torch.bmm(x[:, None, :], table.expand(x.shape[0], *table.shape))[:, 0]
 
 
-def _product(x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
+def small_product(x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
     """``x @ y`` for small matrices ``(..., m, n) @ (..., n, p)``, as an elementwise sum.
 
     A batched ``@`` of small or sliced matrices picks its kernel, and so its
@@ -438,7 +443,7 @@ def _turn(step: torch.Tensor, rotate: str) -> torch.Tensor:
     a = torch.where(small, 1.0 - angle**2 / 6.0, torch.sin(safe) / safe)
     b = torch.where(small, 0.5 - angle**2 / 24.0, (1.0 - torch.cos(safe)) / safe**2)
     K = _skew(step)
-    return torch.eye(3, dtype=step.dtype, device=step.device) + a * K + b * _product(K, K)
+    return torch.eye(3, dtype=step.dtype, device=step.device) + a * K + b * small_product(K, K)
 
 
 def optimize_registration(
@@ -514,8 +519,8 @@ def optimize_registration(
                           else weights.detach().to(device=device, dtype=torch.float64))
     qt_all = q_target.detach()[:, ::stride, ::stride].reshape(P, -1, 3)
     source = _roll(q_source.detach(), shift)
-    u, v, T = _jacobian_tables(basis, H, W, stride, dtype, device)
-    T = {name: x.T for name, x in T.items()}  # (Q, C_part)
+    u, v, tables = _jacobian_tables(basis, H, W, stride, dtype, device)
+    T = {name: x.T for name, x in tables.items()}  # (Q, C_part), for the Jacobian
     n_u = basis.u_modes * basis.n_v
     Q = u.shape[0]
     if chunk is None:
@@ -538,8 +543,8 @@ def optimize_registration(
         for i, blk in enumerate(blocks):
             a, b = c[blk, :n_u], c[blk, n_u:]
             n = a.shape[0]
-            du, du_u, du_v = (_per_pair(a, T[name].T) for name in ("du", "du_u", "du_v"))
-            dv, dv_u, dv_v = (_per_pair(b, T[name].T) for name in ("dv", "dv_u", "dv_v"))
+            du, du_u, du_v = (_per_pair(a, tables[name]) for name in ("du", "du_u", "du_v"))
+            dv, dv_u, dv_v = (_per_pair(b, tables[name]) for name in ("dv", "dv_u", "dv_v"))
             det = (1.0 + du_u) * (1.0 + dv_v) - du_v * dv_u
             sampled = sample_prepared(prepared(i, blk), (u + du)[:, :, None], (v + dv)[:, :, None], True, H, W)[:, :, 0]
             S, S_u, S_v = sampled.reshape(n, Q, 3, 3).unbind(2)  # (n, Q, 3) each: value, d/du, d/dv
@@ -559,15 +564,15 @@ def optimize_registration(
             if k:
                 # in the source's frame: ||q_t - O w|| = ||O^T q_t - w||, and d(exp([x]) O w)/dx = O (-[w] O^T)
                 O = rot[group[blk]].to(dtype)  # (n, 3, 3)
-                qt = _product(qt, O)
-                turn = -_product(_skew(warped), O.transpose(1, 2)[:, None])  # (n, Q, 3, 3)
+                qt = small_product(qt, O)
+                turn = -small_product(_skew(warped), O.transpose(1, 2)[:, None])  # (n, Q, 3, 3)
                 J[..., C:] = turn[..., 2:] if k == 1 else turn
             residual = (qt - warped).reshape(n, 3 * Q)
             J = J.reshape(n, 3 * Q, C + k)
             wt = pair_weight[blk]
             energy[blk] = wt * residual.double().square().sum(1)
             normal[blk] = wt[:, None, None] * torch.bmm(J.transpose(1, 2), J).double()
-            # (not a batched matrix-vector product: see _product)
+            # (not a batched matrix-vector product: see small_product)
             rhs[blk] = wt[:, None] * (J * residual[..., None]).sum(1).double()
         return energy, normal, rhs
 
@@ -578,7 +583,8 @@ def optimize_registration(
     rot = eye3.expand(G, 3, 3).clone()
     e_pair, normal, rhs = evaluate(coef, rot)
     e_start = e_pair.clone()
-    E, E0 = per_group(e_pair), per_group(e_pair)
+    E = per_group(e_pair)
+    E0 = E.clone()
     damping = torch.full((G,), 1e-3, dtype=torch.float64, device=device)
     done = torch.zeros(G, dtype=torch.bool, device=device)
     for _ in range(iterations):
@@ -592,11 +598,11 @@ def optimize_registration(
         if k:
             D = per_group(normal[:, C:, C:])
             D = D + torch.diag_embed(damping[:, None] * (torch.diagonal(D, dim1=1, dim2=2) + 1e-30))
-            schur = D - per_group(_product(B.transpose(1, 2), X[..., :k]))
-            side = per_group(rhs[:, C:] - _product(B.transpose(1, 2), X[..., -1:])[..., 0])
+            schur = D - per_group(small_product(B.transpose(1, 2), X[..., :k]))
+            side = per_group(rhs[:, C:] - small_product(B.transpose(1, 2), X[..., -1:])[..., 0])
             step_r = _solve(schur, side)
-            step_c = step_c - _product(X[..., :k], step_r[group][..., None])[..., 0]
-            trial_rot = _product(_turn(step_r, rotate), rot)
+            step_c = step_c - small_product(X[..., :k], step_r[group][..., None])[..., 0]
+            trial_rot = small_product(_turn(step_r, rotate), rot)
         else:
             trial_rot = rot
         step_c = step_c.to(dtype)
