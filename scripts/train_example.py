@@ -32,6 +32,7 @@ from torch.utils.tensorboard import SummaryWriter
 
 import treegen
 from treegen import SpeciesDataset, TreeBatch
+from treegen.metrics import branch_lengths
 from treegen.parallel import Checkpoint
 
 SPECIES = ("broadleaf", "conifer", "weeping")
@@ -64,8 +65,7 @@ class BranchSetClassifier(torch.nn.Module):
         size = trees.points.flatten(1, 3).norm(dim=-1).amax(1).clamp(min=1e-6)  # each tree's extent
         base = p[:, :, :1].mean(3, keepdim=True)
         shape = ((p - base) / size[:, None, None, None, None]).flatten(2)
-        axis = trees.medial_axis()
-        length = (axis[:, :, 1:] - axis[:, :, :-1]).norm(dim=-1).sum(-1) / size[:, None]
+        length = branch_lengths(trees) / size[:, None]
         x = torch.cat([shape, length[..., None], trees.s[..., None]], -1)
         h = self.encode(x) * trees.mask[..., None]
         pooled = h.sum(1) / trees.mask.sum(1, keepdim=True).clamp(min=1)

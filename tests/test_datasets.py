@@ -117,7 +117,7 @@ def test_a_tree_batch_in_a_checkpoint_loads_with_weights_only_and_is_checked(tmp
     bad = TreeBatch(trees.points, trees.parent, trees.s, trees.mask, validate=False)
     bad.parent = trees.parent.to(torch.float32)  # the structure is checked on loading
     torch.save({"trees": bad}, path)
-    with pytest.raises(Exception, match=r"a pickled TreeBatch must hold .* parent \(B, N\) integer"):
+    with pytest.raises(Exception, match=r"a pickled TreeBatch: parent must have dtype torch.int64, got torch.float32"):
         torch.load(path, weights_only=True)
     import copy
 

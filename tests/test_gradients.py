@@ -68,7 +68,8 @@ def test_gradients_of_decode_reach_the_coordinates_and_the_model_finite(presence
     model.mean_.requires_grad_(True)
     z = (0.5 * model.sample_latent(3, torch.Generator().manual_seed(0))).requires_grad_(True)
     out = model.decode(z)
-    assert bool((~out.mask).any()) or presence == "continuous"
+    if presence == "sampled":  # sampled presence nulls some slots, and their gradients must stay finite too
+        assert bool((~out.mask).any())
     g_z, g_mean = torch.autograd.grad(out.points.square().sum(), (z, model.mean_))
     for name, g in (("z", g_z), ("mean_", g_mean)):
         assert bool(torch.isfinite(g).all()) and float(g.abs().max()) > 0, name

@@ -6,11 +6,8 @@ import torch
 
 import treegen
 from conftest import permute_siblings
-from treegen import TreeBatch
 from treegen.data.species import generate_tree
 from treegen.models import NotFittedError, PCAGaussian
-from treegen.registration import register_pairs
-from treegen.template import project
 
 GRID = (10, 8)
 OPTIONS = dict(reparam=False, rotation="upright")
@@ -21,21 +18,19 @@ def fitted():
     """Shrubs registered onto a fixed template (a Karcher mean), and a model fitted on them with it."""
     trees = [generate_tree("shrub", i, grid=GRID, dtype=torch.float64, max_branches=12) for i in range(10)]
     km = treegen.karcher_mean(trees, iterations=2, progress=False, **OPTIONS)
-    template = km.mean
     model = PCAGaussian(n_components=4).fit(km)  # parents of the registered layout start with the template's
-    results = register_pairs([template] * len(trees), trees, lambda_p=1.0, **OPTIONS)
-    layout = project(template, results, model.parent_, model._borrowed_s())
-    return trees, template, model, layout
+    return trees, km, model
 
 
-def test_transform_registers_new_trees_onto_the_kept_template_as_encode_of_their_registration(fitted):
-    trees, template, model, layout = fitted
+def test_transform_registers_the_training_trees_onto_the_kept_template_as_the_fit_did(fitted):
+    trees, km, model = fitted
     kept = model.template()
-    assert torch.equal(kept.points, template.points.to(kept.points)) and torch.equal(kept.mask, template.mask)
+    assert torch.equal(kept.points, km.mean.points.to(kept.points)) and torch.equal(kept.mask, km.mean.mask)
     codes, coverage = model.transform(trees, return_coverage=True, **OPTIONS)
     assert codes.shape == (len(trees), model.n_components_)
-    torch.testing.assert_close(codes, model.encode(layout.trees), rtol=0, atol=1e-9)
-    torch.testing.assert_close(coverage, layout.coverage)
+    # the training trees come back to their training codes and coverage
+    torch.testing.assert_close(codes, model.encode(km.registered), rtol=0, atol=1e-9)
+    torch.testing.assert_close(coverage, km.template.coverage)
     assert bool((coverage > 0.5).all() and (coverage <= 1 + 1e-9).all())
     # batched as one or as many calls: the same codes
     torch.testing.assert_close(model.transform(trees, batch_size=3, **OPTIONS), codes, rtol=0, atol=1e-9)
@@ -44,7 +39,7 @@ def test_transform_registers_new_trees_onto_the_kept_template_as_encode_of_their
 def test_transform_in_worker_processes_gives_the_same_codes(fitted):
     from treegen.parallel import ProcessBackend
 
-    trees, _, model, _ = fitted
+    trees, _, model = fitted
     with ProcessBackend(2) as backend:
         codes = model.transform(trees[:4], backend=backend, **OPTIONS)
     torch.testing.assert_close(codes, model.transform(trees[:4], **OPTIONS), rtol=0, atol=1e-9)
@@ -53,7 +48,7 @@ def test_transform_in_worker_processes_gives_the_same_codes(fitted):
 def test_transform_does_not_see_sibling_order_or_where_the_tree_stands(fitted):
     # (a turn about the vertical is not in this list: the upright search can end in another
     # rotation for a turned copy, and then in other codes; see the registration issue)
-    trees, _, model, _ = fitted
+    trees, _, model = fitted
     tree = trees[3]
     shuffled, _ = permute_siblings(tree, seed=4)
     moved = shuffled.with_points((shuffled.points + torch.tensor([3.0, -2.0, 0.5], dtype=tree.dtype))
@@ -64,19 +59,19 @@ def test_transform_does_not_see_sibling_order_or_where_the_tree_stands(fitted):
 
 
 def test_fit_transform_is_fit_then_encode_and_the_template_defaults_to_the_conditional_mean(fitted):
-    _, _, _, layout = fitted
+    _, km, _ = fitted
     a = PCAGaussian(n_components=3)
-    codes = a.fit_transform(layout.trees)
-    b = PCAGaussian(n_components=3).fit(layout.trees)
-    torch.testing.assert_close(codes, b.encode(layout.trees))
+    codes = a.fit_transform(km.registered)
+    b = PCAGaussian(n_components=3).fit(km.registered)
+    torch.testing.assert_close(codes, b.encode(km.registered))
     t = a.template()
-    assert t.num_slots == layout.trees.num_slots and torch.equal(t.mask[0], layout.trees.mask.any(0))
+    assert t.num_slots == km.registered.num_slots and torch.equal(t.mask[0], km.registered.mask.any(0))
     with pytest.raises(ValueError, match=r"template must be the tree \(a TreeBatch of B = 1\) .* got a TreeBatch of 2"):
-        PCAGaussian(n_components=3).fit(layout.trees, template=layout.trees[:2])
+        PCAGaussian(n_components=3).fit(km.registered, template=km.registered[:2])
 
 
 def test_a_model_file_keeps_the_template_and_an_older_file_asks_for_a_new_fit(fitted, tmp_path):
-    trees, _, model, _ = fitted
+    trees, _, model = fitted
     back = PCAGaussian.load(model.save(tmp_path / "m.npz"))
     torch.testing.assert_close(back.transform(trees[:2], **OPTIONS), model.transform(trees[:2], **OPTIONS))
     with np.load(tmp_path / "m.npz") as f:

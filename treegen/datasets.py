@@ -60,8 +60,10 @@ def collate_trees(items: Sequence, pad_to: int | None = None):
     check_int("pad_to", pad_to, 1, allow_none=True)
     if isinstance(items[0], (tuple, list)):
         width = len(items[0])
+        if width == 0:
+            raise TypeError("items[0] must be a tuple of fields with a TreeBatch first, got an empty tuple")
         for i, item in enumerate(items):
-            if not isinstance(item, (tuple, list)) or len(item) != width or width == 0:
+            if not isinstance(item, (tuple, list)) or len(item) != width:
                 raise TypeError(f"items[{i}] must be a tuple of {width} fields like items[0] (a TreeBatch first), "
                                 f"got {type(item).__name__}" + (f" of {len(item)}" if isinstance(item, (tuple, list)) else ""))
         from torch.utils.data import default_collate

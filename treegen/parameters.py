@@ -25,6 +25,7 @@ from __future__ import annotations
 import torch
 
 from .geometry import from_tangent
+from .geometry.transforms import normalization
 from .structures import TreeBatch
 
 __all__ = ["TreeParameters"]
@@ -58,27 +59,24 @@ class TreeParameters(torch.nn.Module):
             raise ValueError(f"trees must have floating points, got {trees.dtype}")
         trees = trees.detach()
         t_u, t_v = trees.tangent()
-        root = torch.nonzero((trees.parent < 0) & trees.mask)  # one real root per tree
-        origin = trees.points[root[:, 0], root[:, 1], 0].mean(-2)  # (B, 3) base centroids
+        origin = -normalization(trees.points, trees.parent, trees.mask)[0]  # (B, 3) root base centroids
         self.t_u = torch.nn.Parameter(t_u.clone())
         self.t_v = torch.nn.Parameter(t_v.clone())
-        s = trees.s.clone()
-        self.s = torch.nn.Parameter(s) if learn_s else None
-        if not learn_s:
-            self.register_buffer("s_fixed", s)
-        self.origin = torch.nn.Parameter(origin) if learn_origin else None
-        if not learn_origin:
-            self.register_buffer("origin_fixed", origin)
+        # learned: parameters; held: buffers of the same name (saved alike, not optimised)
+        for name, value, learn in (("s", trees.s.clone(), learn_s), ("origin", origin, learn_origin)):
+            if learn:
+                setattr(self, name, torch.nn.Parameter(value))
+            else:
+                self.register_buffer(name, value)
         self.register_buffer("parent", trees.parent.clone())
         self.register_buffer("mask", trees.mask.clone())
 
     def forward(self) -> TreeBatch:
-        s = self.s if self.s is not None else self.s_fixed
-        s = torch.where(self.parent < 0, 0.0, s.clamp(0.0, 1.0))
-        origin = self.origin if self.origin is not None else self.origin_fixed
-        points = from_tangent(self.t_u, self.t_v, self.parent, s, self.mask, origin)
+        s = torch.where(self.parent < 0, 0.0, self.s.clamp(0.0, 1.0))
+        points = from_tangent(self.t_u, self.t_v, self.parent, s, self.mask, self.origin)
         return TreeBatch(points, self.parent, s, self.mask, validate=False)
 
     def extra_repr(self) -> str:
         B, N, H, W, _ = self.t_v.shape
-        return f"trees={B}, slots={N}, grid={H}x{W}, learn_s={self.s is not None}, learn_origin={self.origin is not None}"
+        return f"trees={B}, slots={N}, grid={H}x{W}, learn_s={isinstance(self.s, torch.nn.Parameter)}, " \
+               f"learn_origin={isinstance(self.origin, torch.nn.Parameter)}"

@@ -84,22 +84,15 @@ class TreeBatch:
                 "points", "parent", "s", "mask", "_depth"}:
             keys = sorted(state) if isinstance(state, dict) else type(state).__name__
             raise ValueError(f"a pickled TreeBatch must hold points, parent, s and mask, got {keys}")
-        points, parent, s, mask = (state[k] for k in ("points", "parent", "s", "mask"))
-        for name, value in (("points", points), ("parent", parent), ("s", s), ("mask", mask)):
-            if not isinstance(value, torch.Tensor):
-                raise TypeError(f"a pickled TreeBatch's {name} must be a tensor, got {type(value).__name__}")
-        lead = tuple(points.shape[:2])
-        if points.dim() != 5 or points.shape[-1] != 3 or not points.is_floating_point() or tuple(s.shape) != lead \
-                or tuple(parent.shape) != lead or tuple(mask.shape) != lead or not _is_integer(parent.dtype) \
-                or mask.dtype != torch.bool or not s.is_floating_point():
-            raise ValueError(
-                "a pickled TreeBatch must hold points (B, N, H, W, 3) float, parent (B, N) integer, s (B, N) float "
-                f"and mask (B, N) bool, got {tuple(points.shape)} {points.dtype}, {tuple(parent.shape)} "
-                f"{parent.dtype}, {tuple(s.shape)} {s.dtype}, {tuple(mask.shape)} {mask.dtype}")
-        self.__init__(points, parent, s, mask, validate=False)
+        self.__init__(*(state[k] for k in ("points", "parent", "s", "mask")), validate=False)
+        try:
+            self._validate_structure()
+        except (TypeError, ValueError) as exc:
+            raise type(exc)(f"a pickled TreeBatch: {exc}") from None
 
     # ------------------------------------------------------------------ checks
-    def _validate(self) -> None:
+    def _validate_structure(self) -> None:
+        """Four tensors of matching shapes, dtypes and device (what unpickling checks; values are not looked at)."""
         p, parent, s, mask = self.points, self.parent, self.s, self.mask
         for name, value in (("points", p), ("parent", parent), ("s", s), ("mask", mask)):
             if not isinstance(value, torch.Tensor):
@@ -110,11 +103,7 @@ class TreeBatch:
             )
         if not p.is_floating_point():
             raise ValueError(f"points must be a floating-point tensor, got dtype {p.dtype}")
-        B, N, H, W, _ = p.shape
-        if H < MIN_GRID or W < MIN_GRID:
-            raise ValueError(
-                f"points grid must be at least {MIN_GRID}x{MIN_GRID} (H rings x W points), got {H}x{W}"
-            )
+        B, N = p.shape[:2]
         for name, value, dtype in (
             ("parent", parent, torch.int64),
             ("s", s, p.dtype),
@@ -130,6 +119,15 @@ class TreeBatch:
                 raise ValueError(
                     f"{name} is on {value.device} but points is on {p.device}; put all on one device"
                 )
+
+    def _validate(self) -> None:
+        self._validate_structure()
+        p, parent, s, mask = self.points, self.parent, self.s, self.mask
+        B, N, H, W, _ = p.shape
+        if H < MIN_GRID or W < MIN_GRID:
+            raise ValueError(
+                f"points grid must be at least {MIN_GRID}x{MIN_GRID} (H rings x W points), got {H}x{W}"
+            )
         if not bool(torch.isfinite(p).all()):
             bad = torch.nonzero(~torch.isfinite(p).flatten(2).all(-1))[0].tolist()
             raise ValueError(f"points has non-finite values (first in tree {bad[0]}, branch slot {bad[1]})")

@@ -458,7 +458,7 @@ class PCAGaussian(TreeGenerator):
             return_coverage: also return each tree's coverage ``(B,) float64``: the
                 share of its surface area in the template's slots (a branch that no
                 slot matches is left out of the code; see :mod:`treegen.template`).
-            batch_size: trees registered in one batched call.
+            batch_size: trees registered in one batched call (or handed to the backend at once).
             progress: a progress bar over the batches.
             backend: a :mod:`treegen.parallel` backend (e.g. ``ProcessBackend(2)``):
                 the trees are registered in its workers instead (the same results).
@@ -468,14 +468,14 @@ class PCAGaussian(TreeGenerator):
 
         Trees already in the model's layout need no registration: :meth:`encode` them.
         """
-        from ..registration import register_pairs
+        from tqdm.auto import tqdm
+
+        from ..karcher import _register_all
         from ..structures import tree_items
         from ..template import project
 
         template = self.template()
         items = tree_items(trees)
-        if not items:
-            raise ValueError("trees must hold at least one tree, got none")
         check_int("batch_size", batch_size, 1)
         H, W = self.layout_.grid
         for i, item in enumerate(items):
@@ -483,18 +483,9 @@ class PCAGaussian(TreeGenerator):
                 raise ValueError(f"trees[{i}] has a {item.grid_size[0]}x{item.grid_size[1]} grid; the model's is {H}x{W}")
         items = [item.to(device=template.device, dtype=template.dtype) for item in items]
         options = {"lambda_p": float(self.lambda_p_), **registration}  # the fit's weight of s, unless given
-        if backend is not None:
-            from ..karcher import _register_all
-
-            results = _register_all(template, items, backend, options)
-        else:
-            from tqdm.auto import tqdm
-
-            results = []
-            for start in tqdm(range(0, len(items), int(batch_size)), desc="transform", unit="batch",
-                              disable=not progress):
-                chunk = items[start : start + int(batch_size)]
-                results += register_pairs([template] * len(chunk), chunk, **options)
+        results = []
+        for start in tqdm(range(0, len(items), int(batch_size)), desc="transform", unit="batch", disable=not progress):
+            results += _register_all(template, items[start : start + int(batch_size)], backend, options)
         layout = project(template, results, self.parent_, self._borrowed_s())
         codes = self.encode(layout.trees)
         return (codes, layout.coverage) if return_coverage else codes
@@ -983,8 +974,7 @@ class PCAGaussian(TreeGenerator):
             buffers["template_mask_"] = torch.zeros(0, dtype=torch.bool, device=mean.device)
 
     def __getstate__(self) -> dict:
-        state = super().__getstate__() if hasattr(super(), "__getstate__") else self.__dict__
-        state = dict(state)
+        state = self.__dict__.copy()
         state.pop("_packed", None)  # a cache, rebuilt on the next decode
         return state
 
@@ -1076,10 +1066,15 @@ class PCAGaussian(TreeGenerator):
                              f"{arrays['template_s_'].shape} and {arrays['template_mask_'].shape}")
         if M:
             t_mask, t_parent = arrays["template_mask_"], parent[:M]
-            if int((t_mask & (t_parent == -1)).sum()) != 1 or (t_mask & (t_parent >= 0) & ~t_mask[t_parent.clip(min=0)]).any():
-                raise ValueError("template_mask_ must have one real root and no real slot under a null parent")
-            if ((arrays["template_s_"] < 0) | (arrays["template_s_"] > 1)).any():
-                raise ValueError("template_s_ must lie in [0, 1]")
+            roots = int((t_mask & (t_parent == -1)).sum())
+            orphans = np.nonzero(t_mask & (t_parent >= 0) & ~t_mask[t_parent.clip(min=0)])[0]
+            if roots != 1 or len(orphans):
+                raise ValueError(f"template_mask_ must have one real root and no real slot under a null parent, got "
+                                 f"{roots} real root(s)" + (f" and real slot {int(orphans[0])} under null slot "
+                                                           f"{int(t_parent[orphans[0]])}" if len(orphans) else ""))
+            t_s = arrays["template_s_"]
+            if ((t_s < 0) | (t_s > 1)).any():
+                raise ValueError(f"template_s_ must lie in [0, 1], got values in [{float(t_s.min()):g}, {float(t_s.max()):g}]")
         lo, hi = (int(v) for v in arrays["count_range_"])
         if not 1 <= lo <= hi:
             raise ValueError(f"count_range_ must be (low, high) branch counts with 1 <= low <= high, got {[lo, hi]}")

@@ -328,7 +328,8 @@ class Checkpoint:
 def _decode_dict(kinds: dict, values: dict, archive, folder: Path, path: Path, apath: Path) -> dict:
     """The dict that :func:`_encode_dict` recorded as ``(kinds, values)``."""
     if not isinstance(kinds, dict) or not isinstance(values, dict):
-        raise CheckpointError(f"{path}:1: keys and values must be JSON objects")
+        raise CheckpointError(f"{path}:1: keys and values must be JSON objects, got {type(kinds).__name__} and "
+                              f"{type(values).__name__}")
     state = {}
     for name, info in kinds.items():
         kind = info.get("kind") if isinstance(info, dict) else None

@@ -160,7 +160,7 @@ def decode_trees(
         ``s`` clamped to ``[0, 1]``, zeros on null slots; with ``with_measures``
         the pair ``(trees, measures)``.
     """
-    B, k = z.shape
+    B = z.shape[0]
     N = layout.num_slots
     H, W = layout.grid
     R = 2 * H - 1
@@ -183,6 +183,7 @@ def decode_trees(
     z1 = torch.cat([z, z.new_ones(B, 1)], 1) if native is None else None
     bt = max(1, min(B, TREES_PER_BLOCK))
     size = slots_per_run(B)
+    runs = packed(size) if packed is not None and native is None and B else None  # the torch path's columns
     for run in _slot_runs(layout, size) if B else []:
         c = run.stop - run.start
         par = parent[run]
@@ -202,9 +203,7 @@ def decode_trees(
                 target = None if sizes is None else torch.exp(2.0 * sizes[b0:b1, run]).contiguous()
                 native(t_u, t_v, mean_u, mean_v, run, points, axes, slice(b0, b1), shift, energy, target, found)
             continue
-        if packed is not None and not isinstance(packed, dict):
-            packed = packed(size)
-        comp = packed[run.start] if packed is not None else _pack_run(mean, components, layout, run)
+        comp = runs[run.start] if runs is not None else _pack_run(mean, components, layout, run)
         for b0 in range(0, B, bt):
             b1 = min(B, b0 + bt)
             n = (b1 - b0) * c  # branches: trees outer, slots inner
