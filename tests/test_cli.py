@@ -47,6 +47,8 @@ def test_info_export_and_errors(tmp_path, capsys):
     assert len({tuple(c) for c in colours[:, :3]}) > 1
     assert main(["export", str(path), "--out", str(tmp_path / "plain.ply"), "--color-by", "none"]) == 0
     capsys.readouterr()
+    plain = np.asarray(trimesh.load(tmp_path / "plain.ply", process=False).visual.vertex_colors)
+    assert len({tuple(c) for c in plain[:, :3]}) == 1  # no colours written: trimesh's one default
     assert main(["export", str(path), "--out", str(tmp_path / "u.ply"), "--index", "5"]) == 2
     assert "treegen export: error: --index must be in [-2, 1] for a file of 2 trees, got 5" in capsys.readouterr().err
     (tmp_path / "dir.obj").mkdir()
@@ -175,9 +177,22 @@ def test_distances_writes_the_resumable_matrix_of_a_folder(tmp_path, capsys):
     assert payload["trees"] == 3 and D.shape == (3, 3) and np.allclose(D, D.T) and (np.diag(D) == 0).all()
     want = treegen.pairwise_distances([a[0], a[1], b[0]], rotation="upright", reparam=False, progress=False)
     np.testing.assert_allclose(D, want.numpy(), rtol=1e-5, atol=1e-7)
-    assert main(argv) == 0  # resumed: nothing left to do, the same matrix
+    import functools
+
+    import treegen.parallel.matrix as matrix_module
+
+    @functools.wraps(matrix_module.register_pairs)  # (its signature checks the options)
+    def refuse(*args, **kwargs):
+        raise AssertionError("a resumed, finished matrix registered a pair again")
+
+    with pytest.MonkeyPatch.context() as mp:  # resumed: nothing left to do, so nothing is registered
+        mp.setattr(matrix_module, "register_pairs", refuse)
+        assert main(argv) == 0
     capsys.readouterr()
     assert np.array_equal(np.load(out), D)
+    workers = ["distances", str(folder), "--out", str(tmp_path / "E.npy"), "--workers", "3", "--json"]
+    assert main(workers) == 2 and not (tmp_path / "E.npy").exists()
+    assert "--workers goes with --backend processes or dask, got --workers 3" in capsys.readouterr().err
     assert main(argv[:-2] + ["--json"]) == 2  # other options (reparam on): refused, the way out named
     assert "pass --restart to start again" in capsys.readouterr().err
     assert main(argv[:-2] + ["--restart", "--json"]) == 0

@@ -96,7 +96,7 @@ def test_members_compressed_without_a_bound_are_refused(tmp_path):
 def test_coordinates_too_large_to_square_are_refused_naming_the_file(tmp_path):
     batch = make_batch(1, dtype=torch.float32)
     path = treegen.save(tmp_path / "huge.npz", batch.with_points(batch.points * 1e37))
-    with pytest.raises(TreeFileError, match=r"huge.npz: points reach .*e\+3\d; coordinates beyond 1e\+15 overflow"):
+    with pytest.raises(TreeFileError, match=r"huge.npz: points of tree 0, branch slot \d+ reach .*e\+3\d; coordinates beyond 1e\+15 overflow"):
         treegen.load(path)
 
 

@@ -432,5 +432,16 @@ def test_a_mesh_file_with_non_finite_vertices_is_refused_naming_the_vertex(tmp_p
         with pytest.raises(MeshImportError, match=r"nan.obj: the mesh has non-finite vertex coordinates \(NaN or inf\) "
                                                   r"at 1 of 66 vertices \(the first: vertex 3"):
             load(path)
+    # in a file of two objects, the index counts the first object's vertices too
+    a, b = trimesh.creation.box(), trimesh.creation.box()
+    vb = b.vertices.copy()
+    vb[2] = [np.nan, 0.0, 0.0]
+    text = "o first\n" + "".join(f"v {x} {y} {z}\n" for x, y, z in a.vertices)
+    text += "".join(f"f {p} {q} {r}\n" for p, q, r in a.faces + 1)
+    text += "o second\n" + "".join(f"v {x} {y} {z}\n" for x, y, z in vb)
+    text += "".join(f"f {p} {q} {r}\n" for p, q, r in b.faces + 1 + len(a.vertices))
+    (tmp_path / "two.obj").write_text(text)
+    with pytest.raises(MeshImportError, match=r"two.obj: .* \(the first: vertex 10, counted from 0 in file order\)"):
+        load_mesh(tmp_path / "two.obj")
     m.export(tmp_path / "ok.obj")
     assert len(load_mesh(tmp_path / "ok.obj").faces) == len(m.faces)

@@ -28,3 +28,20 @@ def check_float_dtype(name: str, dtype) -> None:
 
     if not (isinstance(dtype, torch.dtype) and dtype.is_floating_point and not dtype.is_complex):
         raise ValueError(f"{name} must be a floating-point torch dtype (e.g. torch.float64), got {dtype!r}")
+
+
+def env_limit(name: str, default: int) -> int:
+    """A documented bound, overridable by the environment variable ``name``: an integer >= 1 (``1e12`` spelling too)."""
+    import os
+
+    text = os.environ.get(name)
+    if text is None:
+        return default
+    try:
+        number = float(text)
+        value = int(number) if number.is_integer() else 0
+    except (ValueError, OverflowError):
+        value = 0
+    if value < 1:
+        raise ValueError(f"{name} must be an integer >= 1, got {text!r}")
+    return value

@@ -17,6 +17,8 @@ import threading
 import time
 from pathlib import Path
 
+from ._checks import env_limit
+
 __all__ = ["main", "build_parser", "emit"]
 
 
@@ -82,18 +84,7 @@ def at_least(low: int, high: int | None = None):
 count = at_least(1)
 
 
-def limit(name: str, default: int) -> int:
-    """A documented bound of the command line, overridable by the environment variable ``name``."""
-    text = os.environ.get(name)
-    if text is None:
-        return default
-    try:
-        value = int(text)
-    except ValueError:
-        value = 0
-    if value < 1:
-        raise ValueError(f"{name} must be an integer >= 1, got {text!r}")
-    return value
+limit = env_limit  # a documented bound of the command line, overridable by its environment variable
 
 
 def check_count(n: int, option: str = "-n") -> int:

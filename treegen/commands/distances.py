@@ -12,6 +12,9 @@ def cmd_distances(args) -> int:
     from ..datasets import TreeFolderDataset
     from ..parallel import distance_matrix
 
+    if args.backend == "inprocess" and args.workers not in (None, 1):
+        raise ValueError(f"--workers goes with --backend processes or dask, got --workers {args.workers} "
+                         "with --backend inprocess")
     trees = TreeFolderDataset(args.folder, pattern=args.pattern)
     backend = {"name": args.backend, "workers": args.workers}
     try:
@@ -23,12 +26,10 @@ def cmd_distances(args) -> int:
     except ValueError as exc:  # the library's advice, in this command's words
         raise ValueError(str(exc).replace("pass resume=False to overwrite it", "pass --restart to start again")) from None
     n = D.shape[0]
-    off = np.asarray(D)[~np.eye(n, dtype=bool)] if n > 1 else np.zeros(0)
-    payload = {
-        "out": str(args.out), "trees": n, "files": [str(p) for p in trees.files],
-        "min": float(off.min()) if off.size else 0.0, "median": float(np.median(off)) if off.size else 0.0,
-        "max": float(off.max()) if off.size else 0.0,
-    }
+    off = np.asarray(D)[~np.eye(n, dtype=bool)]  # empty for one tree
+    low, mid, high = (float(off.min()), float(np.median(off)), float(off.max())) if off.size else (0.0, 0.0, 0.0)
+    payload = {"out": str(args.out), "trees": n, "files": [str(p) for p in trees.files], "min": low, "median": mid,
+               "max": high}
     lines = [
         f"wrote the {n} x {n} distance matrix of {len(trees.files)} file(s) in {args.folder} to {args.out} "
         f"(rows in file-name order, then tree order; numpy.load reads it)",
@@ -39,16 +40,8 @@ def cmd_distances(args) -> int:
     return 0
 
 
-def _npy_path(text: str) -> Path:
-    import argparse
-
-    if not text.lower().endswith(".npy"):
-        raise argparse.ArgumentTypeError(f"expected a .npy file name, got {text!r}")
-    return Path(text)
-
-
 def add_commands(sub) -> None:
-    from ..cli import count, nonnegative
+    from ..cli import _file_with_suffix, count, nonnegative
 
     p = sub.add_parser(
         "distances",
@@ -56,7 +49,7 @@ def add_commands(sub) -> None:
              "in worker processes or on Dask",
     )
     p.add_argument("folder", type=Path, help="folder of tree files (.npz)")
-    p.add_argument("--out", type=_npy_path, required=True,
+    p.add_argument("--out", type=_file_with_suffix("a matrix file name", ".npy"), required=True,
                    help="the matrix (.npy); progress is kept beside it (OUT.done.json), so a killed run resumes")
     p.add_argument("--pattern", default="*.npz", help="file names to take (default *.npz; **/*.npz recurses)")
     p.add_argument("--backend", choices=["inprocess", "processes", "dask"], default="inprocess",

@@ -170,9 +170,11 @@ def _load_file(path: str, **kwargs):
     except Exception as exc:  # trimesh raises many kinds for unreadable files
         raise MeshImportError(f"{path}: cannot read as a mesh ({type(exc).__name__}: {exc})") from exc
     geometries = list(obj.geometry.values()) if isinstance(obj, trimesh.Scene) else [obj]
+    first = 0  # vertices of the objects before, so that indices count in file order
     for geometry in geometries:
         if isinstance(geometry, trimesh.Trimesh):
-            _check_vertices(geometry, path)
+            _check_vertices(geometry, path, first)
+            first += len(geometry.vertices)
             geometry.process()  # what the default load does: merge duplicate vertices
     return _z_up(obj, path)
 
@@ -186,7 +188,8 @@ def load_mesh(mesh):
     import trimesh
 
     name = "mesh"
-    if isinstance(mesh, (str, Path)):
+    from_file = isinstance(mesh, (str, Path))
+    if from_file:
         name = str(mesh)
         if not Path(mesh).is_file():
             raise FileNotFoundError(f"{mesh}: no such mesh file")
@@ -197,22 +200,24 @@ def load_mesh(mesh):
         raise MeshImportError(f"{name}: expected a triangle mesh, got {type(mesh).__name__}")
     if len(mesh.faces) == 0:
         raise MeshImportError(f"{name}: the mesh has no triangles")
-    _check_vertices(mesh, name)
+    if not from_file:  # (a file's vertices were checked as it was read)
+        _check_vertices(mesh, name)
     return mesh
 
 
-def _check_vertices(mesh, name: str) -> None:
+def _check_vertices(mesh, name: str, first: int = 0) -> None:
+    """Refuse non-finite or overflowing vertices; ``first``: the file index of this object's vertex 0."""
     from .trees import MAX_COORDINATE
 
     rows = np.nonzero((~np.isfinite(mesh.vertices)).any(1))[0]
     if len(rows):
         raise MeshImportError(f"{name}: the mesh has non-finite vertex coordinates (NaN or inf) at {len(rows)} of "
-                              f"{len(mesh.vertices)} vertices (the first: vertex {int(rows[0])}, counted from 0 in "
-                              "file order); expected all finite")
+                              f"{len(mesh.vertices)} vertices (the first: vertex {first + int(rows[0])}, counted from 0 "
+                              "in file order); expected all finite")
     rows = np.nonzero((np.abs(mesh.vertices) > MAX_COORDINATE).any(1))[0]
     if len(rows):
         raise MeshImportError(f"{name}: {len(rows)} vertices lie beyond {MAX_COORDINATE:.0e} (the first: vertex "
-                              f"{int(rows[0])}, {mesh.vertices[rows[0]].tolist()}); their squares overflow: rescale "
+                              f"{first + int(rows[0])}, {mesh.vertices[rows[0]].tolist()}); their squares overflow: rescale "
                               "the mesh")
 
 

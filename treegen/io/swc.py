@@ -282,6 +282,10 @@ def _check_values(skel: Skeleton) -> None:
     if len(bad_xyz):
         k = bad_xyz[0]
         raise SWCError(f"{skel.where(k)}: coordinates must be finite, got {skel.xyz[k].tolist()}")
+    bad_r = np.nonzero(~np.isfinite(skel.radius) | (skel.radius < 0))[0]
+    if len(bad_r):
+        k = bad_r[0]
+        raise SWCError(f"{skel.where(k)}: radius must be finite and >= 0, got {skel.radius[k]}")
     from .trees import MAX_COORDINATE
 
     far = np.nonzero((np.abs(skel.xyz) > MAX_COORDINATE).any(1) | (skel.radius > MAX_COORDINATE))[0]
@@ -289,10 +293,6 @@ def _check_values(skel: Skeleton) -> None:
         k = far[0]
         raise SWCError(f"{skel.where(k)}: coordinates and radii must be within {MAX_COORDINATE:.0e} (their squares "
                        f"overflow beyond it: rescale the file), got {skel.xyz[k].tolist()} and radius {skel.radius[k]}")
-    bad_r = np.nonzero(~np.isfinite(skel.radius) | (skel.radius < 0))[0]
-    if len(bad_r):
-        k = bad_r[0]
-        raise SWCError(f"{skel.where(k)}: radius must be finite and >= 0, got {skel.radius[k]}")
     bad_t = np.nonzero(skel.types < 0)[0]
     if len(bad_t):
         k = bad_t[0]

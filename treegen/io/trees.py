@@ -16,7 +16,7 @@ import numpy as np
 import torch
 
 from .._atomic import atomic_write
-from .._checks import check_float_dtype
+from .._checks import check_float_dtype, env_limit
 from ..structures import TreeBatch
 
 __all__ = ["save", "load", "TreeFileError", "FORMAT", "VERSION"]
@@ -92,16 +92,7 @@ _MAX_ARRAY_BYTES = 16 * 2**30  # default of TREEGEN_MAX_ARRAY_BYTES
 
 def max_array_bytes() -> int:
     """The largest array a file may declare, in bytes: ``TREEGEN_MAX_ARRAY_BYTES`` (default 16 GiB)."""
-    text = os.environ.get("TREEGEN_MAX_ARRAY_BYTES")
-    if text is None:
-        return _MAX_ARRAY_BYTES
-    try:
-        value = int(float(text))
-    except ValueError:
-        value = 0
-    if value <= 0:
-        raise ValueError(f"TREEGEN_MAX_ARRAY_BYTES must be a number of bytes > 0, got {text!r}")
-    return value
+    return env_limit("TREEGEN_MAX_ARRAY_BYTES", _MAX_ARRAY_BYTES)
 
 
 def _size(nbytes: float) -> str:
@@ -109,7 +100,6 @@ def _size(nbytes: float) -> str:
         if nbytes < 1024 or unit == "TiB":
             return f"{nbytes:.0f} {unit}" if unit == "bytes" else f"{nbytes:.1f} {unit}"
         nbytes /= 1024
-    return ""
 
 
 def _check_declared_size(archive, key: str, path, error: type[Exception]) -> None:
@@ -203,11 +193,14 @@ def load(path, device=None, dtype: torch.dtype = torch.float32) -> TreeBatch:
         if a.ndim != ndim:
             raise TreeFileError(f"{path}: {key} must have {ndim} dimensions, got shape {a.shape}")
     points = data["points"]
-    if points.size:
-        reach = float(np.abs(points[np.isfinite(points)]).max(initial=0.0))
-        if reach > MAX_COORDINATE:
-            raise TreeFileError(f"{path}: points reach {reach:.3g}; coordinates beyond {MAX_COORDINATE:.0e} overflow "
-                                "the squared lengths the SRNF is made of: rescale the trees (any unit will do)")
+    if points.size and points.ndim == 5:
+        # per slot, finite values only (non-finite ones are refused by TreeBatch, naming tree and slot)
+        reach = np.where(np.isfinite(points), np.abs(points), 0.0).max(axis=(2, 3, 4))
+        if float(reach.max()) > MAX_COORDINATE:
+            b, n = np.unravel_index(int(reach.argmax()), reach.shape)
+            raise TreeFileError(f"{path}: points of tree {b}, branch slot {n} reach {float(reach[b, n]):.3g}; "
+                                f"coordinates beyond {MAX_COORDINATE:.0e} overflow the squared lengths the SRNF is "
+                                "made of: rescale the trees (any unit will do)")
     try:
         return TreeBatch(
             torch.from_numpy(data["points"]).to(device=device, dtype=dtype),
