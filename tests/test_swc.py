@@ -131,6 +131,13 @@ def test_forest_largest_keeps_the_biggest_tree_by_default_and_says_what_it_left_
             skel = read_swc(path, **kwargs)
         assert sorted(skel.ids.tolist()) == [1, 2, 3]
         assert (skel.parent < 0).sum() == 1
+    # every reader of SWC paths has the same default
+    from treegen.io.swc import as_paths
+
+    with pytest.warns(UserWarning, match="kept the largest"):
+        paths = as_paths(str(path))
+    with pytest.warns(UserWarning, match="kept the largest"):
+        assert len(as_paths(str(path), forest="largest").parent) == len(paths.parent)
 
 
 def test_forest_join_attaches_each_tree_at_its_nearest_node(tmp_path):

@@ -182,8 +182,8 @@ def _alive(pid: int) -> bool:
         os.kill(pid, 0)
     except ProcessLookupError:
         return False
-    except (PermissionError, OverflowError, OSError):
-        return True  # another user's process (or unknowable): leave its folder
+    except (OverflowError, OSError):
+        return True  # another user's process (PermissionError) or unknowable: leave its folder
     return True
 
 

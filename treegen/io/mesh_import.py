@@ -46,6 +46,7 @@ import torch
 from ..structures import TreeBatch
 from .raycast import TriangleIndex, cast_rays, cast_rings
 from .swc import (
+    DEFAULT_FOREST,
     _as_tree,
     _check_grid,
     _smooth_fixed_ends,
@@ -653,7 +654,7 @@ def mesh_to_tree(
     min_branch_nodes: int = 2,
     soma: bool = True,
     far: float = 2.5,
-    forest: str = "largest",
+    forest: str = DEFAULT_FOREST,
     recenter: bool = True,
     attach: str = "blend",
     dtype: torch.dtype = torch.float32,

@@ -62,6 +62,9 @@ class SWCError(ValueError):
 
 
 # --------------------------------------------------------------------------- skeleton
+DEFAULT_FOREST = "largest"  # several roots in a file: keep the largest piece, with a warning (see read_swc)
+
+
 @dataclass(frozen=True, eq=False)
 class Skeleton:
     """A rooted tree of skeleton nodes (one SWC file).
@@ -184,7 +187,7 @@ def _bfs_order(parent: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 
 # --------------------------------------------------------------------------- reading
-def read_swc(path, *, forest: str = "largest") -> Skeleton:
+def read_swc(path, *, forest: str = DEFAULT_FOREST) -> Skeleton:
     """Read an SWC file.
 
     Args:
@@ -783,7 +786,7 @@ def place_children(points: np.ndarray, parent: np.ndarray, s: np.ndarray, weight
     return points
 
 
-def as_paths(skel, hierarchy="longest", min_branch_nodes=2, soma=True, forest="error") -> BranchPaths:
+def as_paths(skel, hierarchy="longest", min_branch_nodes=2, soma=True, forest=DEFAULT_FOREST) -> BranchPaths:
     """``skel`` (a :class:`BranchPaths`, a :class:`Skeleton` or an SWC path) as branch paths."""
     if isinstance(skel, BranchPaths):
         return skel
@@ -812,7 +815,7 @@ def skeleton_to_tree(
     smooth: float = 1.0,
     soma: bool = True,
     dtype: torch.dtype = torch.float32,
-    forest: str = "error",
+    forest: str = DEFAULT_FOREST,
 ) -> TreeBatch:
     """The skeleton-plus-radius representation (baseline ``"skeleton"``): circular tubes around a skeleton.
 
