@@ -6,6 +6,7 @@ import time
 
 import numpy as np
 import pytest
+import torch
 import trimesh
 
 import treegen
@@ -212,11 +213,70 @@ def test_running_out_of_memory_is_one_line_not_a_traceback(tmp_path, capsys, mon
     assert err.startswith("treegen info: error: out of memory: Unable to allocate 60.0 GiB") and err.count("\n") == 1
 
 
+def test_torch_out_of_memory_names_the_size_and_the_arguments_that_set_it(tmp_path, capsys, monkeypatch):
+    import treegen.data.species
+
+    def huge(*args, **kwargs):
+        raise RuntimeError("[enforce fail at alloc_cpu.cpp:127] err == 0. DefaultCPUAllocator: can't allocate "
+                           "memory: you tried to allocate 40000000000000 bytes. Error code 12")
+
+    monkeypatch.setattr(treegen.data.species, "generate_tree", huge)
+    assert main(["generate", "--species", "herb", "-n", "3", "--grid", "40", "50", "--out", str(tmp_path / "g"),
+                 "--json"]) == 2  # (no progress bar)
+    err = capsys.readouterr().err
+    assert err == ("treegen generate: error: out of memory: DefaultCPUAllocator: can't allocate memory: you tried to "
+                   "allocate 40000000000000 bytes. Error code 12; the sizes come from -n 3, --grid 40 50 (smaller ones "
+                   "need less)\n")
+    assert not (tmp_path / "g").exists()
+
+
+def test_a_bug_is_one_line_with_exit_1_and_its_traceback_only_with_debug(tmp_path, capsys, monkeypatch):
+    import treegen.io.trees
+
+    path = treegen.save(tmp_path / "t.npz", treegen.example_tree(depth=1, grid=(5, 6)))
+
+    def broken(*args, **kwargs):
+        raise KeyError("slot")
+
+    monkeypatch.setattr(treegen.io.trees, "load", broken)
+    assert main(["info", str(path)]) == 1
+    err = capsys.readouterr().err
+    assert err == ("treegen info: internal error: KeyError: 'slot' (a bug in treegen: please report it with the "
+                   "traceback that --debug prints)\n")
+    for argv in (["--debug", "info", str(path)], ["info", str(path), "--debug"]):
+        assert main(argv) == 1
+        err = capsys.readouterr().err
+        assert err.startswith("Traceback (most recent call last):") and 'raise KeyError("slot")' in err
+        assert err.endswith("treegen info: internal error: KeyError: 'slot' (a bug in treegen: please report it "
+                            "with the traceback that --debug prints)\n")
+    monkeypatch.undo()
+    monkeypatch.setenv("TREEGEN_DEBUG", "1")
+    assert main(["info", str(tmp_path / "missing.npz")]) == 2  # a user's error keeps its exit status
+    assert "Traceback" in capsys.readouterr().err
+    monkeypatch.setenv("TREEGEN_DEBUG", "0")
+    assert main(["info", str(tmp_path / "missing.npz")]) == 2
+    assert capsys.readouterr().err == f"treegen info: error: {tmp_path / 'missing.npz'}: no such tree file\n"
+
+
+def test_export_refuses_a_tree_with_no_surface(tmp_path, capsys):
+    tree = treegen.example_tree(depth=2, grid=(6, 6))
+    for name, points in [("point", torch.zeros_like(tree.points)),
+                         ("line", torch.zeros_like(tree.points).index_fill(-1, torch.tensor([2]), 1.0)
+                          * torch.linspace(0, 1, 6)[:, None, None].expand(6, 6, 1))]:
+        path = treegen.save(tmp_path / f"{name}.npz", tree.with_points(points))
+        out = tmp_path / f"{name}.obj"
+        assert main(["export", str(path), "--out", str(out)]) == 2
+        err = capsys.readouterr().err
+        assert err.startswith("treegen export: error: tree 0 is degenerate: its surface area is 0") and not out.exists()
+    fine = treegen.save(tmp_path / "fine.npz", tree)
+    assert main(["export", str(fine), "--out", str(tmp_path / "fine.obj")]) == 0
+
+
 def test_sizes_beyond_the_documented_limits_are_refused_naming_the_argument(tmp_path, capsys, monkeypatch):
     t = str(treegen.save(tmp_path / "t.npz", treegen.example_tree(depth=1, grid=(5, 6))))
     cases = [
         (["generate", "--species", "herb", "--grid", "3", "3000000", "--out", str(tmp_path / "g")],
-         "--grid 3 3000000 is 9000000 points per branch, above the limit of 65536 (set TREEGEN_MAX_GRID_POINTS"),
+         "--grid 3 3000000 (9000000 points per branch) is above the limit of 65536 points per branch (set TREEGEN_MAX_GRID_POINTS"),
         (["geodesic", t, t, "--steps", "100000", "--out", str(tmp_path / "geo"), "--no-render"],
          "--steps 100000 is above the limit of 1000 trees along a path (set TREEGEN_MAX_STEPS"),
         (["generate", "--species", "herb", "-n", "99999999999", "--out", str(tmp_path / "g")],

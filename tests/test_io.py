@@ -80,6 +80,29 @@ def test_a_header_that_declares_more_than_the_file_holds_is_refused_before_alloc
     assert treegen.load(path).batch_size == 1
 
 
+def test_slot_counts_and_grids_beyond_the_limits_are_refused_from_the_header(tmp_path, monkeypatch):
+    import treegen.io.trees
+
+    path = treegen.save(tmp_path / "t.npz", make_batch(2, dtype=torch.float32))
+    N, (H, W) = treegen.load(path).num_slots, treegen.load(path).grid_size
+
+    def read_nothing(*args, **kwargs):
+        raise AssertionError("the arrays were read before the layout's bounds were checked")
+
+    monkeypatch.setattr(treegen.io.trees, "read_arrays", read_nothing)
+    monkeypatch.setenv("TREEGEN_MAX_SLOTS", str(N - 1))
+    with pytest.raises(TreeFileError, match=rf"t.npz: {N} branch slots per tree is above the limit of {N - 1} "
+                                            r"branch slots per tree \(set TREEGEN_MAX_SLOTS to allow more\)"):
+        treegen.load(path)
+    monkeypatch.setenv("TREEGEN_MAX_SLOTS", str(N))
+    monkeypatch.setenv("TREEGEN_MAX_GRID_POINTS", str(H * W - 1))
+    with pytest.raises(TreeFileError, match=rf"t.npz: grid {H} {W} \({H * W} points per branch\) is above the "
+                                            "limit of"):
+        treegen.load(path)
+    monkeypatch.undo()
+    assert treegen.load(path).num_slots == N  # at the bounds themselves: read
+
+
 def test_members_compressed_without_a_bound_are_refused(tmp_path):
     import zipfile
 

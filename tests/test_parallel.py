@@ -242,6 +242,54 @@ def test_dask_tries_a_task_again_when_its_only_worker_dies(tmp_path):
             be.map(_die_once_or_always, [(str(tmp_path), 2, True)])
 
 
+@needs_dask
+def test_an_unreachable_or_empty_dask_scheduler_is_named(capsys):
+    import socket
+
+    from dask.distributed import LocalCluster
+
+    with socket.socket() as sock:  # a port nobody listens on
+        sock.bind(("127.0.0.1", 0))
+        port = sock.getsockname()[1]
+    with pytest.raises(OSError, match=rf"address 'tcp://127.0.0.1:{port}': no dask scheduler answered within 1 s "
+                                      r"\(.*\); start one \('dask scheduler'"):
+        get_backend("dask", address=f"tcp://127.0.0.1:{port}", connect_timeout=1)
+    with pytest.raises(ValueError, match=r"address 'garbage' is not a scheduler address like 'tcp://host:8786' "
+                                         r"\(missing port number"):
+        get_backend("dask", address="garbage")
+    with LocalCluster(n_workers=0, processes=False, dashboard_address=None) as cluster:
+        with pytest.raises(OSError, match=r"the scheduler has no worker after 1 s .*'dask worker ADDRESS'"):
+            get_backend("dask", address=cluster.scheduler_address, connect_timeout=1)
+
+
+@needs_dask
+@pytest.mark.skipif(sys.platform == "win32", reason="POSIX signals")
+def test_a_dask_scheduler_lost_mid_map_is_an_os_error_naming_it():
+    import socket
+    import subprocess
+    import threading
+
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        port = sock.getsockname()[1]
+    address = f"tcp://127.0.0.1:{port}"
+    quiet = {"stdout": subprocess.DEVNULL, "stderr": subprocess.DEVNULL}
+    scheduler = subprocess.Popen([sys.executable, "-m", "distributed.cli.dask_scheduler", "--port", str(port),
+                                  "--no-dashboard"], **quiet)
+    worker = subprocess.Popen([sys.executable, "-m", "distributed.cli.dask_worker", address, "--nthreads", "1",
+                               "--no-dashboard"], **quiet)
+    try:
+        with get_backend("dask", address=address, connect_timeout=60) as backend:
+            threading.Timer(1.0, scheduler.kill).start()
+            with pytest.raises(OSError, match=rf"lost the dask scheduler at '{address}' \(.*\); run again when it is "
+                                              "back"):
+                backend.map(time.sleep, [0.5] * 20)
+    finally:
+        for proc in (scheduler, worker):
+            proc.kill()
+            proc.wait()
+
+
 def _lines(proc):
     """A queue of ``proc``'s stdout lines, read by a thread: ``get(timeout=...)`` fails where readline would hang."""
     import queue

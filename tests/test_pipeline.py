@@ -202,6 +202,12 @@ def test_backend_options_in_a_config_are_those_of_the_backend():
         ("output: [a, b]\n", r"output must be a folder path \(a string\) or null \(given by --out\), got \['a', 'b'\]"),
         ("seed: 1\nseed: 2\n", r"bad.yaml line 2: not valid YAML \(key 'seed' is given twice in one mapping"),
         ("data:\n  species: herb\n  species: shrub\n", r"line 3: .*key 'species' is given twice"),
+        ("grid: [1000, 1000]\n", r"bad.yaml: grid 1000 1000 \(1000000 points per branch\) is above the limit of "
+                                 r"65536 points per branch \(set TREEGEN_MAX_GRID_POINTS to allow more\)"),
+        ("data: {n: 1000000}\n", r"bad.yaml: data.n 1000000 is above the limit of 100000 trees per command"),
+        ("backend: {name: dask, address: 8786}\n", r"backend.address must be a scheduler address string"),
+        ("backend: {name: dask, connect_timeout: 0}\n", r"backend.connect_timeout must be a finite number of "
+                                                        r"seconds > 0, got 0"),
         ("", r"bad.yaml: the config is empty"),
         ("# only a comment\n", r"bad.yaml: the config is empty"),
     ],

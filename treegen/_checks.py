@@ -45,3 +45,29 @@ def env_limit(name: str, default: int) -> int:
     if value < 1:
         raise ValueError(f"{name} must be an integer >= 1, got {text!r}")
     return value
+
+
+# documented bounds of what a command or file may ask for: environment variable -> (default, unit)
+LIMITS = {
+    "TREEGEN_MAX_GRID_POINTS": (65536, "points per branch"),
+    "TREEGEN_MAX_SLOTS": (32768, "branch slots per tree"),
+    "TREEGEN_MAX_STEPS": (1000, "trees along a path"),
+    "TREEGEN_MAX_TREES": (100_000, "trees per command"),
+}
+
+
+def check_limit(variable: str, value: int, given: str) -> int:
+    """``value`` within the bound ``variable`` of :data:`LIMITS`, or a ValueError that starts with ``given``
+    (how the user asked for it, e.g. ``"--steps 100000"``) and names the variable that allows more."""
+    default, unit = LIMITS[variable]
+    bound = env_limit(variable, default)
+    if value > bound:
+        raise ValueError(f"{given} is above the limit of {bound} {unit} (set {variable} to allow more)")
+    return value
+
+
+def check_grid_limit(grid, given: str) -> tuple[int, int]:
+    """``(H, W)`` within ``TREEGEN_MAX_GRID_POINTS``; ``given`` names the argument (``"--grid"``, ``"grid"``)."""
+    H, W = (int(v) for v in grid)
+    check_limit("TREEGEN_MAX_GRID_POINTS", H * W, f"{given} {H} {W} ({H * W} points per branch)")
+    return H, W

@@ -9,15 +9,17 @@ from __future__ import annotations
 
 import argparse
 import json
+import logging
 import math
 import os
 import signal
 import sys
 import threading
 import time
+import traceback
 from pathlib import Path
 
-from ._checks import env_limit
+from ._checks import check_grid_limit, check_limit
 
 __all__ = ["main", "build_parser", "emit"]
 
@@ -84,26 +86,14 @@ def at_least(low: int, high: int | None = None):
 count = at_least(1)
 
 
-limit = env_limit  # a documented bound of the command line, overridable by its environment variable
-
-
 def check_count(n: int, option: str = "-n") -> int:
-    """A command's number of trees within ``TREEGEN_MAX_TREES`` (default 100000)."""
-    bound = limit("TREEGEN_MAX_TREES", 100_000)
-    if n > bound:
-        raise ValueError(f"{option} {n} is above the limit of {bound} trees per command (set TREEGEN_MAX_TREES "
-                         "to allow more)")
-    return n
+    """A command's number of trees within ``TREEGEN_MAX_TREES``."""
+    return check_limit("TREEGEN_MAX_TREES", n, f"{option} {n}")
 
 
 def check_grid(grid, option: str = "--grid") -> tuple[int, int]:
-    """``(H, W)`` of a command's grid within ``TREEGEN_MAX_GRID_POINTS`` points per branch (default 65536: 256 x 256)."""
-    H, W = (int(v) for v in grid)
-    bound = limit("TREEGEN_MAX_GRID_POINTS", 65536)
-    if H * W > bound:
-        raise ValueError(f"{option} {H} {W} is {H * W} points per branch, above the limit of {bound} "
-                         "(set TREEGEN_MAX_GRID_POINTS to allow more)")
-    return H, W
+    """``(H, W)`` of a command's grid within ``TREEGEN_MAX_GRID_POINTS`` points per branch."""
+    return check_grid_limit(grid, option)
 
 
 def positive(text: str) -> float:
@@ -283,6 +273,14 @@ def build_parser() -> argparse.ArgumentParser:
 
     for module in command_modules():
         module.add_commands(sub)
+    parser.add_argument("--debug", action="store_true",
+                        help="show the traceback of a failure (also TREEGEN_DEBUG=1)")
+    for command in sub.choices.values():  # also after the command's name; SUPPRESS keeps the global one
+        command.add_argument("--debug", action="store_true", default=argparse.SUPPRESS,
+                             help="show the traceback of a failure")
+        command.set_defaults(size_options=[(action.option_strings[0] if action.option_strings else
+                                            action.dest.upper(), action.dest)
+                                           for action in command._actions if action.dest in _SIZE_DESTS])
     return parser
 
 
@@ -305,25 +303,59 @@ def main(argv: list[str] | None = None) -> int:
 
     tune_allocator()
     args = build_parser().parse_args(argv)
+    debug = args.debug or os.environ.get("TREEGEN_DEBUG", "") not in ("", "0")
+    if not debug:  # dask's client logs a lost scheduler as tracebacks; the error itself is our one line
+        logging.getLogger("distributed").setLevel(logging.CRITICAL)
     # SIGTERM as Ctrl-C, where nobody else handles it (not off the main thread, not over an inherited SIG_IGN)
     ours = threading.current_thread() is threading.main_thread() and signal.getsignal(signal.SIGTERM) is signal.SIG_DFL
     if ours:
         signal.signal(signal.SIGTERM, _terminate)
     try:
         return args.func(args)
-    except (ValueError, OSError, RuntimeError) as exc:
-        print(f"treegen {args.command}: error: {exc}", file=sys.stderr)
-        return 2
-    except MemoryError as exc:  # numpy's says the size it asked for; torch's is a RuntimeError (above)
-        print(f"treegen {args.command}: error: out of memory: {exc or 'an allocation failed'} (smaller inputs, grids "
-              "or counts need less)", file=sys.stderr)
-        return 2
     except KeyboardInterrupt as exc:
         print(f"treegen {args.command}: interrupted (files are written atomically: none is half-written)", file=sys.stderr)
         return 143 if isinstance(exc, _Terminated) else 130
+    except Exception as exc:  # noqa: BLE001 - every failure ends in one line; the traceback only with --debug
+        if debug:
+            traceback.print_exc()
+        code, line = _failure(args, exc)
+        print(f"treegen {args.command}: {line}", file=sys.stderr)
+        return code
     finally:
         if ours:
             signal.signal(signal.SIGTERM, signal.SIG_DFL)
+
+
+def _one_line(text: str) -> str:
+    return "; ".join(part.strip() for part in text.splitlines() if part.strip())
+
+
+def _failure(args, exc: Exception) -> tuple[int, str]:
+    """Exit status and message of a failed command: 2 for what the user can cause, 1 for a bug of treegen's."""
+    text = _one_line(str(exc))
+    # numpy's MemoryError says the size it asked for; torch's CPU allocator raises a RuntimeError
+    if isinstance(exc, MemoryError) or type(exc).__name__ == "OutOfMemoryError" or _ALLOCATOR in text:
+        text = text[text.find(_ALLOCATOR):] if _ALLOCATOR in text else text  # not its source file and line
+        given = [f"{option} {_shown(getattr(args, dest))}" for option, dest in args.size_options
+                 if getattr(args, dest, None) is not None]
+        source = f"; the sizes come from {', '.join(given)}" if given else ""
+        return 2, f"error: out of memory: {text or 'an allocation failed'}{source} (smaller ones need less)"
+    if isinstance(exc, (ValueError, OSError, RuntimeError, ImportError)):
+        return 2, f"error: {text}"
+    return 1, (f"internal error: {type(exc).__name__}: {text} (a bug in treegen: please report it with the "
+               "traceback that --debug prints)")
+
+
+_ALLOCATOR = "DefaultCPUAllocator: "  # torch's CPU allocator (CUDA's raises torch.OutOfMemoryError)
+
+
+def _shown(value) -> str:
+    return " ".join(map(str, value)) if isinstance(value, (list, tuple)) else str(value)
+
+
+# arguments that set how much a command allocates: named by an out-of-memory error
+_SIZE_DESTS = ("config", "model", "tree", "a", "b", "target", "source", "input", "skeleton", "folder",
+               "grid", "n", "steps", "size", "block", "depth", "max_branches", "columns")
 
 
 if __name__ == "__main__":

@@ -34,6 +34,7 @@ import numpy as np
 import torch
 
 from ._atomic import atomic_write, check_replaceable, staged_outputs, temp_name
+from ._checks import check_grid_limit, check_limit
 from .structures import TreeBatch
 
 __all__ = ["DEFAULT_CONFIG", "load_config", "validate_config", "load_trees", "run_fit", "run_sample"]
@@ -112,6 +113,9 @@ def validate_config(cfg: dict, source: str = "config") -> dict:
     g = cfg["grid"]
     if not (isinstance(g, (list, tuple)) and len(g) == 2 and all(isinstance(x, int) and x >= 3 for x in g)):
         raise ValueError(f"{source}: grid must be [H, W] with integers >= 3, got {_brief(g)}")
+    check_grid_limit(g, f"{source}: grid")
+    if data["n"] is not None:
+        check_limit("TREEGEN_MAX_TREES", data["n"], f"{source}: data.n {data['n']}")
     if data["max_branches"] is not None and (isinstance(data["max_branches"], bool) or not isinstance(data["max_branches"], int) or data["max_branches"] < 1):
         raise ValueError(f"{source}: data.max_branches must be an integer >= 1 or null, got {_brief(data['max_branches'])}")
     for key, value in cfg["weights"].items():
@@ -355,7 +359,10 @@ def _fit_into(cfg: dict, out: Path, stage: Path, progress: bool) -> dict:
     if cfg["backend"]["name"] != "inprocess":
         from .parallel import get_backend
 
-        backend = get_backend(cfg["backend"])
+        try:
+            backend = get_backend(cfg["backend"])
+        except OSError as exc:  # a scheduler that does not answer: named as the config's key
+            raise OSError(f"backend.{exc}") from exc
     reg = dict(cfg["weights"], **cfg["registration"])
     try:
         # a killed fit resumes from its last completed Karcher iteration; the

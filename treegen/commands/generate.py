@@ -61,7 +61,7 @@ def cmd_generate(args) -> int:
     # all the trees or none: they are written into a hidden staging folder (never read as data, removed by the
     # next run when this one is killed) and moved into place at the end; other files in the folder stay
     with staged_outputs(out, lambda name: False) as stage:
-        for i in tqdm(range(args.n), desc=f"generate {params.name}", unit="tree"):
+        for i in tqdm(range(args.n), desc=f"generate {params.name}", unit="tree", disable=args.json or None):
             tree = generate_tree(params, tree_seed(args.seed, i), grid=grid, max_branches=args.max_branches)
             name = f"{params.name}_{i:0{digits}d}.npz"
             save(stage / name, tree)

@@ -12,14 +12,12 @@ from .._atomic import staged_outputs
 def cmd_geodesic(args) -> int:
     import torch
 
-    from ..cli import _tree_index, emit, limit
+    from .._checks import check_limit
+    from ..cli import _tree_index, emit
     from ..geodesic import geodesic
     from ..io.trees import load, save
 
-    most = limit("TREEGEN_MAX_STEPS", 1000)
-    if args.steps > most:
-        raise ValueError(f"--steps {args.steps} is above the limit of {most} trees along a path "
-                         "(set TREEGEN_MAX_STEPS to allow more)")
+    check_limit("TREEGEN_MAX_STEPS", args.steps, f"--steps {args.steps}")
 
     if not args.no_render:  # before the work, not after it
         from ..render import check_renderer

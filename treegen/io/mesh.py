@@ -244,6 +244,9 @@ def export_mesh(trees: TreeBatch, path, index: int = 0, colors=None, file_type: 
     if kind == "glb":
         mesh.apply_transform(Z_UP_TO_Y_UP)
     extent = float(np.ptp(mesh.vertices, axis=0).max()) if len(mesh.vertices) else 0.0
+    if not mesh.area > 1e-12 * extent**2:  # all points on one point or one line: a mesh of no surface
+        raise ValueError(f"tree {index} is degenerate: its surface area is {float(mesh.area):.3g} (extent "
+                         f"{extent:.3g}); there is no surface to write to {path}")
     kw = {}
     if kind in ("obj", "off") and extent > 0:
         # fixed decimals: enough for 8 significant digits of the tree's size, however small it is

@@ -16,7 +16,7 @@ import numpy as np
 import torch
 
 from .._atomic import atomic_write
-from .._checks import check_float_dtype, env_limit
+from .._checks import check_float_dtype, check_grid_limit, check_limit, env_limit
 from ..structures import TreeBatch
 
 __all__ = ["save", "load", "TreeFileError", "FORMAT", "VERSION"]
@@ -102,15 +102,18 @@ def _size(nbytes: float) -> str:
         nbytes /= 1024
 
 
-def _check_declared_size(archive, key: str, path, error: type[Exception]) -> None:
-    """Refuse, before anything is allocated, a member whose header declares more than its file holds or the limit."""
+def _check_declared_size(archive, key: str, path, error: type[Exception]) -> tuple[int, ...] | None:
+    """Refuse, before anything is allocated, a member whose header declares more than its file holds or the limit.
+
+    Returns the declared shape (``None`` where the header cannot be read: the read itself then says why).
+    """
     zf = getattr(archive, "zip", None)
     if zf is None:
-        return
+        return None
     try:
         info = zf.getinfo(f"{key}.npy")
     except KeyError:
-        return  # not a plain .npy member: the read below says what is wrong
+        return None  # not a plain .npy member: the read below says what is wrong
     if info.compress_type not in (zipfile.ZIP_STORED, zipfile.ZIP_DEFLATED):  # (no bound on what they expand to)
         raise error(f"{path}: key {key!r} is compressed with zip method {info.compress_type}; tree and model "
                     "files use deflate (numpy's savez_compressed) or none")
@@ -120,9 +123,9 @@ def _check_declared_size(archive, key: str, path, error: type[Exception]) -> Non
             read = np.lib.format.read_array_header_1_0 if major == 1 else np.lib.format.read_array_header_2_0
             shape, _, dtype = read(f)
     except (KeyError, ValueError, zipfile.BadZipFile, zlib.error, EOFError, OSError):
-        return  # not a plain .npy member: the read below says what is wrong
+        return None  # not a plain .npy member: the read below says what is wrong
     if dtype.hasobject:
-        return  # refused as pickled below
+        return None  # refused as pickled below
     nbytes = int(np.prod(shape, dtype=np.float64)) * dtype.itemsize
     held = info.file_size if info.compress_type == zipfile.ZIP_STORED else info.compress_size * _DEFLATE_MAX_RATIO
     if nbytes > held + 4096:
@@ -132,6 +135,7 @@ def _check_declared_size(archive, key: str, path, error: type[Exception]) -> Non
     if nbytes > limit:
         raise error(f"{path}: key {key!r} is an array of shape {tuple(shape)} ({_size(nbytes)}), above the limit of "
                     f"{_size(limit)} (set TREEGEN_MAX_ARRAY_BYTES to allow more)")
+    return tuple(shape)
 
 
 def read_arrays_of(archive, keys, path, error: type[Exception]) -> dict[str, np.ndarray]:
@@ -180,6 +184,13 @@ def load(path, device=None, dtype: torch.dtype = torch.float32) -> TreeBatch:
         for key in ("format", "version", *_KEYS):
             if key not in keys:
                 raise TreeFileError(f"{path}: missing key {key!r} (has {sorted(keys)})")
+        shape = _check_declared_size(archive, "points", path, TreeFileError)
+        if shape is not None and len(shape) == 5:  # (B, N, H, W, 3): the layout's bounds, before it is read
+            try:
+                check_limit("TREEGEN_MAX_SLOTS", shape[1], f"{path}: {shape[1]} branch slots per tree")
+                check_grid_limit(shape[2:4], f"{path}: grid")
+            except ValueError as exc:
+                raise TreeFileError(str(exc)) from None
         data = read_arrays(archive, path, TreeFileError)
     version = data["version"]
     if version.dtype.kind not in "iu" or version.shape != ():

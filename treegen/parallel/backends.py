@@ -35,6 +35,7 @@ from __future__ import annotations
 import contextlib
 import itertools
 import logging
+import math
 import os
 import pickle
 from typing import Any, Callable, Iterable, Iterator
@@ -419,8 +420,7 @@ class ProcessBackend(Backend):
 def check_backend_options(name: str, **options) -> None:
     """Check the options of the backend ``name`` (``workers`` included) without starting it.
 
-    Raises ``ValueError`` (or ``TypeError`` for an address that is not a
-    string) naming the option; the backends' constructors check the same way.
+    Raises ``ValueError`` naming the option; the backends' constructors check the same way.
     """
     if "workers" in options:
         check_int("workers", options["workers"], 1, allow_none=True)
@@ -430,13 +430,35 @@ def check_backend_options(name: str, **options) -> None:
     if name == "dask":
         address = options.get("address")
         if address is not None and not isinstance(address, str):
-            raise TypeError(f"address must be a scheduler address string like 'tcp://host:8786', got {address!r}")
+            raise ValueError(f"address must be a scheduler address string like 'tcp://host:8786', got {address!r}")
         dashboard = options.get("dashboard")
         if dashboard is not None and not isinstance(dashboard, str):
             raise ValueError(f"dashboard must be an address string like ':8787' or None, got {dashboard!r}")
+        timeout = options.get("connect_timeout", 30.0)
+        if isinstance(timeout, bool) or not isinstance(timeout, (int, float)) or not 0 < timeout < math.inf:
+            raise ValueError(f"connect_timeout must be a finite number of seconds > 0, got {timeout!r}")
         limit = options.get("memory_limit")
         if limit is not None and (isinstance(limit, bool) or not isinstance(limit, (str, int))):
             raise ValueError(f"memory_limit must be a size like '4GiB', a number of bytes or None, got {limit!r}")
+
+
+def _connect(Client, address: str, timeout: float):
+    """A ``distributed.Client`` of the scheduler at ``address`` that has a worker, or an OSError naming it."""
+    try:
+        client = Client(address, timeout=timeout)
+    except ValueError as exc:  # dask's own parse of the address
+        raise ValueError(f"address {address!r} is not a scheduler address like 'tcp://host:8786' ({exc})") from None
+    except (OSError, TimeoutError) as exc:
+        raise OSError(f"address {address!r}: no dask scheduler answered within {timeout:g} s ({exc}); start one "
+                      "('dask scheduler', then 'dask worker ADDRESS'), or leave the address out for a local "
+                      "cluster") from None
+    try:
+        client.wait_for_workers(1, timeout=timeout)
+    except (OSError, TimeoutError) as exc:
+        client.close()
+        raise OSError(f"address {address!r}: the scheduler has no worker after {timeout:g} s ({type(exc).__name__}); "
+                      "start one with 'dask worker ADDRESS'") from None
+    return client
 
 
 class DaskBackend(Backend):
@@ -461,12 +483,19 @@ class DaskBackend(Backend):
             e.g. ``"4GiB"``; default: dask's, the machine's memory / workers).
         dashboard: serve dask's dashboard (``":8787"``) from the local
             cluster; off by default (no port to collide with).
+        connect_timeout: seconds to wait for the scheduler at ``address``
+            to answer, and then for its first worker (default 30).
+
+    Raises:
+        OSError: naming ``address`` when no scheduler answers there, or it
+            has no worker to run the tasks.
     """
 
     name = "dask"
 
     def __init__(self, workers: int | None = None, address: str | None = None, retries: int = 2,
-                 memory_limit: str | int | None = None, dashboard: str | None = None):
+                 memory_limit: str | int | None = None, dashboard: str | None = None,
+                 connect_timeout: float = 30.0):
         try:
             from dask.distributed import Client, LocalCluster
         except ImportError as exc:
@@ -474,7 +503,7 @@ class DaskBackend(Backend):
                 "the dask backend needs dask and distributed: pip install 'treegen[scale]'"
             ) from exc
         check_backend_options("dask", workers=workers, address=address, retries=retries,
-                              memory_limit=memory_limit, dashboard=dashboard)
+                              memory_limit=memory_limit, dashboard=dashboard, connect_timeout=connect_timeout)
         self.retries = retries
         self.address = address
         self._cluster = None
@@ -498,7 +527,7 @@ class DaskBackend(Backend):
                 self._cluster.close()
                 raise
         else:
-            self._client = Client(address)
+            self._client = _connect(Client, address, connect_timeout)
         if address is None:
             size = len(self._cluster.workers)
         else:  # the window of a remote cluster follows its size
@@ -511,6 +540,8 @@ class DaskBackend(Backend):
         return self._client
 
     def _submit_chunks(self, fn, chunks, window):
+        from concurrent.futures import CancelledError
+
         from dask.distributed import KilledWorker, as_completed
 
         submit = self._client.submit
@@ -518,7 +549,6 @@ class DaskBackend(Backend):
         # fn (and what a partial binds, e.g. the current mean tree) goes to each worker once, not with every
         # task; made by a task, not scattered, so that the scheduler makes it again if its workers die
         fn_future = self._client.submit(_identity, fn, pure=False, retries=self.retries)
-        self._client.replicate([fn_future])
 
         def more(n):
             for start, chunk in itertools.islice(chunks, n):
@@ -526,8 +556,9 @@ class DaskBackend(Backend):
                 pending[future.key] = (future, start, len(chunk))
                 yield future
 
-        queue = as_completed(list(more(window)))
         try:
+            self._client.replicate([fn_future])
+            queue = as_completed(list(more(window)))
             for future in queue:
                 _, start, size = pending.pop(future.key)
                 try:
@@ -543,6 +574,10 @@ class DaskBackend(Backend):
                 for new in more(1):
                     queue.add(new)
                 yield start, result
+        except CancelledError as exc:  # dask cancels every future when the scheduler goes away
+            where = f"at {self.address!r}" if self.address else "of the local cluster"
+            raise OSError(f"lost the dask scheduler {where} ({' '.join(str(exc).split())[:200]}); run again when "
+                          "it is back (a checkpointed run resumes from its last completed step)") from exc
         finally:  # an error, or the consumer stopped early
             if pending:
                 self._client.cancel([entry[0] for entry in pending.values()])
