@@ -258,7 +258,7 @@ def test_a_bug_is_one_line_with_exit_1_and_its_traceback_only_with_debug(tmp_pat
     assert capsys.readouterr().err == f"treegen info: error: {tmp_path / 'missing.npz'}: no such tree file\n"
 
 
-def test_export_refuses_a_tree_with_no_surface(tmp_path, capsys):
+def test_export_and_render_refuse_a_tree_with_no_surface(tmp_path, capsys):
     tree = treegen.example_tree(depth=2, grid=(6, 6))
     for name, points in [("point", torch.zeros_like(tree.points)),
                          ("line", torch.zeros_like(tree.points).index_fill(-1, torch.tensor([2]), 1.0)
@@ -268,6 +268,9 @@ def test_export_refuses_a_tree_with_no_surface(tmp_path, capsys):
         assert main(["export", str(path), "--out", str(out)]) == 2
         err = capsys.readouterr().err
         assert err.startswith("treegen export: error: tree 0 is degenerate: its surface area is 0") and not out.exists()
+        assert main(["render", str(path), "--out", str(tmp_path / f"{name}.png")]) == 2
+        assert "treegen render: error: tree 0 is degenerate" in capsys.readouterr().err
+        assert not (tmp_path / f"{name}.png").exists()
     fine = treegen.save(tmp_path / "fine.npz", tree)
     assert main(["export", str(fine), "--out", str(tmp_path / "fine.obj")]) == 0
 

@@ -91,7 +91,7 @@ def test_slot_counts_and_grids_beyond_the_limits_are_refused_from_the_header(tmp
 
     monkeypatch.setattr(treegen.io.trees, "read_arrays", read_nothing)
     monkeypatch.setenv("TREEGEN_MAX_SLOTS", str(N - 1))
-    with pytest.raises(TreeFileError, match=rf"t.npz: {N} branch slots per tree is above the limit of {N - 1} "
+    with pytest.raises(TreeFileError, match=rf"t.npz: a tree of {N} branch slots is above the limit of {N - 1} "
                                             r"branch slots per tree \(set TREEGEN_MAX_SLOTS to allow more\)"):
         treegen.load(path)
     monkeypatch.setenv("TREEGEN_MAX_SLOTS", str(N))

@@ -313,3 +313,18 @@ def test_skeleton_errors():
         Skeleton.from_arrays(np.zeros((2, 3)), [1.0, -1.0], [-1, 0])
     with pytest.raises(TypeError, match="skeleton must be a Skeleton, BranchPaths or SWC path"):
         skeleton_to_tree(42)
+
+
+def test_a_skeleton_of_more_branches_than_the_slot_limit_is_refused_by_file(tmp_path, monkeypatch):
+    # a comb: a trunk of 6 nodes with a 2-node side branch at each of 4 inner nodes
+    lines = ["1 3 0 0 0 1 -1"] + [f"{k} 3 0 0 {k - 1} 1 {k - 1}" for k in range(2, 7)]
+    lines += [f"{6 + 2 * j + 1} 3 1 0 {j + 1} 0.5 {j + 2}\n{6 + 2 * j + 2} 3 2 0 {j + 1} 0.5 {6 + 2 * j + 1}"
+              for j in range(4)]
+    path = tmp_path / "comb.swc"
+    path.write_text("\n".join(lines) + "\n")
+    N = skeleton_to_tree(path, grid=(6, 6)).num_slots
+    assert N >= 4
+    monkeypatch.setenv("TREEGEN_MAX_SLOTS", str(N - 1))
+    with pytest.raises(ValueError, match=rf"comb.swc: a tree of {N} branches is above the limit of {N - 1} branch "
+                                         r"slots per tree \(set TREEGEN_MAX_SLOTS to allow more\)"):
+        skeleton_to_tree(path, grid=(6, 6))

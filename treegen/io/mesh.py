@@ -178,6 +178,10 @@ def tree_to_mesh(trees: TreeBatch, index: int = 0, colors=None) -> trimesh.Trime
         each face ``(F,) int32``; ``mesh.metadata`` holds ``"tree_index"``,
         ``"grid"`` ``(H, W)`` and ``"branch_slots"`` (the real slots, in
         component order).
+
+    Raises:
+        ValueError: where the tree has no surface (no real branch, or every
+            point on one point or one line).
     """
     index = _check_index(trees, index)
     rgba = _resolve_colors(trees, index, colors)
@@ -203,6 +207,10 @@ def tree_to_mesh(trees: TreeBatch, index: int = 0, colors=None) -> trimesh.Trime
         process=False,  # keep the documented vertex layout; tubes must not be welded
     )
     mesh.metadata.update(tree_index=index, grid=[H, W], branch_slots=slots.tolist())
+    extent = float(np.ptp(vertices, axis=0).max()) if R else 0.0
+    if not mesh.area > 1e-12 * extent**2:  # every point on one point or one line: nothing to draw or write
+        what = "it has no real branch" if not R else f"its surface area is {float(mesh.area):.3g} (extent {extent:.3g})"
+        raise ValueError(f"tree {index} is degenerate: {what}; there is no surface to mesh")
     return mesh
 
 
@@ -244,9 +252,6 @@ def export_mesh(trees: TreeBatch, path, index: int = 0, colors=None, file_type: 
     if kind == "glb":
         mesh.apply_transform(Z_UP_TO_Y_UP)
     extent = float(np.ptp(mesh.vertices, axis=0).max()) if len(mesh.vertices) else 0.0
-    if not mesh.area > 1e-12 * extent**2:  # all points on one point or one line: a mesh of no surface
-        raise ValueError(f"tree {index} is degenerate: its surface area is {float(mesh.area):.3g} (extent "
-                         f"{extent:.3g}); there is no surface to write to {path}")
     kw = {}
     if kind in ("obj", "off") and extent > 0:
         # fixed decimals: enough for 8 significant digits of the tree's size, however small it is

@@ -43,6 +43,7 @@ from typing import NamedTuple
 import numpy as np
 import torch
 
+from .._checks import check_limit
 from ..structures import TreeBatch
 from .raycast import TriangleIndex, cast_rays, cast_rings
 from .swc import (
@@ -1092,6 +1093,7 @@ def parts_to_tree(
     H, W = _check_grid(grid)
     parts = load_parts(mesh_or_scene, min_faces=min_faces)
     P = len(parts)
+    check_limit("TREEGEN_MAX_SLOTS", P, f"a tree of {P} parts (one branch each)")
     K = max(H, 8)
     axes = np.empty((P, K, 3))
     radii = np.empty((P, K))

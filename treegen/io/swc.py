@@ -27,6 +27,7 @@ import numpy as np
 import torch
 
 from .._atomic import atomic_write
+from .._checks import check_limit
 from ..structures import TreeBatch
 
 __all__ = [
@@ -794,7 +795,9 @@ def as_paths(skel, hierarchy="longest", min_branch_nodes=2, soma=True, forest=DE
         skel = read_swc(skel, forest=forest)
     if not isinstance(skel, Skeleton):
         raise TypeError(f"skeleton must be a Skeleton, BranchPaths or SWC path, got {type(skel).__name__}")
-    return decompose(skel, hierarchy=hierarchy, min_branch_nodes=min_branch_nodes, soma=soma)
+    paths = decompose(skel, hierarchy=hierarchy, min_branch_nodes=min_branch_nodes, soma=soma)
+    check_limit("TREEGEN_MAX_SLOTS", len(paths), f"{skel.path or 'the skeleton'}: a tree of {len(paths)} branches")
+    return paths
 
 
 def _check_grid(grid) -> tuple[int, int]:

@@ -187,7 +187,7 @@ def load(path, device=None, dtype: torch.dtype = torch.float32) -> TreeBatch:
         shape = _check_declared_size(archive, "points", path, TreeFileError)
         if shape is not None and len(shape) == 5:  # (B, N, H, W, 3): the layout's bounds, before it is read
             try:
-                check_limit("TREEGEN_MAX_SLOTS", shape[1], f"{path}: {shape[1]} branch slots per tree")
+                check_limit("TREEGEN_MAX_SLOTS", shape[1], f"{path}: a tree of {shape[1]} branch slots")
                 check_grid_limit(shape[2:4], f"{path}: grid")
             except ValueError as exc:
                 raise TreeFileError(str(exc)) from None
