@@ -398,7 +398,7 @@ def _helpful_gammas(st: _Stage, coef: torch.Tensor, basis: ReparamBasis, w: Weig
     return coef * keep.to(coef.dtype)[:, None], s_gamma
 
 
-def _finish(st: _Stage, coef: torch.Tensor, basis: ReparamBasis, w: Weights) -> RegistrationResult:
+def _finish(st: _Stage, coef: torch.Tensor, basis: ReparamBasis, w: Weights, tangent: bool = True) -> RegistrationResult:
     """The registration result; never further apart than the shift-only registration (``reparam=False``).
 
     The reparameterisations are chosen on the warped SRNFs ``(q o gamma) sqrt(det)``,
@@ -406,23 +406,29 @@ def _finish(st: _Stage, coef: torch.Tensor, basis: ReparamBasis, w: Weights) -> 
     grids with strongly curved branches the two can disagree, and the
     rotation refined through the warped branches with them. Where the
     shift-only layout at the searched rotation is closer, it is returned.
+    Without ``tangent`` (a result about to be inverted), its tangent distance is left at NaN.
     """
-    result = _layout_result(st, st.O, *_helpful_gammas(st, coef, basis, w), basis, w)
+    result = _layout_result(st, st.O, *_helpful_gammas(st, coef, basis, w), basis, w, tangent=False)
     if bool(coef.any()) or not torch.equal(st.O_search, st.O):
         zero = torch.zeros_like(coef)
-        plain = _layout_result(st, st.O_search, zero, _carried_s(st.t2, st.matching.pairs, zero, basis), basis, w)
+        plain = _layout_result(st, st.O_search, zero, _carried_s(st.t2, st.matching.pairs, zero, basis), basis, w,
+                               tangent=False)
         if plain.distance < result.distance:
-            plain.seconds = time.perf_counter() - st.t0
-            return plain
+            result = plain
+    if tangent:
+        result.tangent_distance = layout_tangent_distance(result.layout, w.lambda_m, w.lambda_p, w.lambda_s)
+    result.seconds = time.perf_counter() - st.t0
     return result
 
 
 def _layout_result(st: _Stage, O: torch.Tensor, coef: torch.Tensor, s2: torch.Tensor, basis: ReparamBasis,
-                   w: Weights, moved: torch.Tensor | None = None) -> RegistrationResult:
+                   w: Weights, moved: torch.Tensor | None = None, tangent: bool = True) -> RegistrationResult:
     """The common layout and result of rotation ``O``, the stage's matching and ``coef``; ``s2`` the carried ``s``.
 
     ``moved``: the source's branches already rotated and resampled (default:
-    rotated by ``O``, matched ones resampled through ``coef``).
+    rotated by ``O``, matched ones resampled through ``coef``). Without
+    ``tangent``, the tangent distance (the layout's tangent fields, a cost of
+    its own) is left at NaN.
     """
     t1, t2, m = st.t1, st.t2, st.matching
     n1, n2 = len(t1), len(t2)
@@ -477,7 +483,7 @@ def _layout_result(st: _Stage, O: torch.Tensor, coef: torch.Tensor, s2: torch.Te
         basis=basis,
         distance_before=st.before,
         distance=float(energy.clamp(min=0).sqrt()),
-        tangent_distance=layout_tangent_distance(layout, w.lambda_m, w.lambda_p, w.lambda_s),
+        tangent_distance=layout_tangent_distance(layout, w.lambda_m, w.lambda_p, w.lambda_s) if tangent else math.nan,
         layout=layout,
         target_slot=target_slot,
         source_slot=source_slot,
@@ -599,7 +605,7 @@ def register_pairs(
     with torch_threads(None if n_pairs >= LARGE_BATCH else 1):
         coefs = _reparameterise(stages, basis, reparam, reparam_iterations, refine_rounds, rotation, w)
     with torch_threads(1):
-        results = [_finish(st, c, basis, w) for st, c in zip(stages, coefs)]
+        results = [_finish(st, c, basis, w, tangent=not swap) for st, c, swap in zip(stages, coefs, swapped)]
         results = [_inverse(st, r, basis, w) if swap else r for st, r, swap in zip(stages, results, swapped)]
     for i, r in enumerate(results):
         if not (math.isfinite(r.distance) and math.isfinite(r.distance_before)):
@@ -722,7 +728,7 @@ def unregistered_layout(target: TreeBatch, source: TreeBatch, scale: bool = Fals
     stage = _Stage(t1, t2, eye, Matching(pairs, zeros, zeros.to(t1.q.dtype)), "in-order", 0.0, time.perf_counter(), eye)
     basis = ReparamBasis()
     coef = t1.q.new_zeros(len(pairs), basis.num_coefficients)
-    return _finish(stage, coef, basis, Weights()).layout
+    return _finish(stage, coef, basis, Weights(), tangent=False).layout
 
 
 def register(target: TreeBatch, source: TreeBatch, **options) -> RegistrationResult:

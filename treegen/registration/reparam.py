@@ -134,12 +134,42 @@ def _fields(coef: torch.Tensor, basis: ReparamBasis, tables: dict, values: bool 
 
 def _gamma_points(a: torch.Tensor, b: torch.Tensor, turns: torch.Tensor, basis: ReparamBasis, u: torch.Tensor,
                   v: torch.Tensor):
-    """``gamma(u, v)`` (``u`` unclamped, ``v`` unwrapped) and its Jacobian ``(j11, j12, j21, j22)``, one ``gamma`` per point."""
-    t = basis_at(basis, u, v)
-    gu = u + (a * t["du"]).sum(1)
-    gv = v + 2.0 * math.pi * (turns + (b * t["dv"]).sum(1))
-    jac = (1.0 + (a * t["du_u"]).sum(1), (a * t["du_v"]).sum(1), (b * t["dv_u"]).sum(1), 1.0 + (b * t["dv_v"]).sum(1))
-    return gu, gv, jac
+    """``gamma(u, v)`` (``u`` unclamped, ``v`` unwrapped) and its Jacobian ``(j11, j12, j21, j22)``, one ``gamma`` per point.
+
+    ``a (C_du, P)`` and ``b (C_dv, P)``: the coefficients of each point's
+    ``gamma``, one column per point (each coefficient's row read contiguously).
+    The basis is a product of ``u``- and ``v``-functions, so each ``u``-mode's
+    ring sum is formed first (no per-point table of the whole basis), in a
+    fixed order of elementwise operations: a point's result does not depend
+    on the other points.
+    """
+    M, K, n_v = basis.u_modes, basis.v_harmonics, basis.n_v
+    fv, dfv = [torch.ones_like(v)], [torch.zeros_like(v)]
+    for k in range(1, K + 1):
+        c, s = torch.cos(k * v), torch.sin(k * v)
+        fv += [c, s]
+        dfv += [-k * s, k * c]
+
+    def ring(x, mode, f):  # sum_j x[mode, j] f_j
+        out = x[mode * n_v] * f[0]
+        for j in range(1, n_v):
+            out = out + x[mode * n_v + j] * f[j]
+        return out
+
+    gu, j11, j12 = u, torch.ones_like(u), torch.zeros_like(u)
+    for m in range(1, M + 1):  # du = sum_m sin(pi m u) (ring sum of a's mode m)
+        ring_a = ring(a, m - 1, fv)
+        gu = gu + torch.sin(math.pi * m * u) * ring_a
+        j11 = j11 + (math.pi * m) * torch.cos(math.pi * m * u) * ring_a
+        j12 = j12 + torch.sin(math.pi * m * u) * ring(a, m - 1, dfv)
+    dv, dv_u, dv_v = torch.zeros_like(u), torch.zeros_like(u), torch.zeros_like(u)
+    for m in range(M + 1):  # dv = sum_m cos(pi m u) (ring sum of b's mode m), in turns
+        ring_b = ring(b, m, fv)
+        dv = dv + torch.cos(math.pi * m * u) * ring_b
+        dv_u = dv_u - (math.pi * m) * torch.sin(math.pi * m * u) * ring_b
+        dv_v = dv_v + torch.cos(math.pi * m * u) * ring(b, m, dfv)
+    two_pi = 2.0 * math.pi
+    return gu, v + two_pi * (turns + dv), (j11, j12, two_pi * dv_u, 1.0 + two_pi * dv_v)
 
 
 def invert_gamma(coef: torch.Tensor, shift: torch.Tensor, basis: ReparamBasis, W: int, u: torch.Tensor, v: torch.Tensor, steps: int = 40):
@@ -150,7 +180,7 @@ def invert_gamma(coef: torch.Tensor, shift: torch.Tensor, basis: ReparamBasis, W
     can cycle on strong warps near the fold limit), and grows back after.
     ``u`` clamped to ``[0, 1]``, ``v`` in ``[0, 2 pi)``.
     """
-    a, b = _split(coef, basis)
+    a, b = (x.T.contiguous() for x in _split(coef, basis))
     turns = shift.to(u.dtype) / W
 
     def residual(x_u, x_v):
@@ -161,11 +191,24 @@ def invert_gamma(coef: torch.Tensor, shift: torch.Tensor, basis: ReparamBasis, W
     y_v = v - 2.0 * math.pi * turns
     gu, gv, _ = _gamma_points(a, b, turns, basis, u, y_v)
     x_u, x_v = (2.0 * u - gu).clamp(0.0, 1.0), 2.0 * y_v - gv + 2.0 * math.pi * turns
-    ru, rv, (j11, j12, j21, j22) = residual(x_u, x_v)
+    ru, rv, jac = residual(x_u, x_v)
     norm = ru.square() + rv.square()
     alpha = torch.ones_like(u)
     floor = (8.0 * torch.finfo(u.dtype).eps) ** 2
+    out_u, out_v = x_u.clone(), x_v.clone()
+    live = torch.arange(u.shape[0], device=u.device)  # the points still iterating: each stops on its own
     for _ in range(steps):
+        # done where converged to rounding, or where the step has shrunk to nothing (at the rounding floor)
+        going = (norm >= floor) & (alpha >= 1e-4)
+        if not bool(going.all()):
+            out_u[live], out_v[live] = x_u, x_v
+            live = live[going]
+            if not live.numel():
+                break
+            x_u, x_v, ru, rv, norm, alpha = (x[going] for x in (x_u, x_v, ru, rv, norm, alpha))
+            jac = tuple(x[going] for x in jac)
+            a, b, turns, u, v = a[:, going], b[:, going], turns[going], u[going], v[going]
+        j11, j12, j21, j22 = jac
         det = j11 * j22 - j12 * j21
         t_u = (x_u - alpha * (j22 * ru - j12 * rv) / det).clamp(0.0, 1.0)
         t_v = x_v - alpha * (-j21 * ru + j11 * rv) / det
@@ -174,17 +217,16 @@ def invert_gamma(coef: torch.Tensor, shift: torch.Tensor, basis: ReparamBasis, W
         better = t_norm < norm
         x_u, x_v = torch.where(better, t_u, x_u), torch.where(better, t_v, x_v)
         ru, rv, norm = torch.where(better, tu_r, ru), torch.where(better, tv_r, rv), torch.where(better, t_norm, norm)
-        j11, j12, j21, j22 = (torch.where(better, new, old) for new, old in zip(t_jac, (j11, j12, j21, j22)))
+        jac = tuple(torch.where(better, new, old) for new, old in zip(t_jac, jac))
         alpha = torch.where(better, (2.0 * alpha).clamp(max=1.0), 0.5 * alpha)
-        # done where converged to rounding, or where the step has shrunk to nothing (at the rounding floor)
-        if bool(((norm < floor) | (alpha < 1e-4)).all()):
-            break
-    return x_u, torch.remainder(x_v, 2.0 * math.pi)
+    else:
+        out_u[live], out_v[live] = x_u, x_v
+    return out_u, torch.remainder(out_v, 2.0 * math.pi)
 
 
 def apply_gamma(coef: torch.Tensor, shift: torch.Tensor, basis: ReparamBasis, W: int, u: torch.Tensor, v: torch.Tensor):
     """``gamma(u, v)``, one ``gamma`` per point: ``coef (P, C)``, ``shift, u, v (P,)``; ``u`` clamped, ``v`` in ``[0, 2 pi)``."""
-    a, b = _split(coef, basis)
+    a, b = (x.T.contiguous() for x in _split(coef, basis))
     gu, gv, _ = _gamma_points(a, b, shift.to(u.dtype) / W, basis, u, v)
     return gu.clamp(0.0, 1.0), torch.remainder(gv, 2.0 * math.pi)
 
@@ -262,50 +304,53 @@ V_UPSAMPLING = 4  # columns of the fine ring per grid column (trigonometric inte
 _PAD = 2  # wrapped columns each side of the fine ring
 
 
-def _upsample_rings(field: torch.Tensor, factor: int = V_UPSAMPLING) -> torch.Tensor:
-    """``field (P, R, W, C)`` -> ``(P, R, factor W, C)``: each ring's trigonometric interpolant, sampled finer.
+def _fine_spectrum(rings: torch.Tensor, factor: int = V_UPSAMPLING) -> torch.Tensor:
+    """The spectra of ``rings (..., W)``, zero-padded for ``factor W`` samples (``irfft`` then samples them finer).
 
-    Fine column ``factor j`` is grid column ``j``. Exact for rings of fewer
+    Fine sample ``factor j`` is ring point ``j``. Exact for rings of fewer
     than ``W / 2`` harmonics (the Nyquist term split evenly between ``+-W/2``),
     so a shift by a fraction of a column loses nothing that the grid held.
     """
-    W = field.shape[2]
-    spectrum = torch.fft.rfft(field, dim=2)
-    fine = spectrum.new_zeros(*spectrum.shape[:2], factor * W // 2 + 1, spectrum.shape[3])
-    fine[:, :, : W // 2 + 1] = spectrum
+    W = rings.shape[-1]
+    spectrum = torch.fft.rfft(rings, dim=-1)
+    fine = spectrum.new_zeros(*spectrum.shape[:-1], factor * W // 2 + 1)
+    torch.mul(spectrum, factor, out=fine[..., : W // 2 + 1])
     if W % 2 == 0:
-        fine[:, :, W // 2] = 0.5 * spectrum[:, :, W // 2]
-    return torch.fft.irfft(fine, n=factor * W, dim=2) * factor
-
-
-def _ring_derivative(fine: torch.Tensor) -> torch.Tensor:
-    """``d/dv`` (per radian) of upsampled rings ``(P, R, Wf, C)``, exact for their band-limited interpolant."""
-    Wf = fine.shape[2]
-    spectrum = torch.fft.rfft(fine, dim=2)
-    k = torch.arange(spectrum.shape[2], device=fine.device, dtype=fine.dtype)
-    return torch.fft.irfft(spectrum * (1j * k)[None, None, :, None], n=Wf, dim=2)
-
-
-def _row_derivative(field: torch.Tensor, H: int) -> torch.Tensor:
-    """``d/du`` of ``field (P, R, W, C)`` along its rows (spacing ``1 / (H - 1)``), central differences."""
-    if field.shape[1] < 2:
-        return torch.zeros_like(field)
-    return torch.gradient(field, dim=1)[0] * (H - 1)
+        fine[..., W // 2] *= 0.5
+    return fine
 
 
 def prepare_field(field: torch.Tensor, on_cells: bool, derivatives: bool = False) -> torch.Tensor:
     """``field (P, R, W, C)`` made ready for :func:`sample_prepared`: ``(P, C', R, V_UPSAMPLING W + 2 _PAD)``.
 
-    With ``derivatives``, ``C' = 3 C``: the values, ``d/du`` and ``d/dv`` (per radian).
+    With ``derivatives``, ``C' = 3 C``: the values, ``d/du`` (central
+    differences along the rows, spacing ``1 / (H - 1)``, one-sided at the
+    ends) and ``d/dv`` (per radian, exact for the interpolant). The fine
+    rings wrap by ``_PAD`` columns each side.
     """
-    H = field.shape[1] + 1 if on_cells else field.shape[1]
+    P, R, W, C = field.shape
+    H = R + 1 if on_cells else R
+    Wf = V_UPSAMPLING * W
+    out = field.new_empty(P, 3 * C if derivatives else C, R, Wf + 2 * _PAD)
+    body = out[..., _PAD : _PAD + Wf]
     # on one thread: the transforms' rounding would depend on how threads split them
     with torch_threads(1):
-        fine = _upsample_rings(field)
+        fine = _fine_spectrum(field.permute(0, 3, 1, 2).contiguous())  # (P, C, R, F): rings along the last axis
+        body[:, :C] = torch.fft.irfft(fine, n=Wf, dim=-1)
         if derivatives:
-            fine = torch.cat([fine, _upsample_rings(_row_derivative(field, H)), _ring_derivative(fine)], dim=-1)
-    x = fine.permute(0, 3, 1, 2)
-    return torch.cat([x[..., -_PAD:], x, x[..., :_PAD]], dim=-1)
+            k = torch.arange(fine.shape[-1], device=field.device, dtype=field.dtype)
+            body[:, 2 * C :] = torch.fft.irfft(fine * (1j * k), n=Wf, dim=-1)
+    if derivatives:  # d/du commutes with the ring interpolation: taken on the fine rings
+        values, du = body[:, :C], body[:, C : 2 * C]
+        if R > 1:
+            torch.sub(values[:, :, 2:], values[:, :, :-2], out=du[:, :, 1:-1]).mul_(0.5 * (H - 1))
+            torch.sub(values[:, :, 1], values[:, :, 0], out=du[:, :, 0]).mul_(H - 1)
+            torch.sub(values[:, :, -1], values[:, :, -2], out=du[:, :, -1]).mul_(H - 1)
+        else:
+            du.zero_()
+    out[..., :_PAD] = out[..., Wf : Wf + _PAD]
+    out[..., Wf + _PAD :] = out[..., _PAD : 2 * _PAD]
+    return out
 
 
 def sample_prepared(prepared: torch.Tensor, gu: torch.Tensor, gv: torch.Tensor, on_cells: bool, H: int, W: int) -> torch.Tensor:
