@@ -465,11 +465,12 @@ def _layout_result(st: _Stage, O: torch.Tensor, coef: torch.Tensor, s2: torch.Te
     pts_src = torch.where(has2[:, None, None, None], moved[src], 0.0)
     pts_src = place_branches(pts_src, parent_t, s_src, has2)
     pts_tgt = torch.cat([t1.points, t1.points.new_zeros(len(extra), H, W, 3)])
-    layout = TreeBatch(
+    layout = TreeBatch(  # built from two valid trees (a distance that overflows is refused by register_pairs)
         torch.stack([pts_tgt, pts_src]),
         parent_t.expand(2, N).contiguous(),
         torch.stack([s_tgt, s_src]),
         torch.stack([has1, has2]),
+        validate=False,
     )
     energy, terms = layout_energy(layout, w)
     target_slot = np.concatenate([t1.slots, np.full(len(extra), -1)])

@@ -287,17 +287,15 @@ def gamma_at(coef: torch.Tensor, shift: torch.Tensor, basis: ReparamBasis, kind:
     return gu.reshape(shape), gv.reshape(shape), det.reshape(shape)
 
 
-def _node_det_min(coef: torch.Tensor, basis: ReparamBasis, H: int, W: int) -> torch.Tensor:
-    _, _, tables = _grid_tables(basis, "node", H, W, coef.dtype, coef.device)
+def _det_min(coef: torch.Tensor, basis: ReparamBasis, kind: str, H: int, W: int) -> torch.Tensor:
+    _, _, tables = _grid_tables(basis, kind, H, W, coef.dtype, coef.device)
     du_u, du_v, dv_u, dv_v = _fields(coef, basis, tables, values=False)
     return ((1.0 + du_u) * (1.0 + dv_v) - du_v * dv_u).amin(1)
 
 
 def jacobian_det(coef: torch.Tensor, basis: ReparamBasis, H: int, W: int) -> torch.Tensor:
     """Smallest ``det D gamma`` over the cells and nodes of an ``H x W`` grid: ``(P,)``."""
-    zero = torch.zeros(coef.shape[0], dtype=coef.dtype, device=coef.device)
-    cells = gamma_at(coef, zero, basis, "cell", H, W)[2].flatten(1).amin(1)
-    return torch.minimum(cells, _node_det_min(coef, basis, H, W))
+    return torch.minimum(_det_min(coef, basis, "cell", H, W), _det_min(coef, basis, "node", H, W))
 
 
 V_UPSAMPLING = 4  # columns of the fine ring per grid column (trigonometric interpolation)
@@ -391,15 +389,29 @@ def _roll(field: torch.Tensor, shift: torch.Tensor) -> torch.Tensor:
 def warp_srnf(q: torch.Tensor, coef: torch.Tensor, shift: torch.Tensor, basis: ReparamBasis) -> torch.Tensor:
     """``(q o gamma) * sqrt(det D gamma)`` on the cells: ``q (P, H-1, W, 3)`` -> ``(P, H-1, W, 3)``."""
     H, W = q.shape[1] + 1, q.shape[2]
-    gu, gv, det = gamma_at(coef, torch.zeros_like(shift), basis, "cell", H, W)
-    return _sample(_roll(q, shift), gu, gv, on_cells=True) * det.clamp(min=0).sqrt()[..., None]
+    out = _roll(q, shift)
+    moving = _moving(coef)
+    if moving is not None:  # the identity leaves the grid values as they are
+        gu, gv, det = gamma_at(coef[moving], torch.zeros_like(shift[moving]), basis, "cell", H, W)
+        out[moving] = _sample(out[moving], gu, gv, on_cells=True) * det.clamp(min=0).sqrt()[..., None]
+    return out
 
 
 def sample_surface(points: torch.Tensor, coef: torch.Tensor, shift: torch.Tensor, basis: ReparamBasis) -> torch.Tensor:
     """Surfaces ``F o gamma`` on the nodes: ``points (P, H, W, 3)`` -> ``(P, H, W, 3)``."""
     H, W = points.shape[1], points.shape[2]
-    gu, gv, _ = gamma_at(coef, torch.zeros_like(shift), basis, "node", H, W)
-    return _sample(_roll(points, shift), gu, gv, on_cells=False)
+    out = _roll(points, shift)
+    moving = _moving(coef)
+    if moving is not None:
+        gu, gv, _ = gamma_at(coef[moving], torch.zeros_like(shift[moving]), basis, "node", H, W)
+        out[moving] = _sample(out[moving], gu, gv, on_cells=False)
+    return out
+
+
+def _moving(coef: torch.Tensor) -> torch.Tensor | None:
+    """Indices of the pairs whose ``gamma`` is not the identity (``None`` when there are none)."""
+    moving = torch.nonzero(coef.detach().ne(0).any(1)).flatten()
+    return moving if moving.numel() else None
 
 
 ROTATION_DIMS = {None: 0, "upright": 1, "so3": 3}
@@ -651,13 +663,16 @@ def optimize_registration(
         else:
             trial_rot = rot
         step_c = step_c.to(dtype)
+        folding = torch.arange(P, device=device)  # the pairs whose step is still checked
         for _ in range(8):  # halve the steps that fold a grid
-            folds = jacobian_det(coef + step_c, basis, H, W) <= det_min
-            if not bool(folds.any()):
+            folds = jacobian_det(coef[folding] + step_c[folding], basis, H, W) <= det_min
+            folding = folding[folds]
+            if not folding.numel():
                 break
-            step_c = torch.where(folds[:, None], 0.5 * step_c, step_c)
+            step_c[folding] *= 0.5
         else:
-            step_c = torch.where((jacobian_det(coef + step_c, basis, H, W) <= det_min)[:, None], 0.0, step_c)
+            folds = jacobian_det(coef[folding] + step_c[folding], basis, H, W) <= det_min
+            step_c[folding[folds]] = 0.0
         trial = coef + step_c
         e_trial, n_trial, r_trial = evaluate(trial, trial_rot)
         E_trial = per_group(e_trial)
