@@ -3,6 +3,7 @@ import signal
 import subprocess
 import sys
 import time
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -81,6 +82,30 @@ def test_register_and_geodesic_commands(tmp_path, capsys):
     other = treegen.save(tmp_path / "o.npz", treegen.example_tree(depth=2, children=2, grid=(9, 8)))
     assert main(["geodesic", str(path), str(other), "--out", str(tmp_path / "geo2"), "--no-render"]) == 2
     assert "A (" in (err := capsys.readouterr().err) and "must share a grid (H, W), got (8, 8) and (9, 8)" in err
+
+
+def test_register_geodesic_and_distances_search_upright_turns_for_plants_by_default(tmp_path, capsys):
+    from treegen.data.species import generate_tree
+    from treegen.io.swc import skeleton_to_tree
+
+    shrubs = treegen.save(tmp_path / "shrubs.npz", treegen.TreeBatch.cat(
+        [generate_tree("shrub", i, grid=(6, 6), max_branches=4) for i in range(2)]))
+    neuron = treegen.save(tmp_path / "neuron.npz",
+                          skeleton_to_tree(Path(__file__).parent / "data" / "neuron_1734350788.swc", grid=(6, 6)))
+    for target, source, mode in [(shrubs, shrubs, "upright"), (shrubs, neuron, "so3")]:
+        assert main(["register", str(target), str(source), "--source-index", "-1", "--no-reparam", "--json"]) == 0
+        assert json.loads(capsys.readouterr().out)["rotation_mode"] == mode
+    assert main(["register", str(shrubs), str(shrubs), "--source-index", "1", "--no-reparam", "--rotation", "so3",
+                 "--json"]) == 0
+    assert json.loads(capsys.readouterr().out)["rotation_mode"] == "so3"  # what is asked for
+    assert main(["geodesic", str(shrubs), str(shrubs), "--b-index", "1", "--steps", "2", "--out",
+                 str(tmp_path / "geo"), "--no-render", "--json"]) == 0
+    assert json.loads(capsys.readouterr().out)["rotation_mode"] == "upright"
+    folder = tmp_path / "folder"
+    folder.mkdir()
+    (tmp_path / "shrubs.npz").rename(folder / "shrubs.npz")
+    assert main(["distances", str(folder), "--out", str(tmp_path / "D.npy"), "--no-reparam", "--json"]) == 0
+    assert json.loads(capsys.readouterr().out)["rotation_mode"] == "upright"
 
 
 @pytest.mark.parametrize(

@@ -1,4 +1,5 @@
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -368,3 +369,21 @@ def test_degenerate_trees_and_overflowing_weights_are_refused_by_name():
         treegen.register(b, flat)
     with pytest.raises(ValueError, match=r"t1 is degenerate"):  # (geodesic names its first tree t1)
         treegen.geodesic(flat, b, steps=3)
+
+
+def test_plants_stand_upright_and_neurons_turned_or_sunk_trees_do_not():
+    from treegen.data.species import generate_tree, list_species
+    from treegen.io.swc import skeleton_to_tree
+    from treegen.registration.rotation import stands_upright, suited_rotation
+
+    plants = [generate_tree(sp, seed, grid=(8, 8), max_branches=30) for sp in list_species() for seed in range(3)]
+    assert all(bool(stands_upright(t).all()) for t in plants)
+    shrub = plants[6]
+    turn = torch.tensor([[1.0, 0.0, 0.0], [0.0, math.cos(0.8), -math.sin(0.8)], [0.0, math.sin(0.8), math.cos(0.8)]])
+    sunk = shrub.points.clone()
+    sunk[0, 1] -= torch.tensor([0.0, 0.0, 1.0]) * float(shrub.extent()[1][0, 2] - shrub.extent()[0][0, 2])
+    both = treegen.TreeBatch.cat([shrub.with_points(shrub.points @ turn.T), shrub.with_points(sunk), shrub])
+    assert stands_upright(both).tolist() == [False, False, True]  # leaning 46 degrees; a branch below the ground
+    neuron = skeleton_to_tree(Path(__file__).parent / "data" / "neuron_1734350788.swc", grid=(8, 8))
+    assert not bool(stands_upright(neuron)[0])
+    assert suited_rotation(plants[0], plants[1]) == "upright" and suited_rotation(plants[0], neuron) == "so3"

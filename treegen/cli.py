@@ -96,6 +96,22 @@ def check_grid(grid, option: str = "--grid") -> tuple[int, int]:
     return check_grid_limit(grid, option)
 
 
+def add_rotation_argument(parser) -> None:
+    """``--rotation``, ``auto`` by default (see :func:`chosen_rotation`)."""
+    parser.add_argument("--rotation", choices=["auto", "so3", "upright", "none"], default="auto",
+                        help="rotation searched: auto (default) is upright (about z) where every tree stands as a "
+                             "plant does (its root within 30 degrees of +z, nothing below its base), else so3")
+
+
+def chosen_rotation(args, trees) -> str:
+    """``args.rotation``, with ``auto`` resolved over ``trees`` (an iterable of ``TreeBatch``)."""
+    if args.rotation != "auto":
+        return args.rotation
+    from .registration.rotation import suited_rotation
+
+    return suited_rotation(*trees)
+
+
 def positive(text: str) -> float:
     """argparse type of bounds: a number > 0 (``inf`` allowed)."""
     try:

@@ -8,7 +8,7 @@ from pathlib import Path
 def cmd_distances(args) -> int:
     import numpy as np
 
-    from ..cli import emit
+    from ..cli import chosen_rotation, emit
     from ..datasets import TreeFolderDataset
     from ..parallel import distance_matrix
 
@@ -16,12 +16,13 @@ def cmd_distances(args) -> int:
         raise ValueError(f"--workers goes with --backend processes or dask, got --workers {args.workers} "
                          "with --backend inprocess")
     trees = TreeFolderDataset(args.folder, pattern=args.pattern)
+    rotation = chosen_rotation(args, (trees[i] for i in range(len(trees))))  # auto: one pass over the trees
     backend = {"name": args.backend, "workers": args.workers}
     try:
         D = distance_matrix(
             trees, args.out, block=args.block, backend=backend, resume=not args.restart, progress=not args.json,
             lambda_m=args.lambda_m, lambda_p=args.lambda_p, lambda_s=args.lambda_s,
-            rotation=args.rotation, reparam=not args.no_reparam,
+            rotation=rotation, reparam=not args.no_reparam,
         )
     except ValueError as exc:  # the library's advice, in this command's words
         raise ValueError(str(exc).replace("pass resume=False to overwrite it", "pass --restart to start again")) from None
@@ -29,19 +30,19 @@ def cmd_distances(args) -> int:
     off = np.asarray(D)[~np.eye(n, dtype=bool)]  # empty for one tree
     low, mid, high = (float(off.min()), float(np.median(off)), float(off.max())) if off.size else (0.0, 0.0, 0.0)
     payload = {"out": str(args.out), "trees": n, "files": [str(p) for p in trees.files], "min": low, "median": mid,
-               "max": high}
+               "max": high, "rotation_mode": rotation}
     lines = [
         f"wrote the {n} x {n} distance matrix of {len(trees.files)} file(s) in {args.folder} to {args.out} "
         f"(rows in file-name order, then tree order; numpy.load reads it)",
         f"distances between different trees: min {payload['min']:.4g}, median {payload['median']:.4g}, "
-        f"max {payload['max']:.4g}",
+        f"max {payload['max']:.4g} (rotation {rotation})",
     ]
     emit(args, payload, lines)
     return 0
 
 
 def add_commands(sub) -> None:
-    from ..cli import _file_with_suffix, count, nonnegative
+    from ..cli import _file_with_suffix, add_rotation_argument, count, nonnegative
 
     p = sub.add_parser(
         "distances",
@@ -60,8 +61,7 @@ def add_commands(sub) -> None:
     p.add_argument("--lambda-m", type=nonnegative, default=1.0, help="weight of the branch shape term (default 1)")
     p.add_argument("--lambda-p", type=nonnegative, default=1.0, help="weight of the bifurcation term (default 1)")
     p.add_argument("--lambda-s", type=nonnegative, default=1.0, help="weight of the subtree term (default 1)")
-    p.add_argument("--rotation", choices=["so3", "upright", "none"], default="so3",
-                   help="rotations searched: any (so3, default), about the vertical only (upright: plants), none")
+    add_rotation_argument(p)
     p.add_argument("--no-reparam", action="store_true", help="shifts only, no local reparameterisation")
     p.add_argument("--json", action="store_true", help="print the result as JSON")
     p.set_defaults(func=cmd_distances)

@@ -13,7 +13,7 @@ def cmd_geodesic(args) -> int:
     import torch
 
     from .._checks import check_limit
-    from ..cli import _tree_index, emit
+    from ..cli import _tree_index, chosen_rotation, emit
     from ..geodesic import geodesic
     from ..io.trees import load, save
 
@@ -29,7 +29,8 @@ def cmd_geodesic(args) -> int:
     if a.grid_size != b.grid_size:
         raise ValueError(f"A ({args.a}) and B ({args.b}) must share a grid (H, W), got {a.grid_size} and {b.grid_size}")
     t0 = time.perf_counter()
-    path = geodesic(a, b, steps=args.steps, rotation=args.rotation,
+    rotation = chosen_rotation(args, (a, b))
+    path = geodesic(a, b, steps=args.steps, rotation=rotation,
                     lambda_m=args.lambda_m, lambda_p=args.lambda_p, lambda_s=args.lambda_s)
     seconds = time.perf_counter() - t0
     out = Path(args.out)
@@ -51,11 +52,12 @@ def cmd_geodesic(args) -> int:
         "distance": path.registration.distance,
         "tangent_distance": path.registration.tangent_distance,
         "steps": args.steps,
+        "rotation_mode": rotation,
         "seconds": seconds,
         "files": files,
     }
     lines = [f"geodesic of {args.steps} trees, length {path.length:.6g} (tangent metric), "
-             f"registered elastic distance {path.registration.distance:.6g}, {seconds:.2f} s",
+             f"registered elastic distance {path.registration.distance:.6g} (rotation {rotation}), {seconds:.2f} s",
              f"wrote {out / 'geodesic.npz'} and {args.steps} step files"]
     if not args.no_render:
         payload["preview"] = str(png)
@@ -69,7 +71,7 @@ def _is_geodesic_output(name: str) -> bool:
 
 
 def add_commands(sub) -> None:
-    from ..cli import at_least, nonnegative, tile_size
+    from ..cli import add_rotation_argument, at_least, nonnegative, tile_size
 
     p = sub.add_parser("geodesic", help="trees along the geodesic from A to B, and a preview strip")
     p.add_argument("a", type=Path, help="tree file of the start")
@@ -78,7 +80,7 @@ def add_commands(sub) -> None:
     p.add_argument("--out", type=Path, required=True, help="output folder")
     p.add_argument("--a-index", type=int, default=0)
     p.add_argument("--b-index", type=int, default=0)
-    p.add_argument("--rotation", choices=["so3", "upright", "none"], default="so3")
+    add_rotation_argument(p)
     p.add_argument("--lambda-m", type=nonnegative, default=1.0)
     p.add_argument("--lambda-p", type=nonnegative, default=1.0)
     p.add_argument("--lambda-s", type=nonnegative, default=1.0)

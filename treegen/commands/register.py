@@ -6,19 +6,21 @@ from pathlib import Path
 
 
 def cmd_register(args) -> int:
-    from ..cli import _tree_index, emit
+    from ..cli import _tree_index, chosen_rotation, emit
     from ..io.trees import load, save
     from ..registration import register
 
     targets, sources = load(args.target, dtype=_dtype(args)), load(args.source, dtype=_dtype(args))
     target = targets[_tree_index(targets, args.target_index, "--target-index")]
     source = sources[_tree_index(sources, args.source_index, "--source-index")]
+    rotation = chosen_rotation(args, (target, source))
     result = register(
         target, source,
         lambda_m=args.lambda_m, lambda_p=args.lambda_p, lambda_s=args.lambda_s,
-        rotation=args.rotation, strategy=args.strategy, reparam=not args.no_reparam, scale=args.scale,
+        rotation=rotation, strategy=args.strategy, reparam=not args.no_reparam, scale=args.scale,
     )
     payload = result.to_dict()
+    payload["rotation_mode"] = rotation
     if args.out is not None:
         save(args.out, result.layout)
         payload["aligned"] = str(args.out)
@@ -26,7 +28,7 @@ def cmd_register(args) -> int:
         f"distance before registration: {result.distance_before:.6g}",
         f"distance after registration:  {result.distance:.6g}",
         f"matched branches: {len(result.pairs)} ({result.strategy} matching), {result.seconds:.2f} s",
-        "rotation: " + "; ".join(" ".join(f"{x:+.4f}" for x in row) for row in result.rotation.tolist()),
+        f"rotation ({rotation}{', auto' if args.rotation == 'auto' else ''}): " + "; ".join(" ".join(f"{x:+.4f}" for x in row) for row in result.rotation.tolist()),
     ]
     if args.out is not None:
         lines.append(f"wrote {args.out} (tree 0: target, tree 1: source moved onto it, common layout)")
@@ -41,7 +43,7 @@ def _dtype(args):
 
 
 def add_commands(sub) -> None:
-    from ..cli import nonnegative, npz_path
+    from ..cli import add_rotation_argument, nonnegative, npz_path
 
     p = sub.add_parser("register", help="register SOURCE onto TARGET: distance, rotation, matching, aligned trees")
     p.add_argument("target", type=Path, help="tree file of the target")
@@ -52,7 +54,7 @@ def add_commands(sub) -> None:
     p.add_argument("--lambda-m", type=nonnegative, default=1.0, help="weight of the branch shape term")
     p.add_argument("--lambda-p", type=nonnegative, default=1.0, help="weight of the bifurcation term")
     p.add_argument("--lambda-s", type=nonnegative, default=1.0, help="weight of the subtree term")
-    p.add_argument("--rotation", choices=["so3", "upright", "none"], default="so3")
+    add_rotation_argument(p)
     p.add_argument("--strategy", choices=["auto", "exhaustive", "pruned"], default="auto")
     p.add_argument("--no-reparam", action="store_true", help="shifts only, no local reparameterisation")
     p.add_argument("--scale", action="store_true", help="scale both trees into the unit sphere first")

@@ -8,7 +8,7 @@ import torch
 
 from ..geometry import normals
 
-__all__ = ["procrustes", "principal_axes", "start_rotations"]
+__all__ = ["procrustes", "principal_axes", "start_rotations", "stands_upright", "suited_rotation"]
 
 
 def _rolled(q: torch.Tensor, shift: torch.Tensor) -> torch.Tensor:
@@ -83,3 +83,40 @@ def start_rotations(points1: torch.Tensor, points2: torch.Tensor, upright: bool 
         S = torch.diag(torch.tensor(signs, dtype=dtype, device=device))
         starts.append(E1 @ S @ E2.T)
     return starts
+
+
+UPRIGHT_TILT_DEGREES = 30.0  # the most a root may lean from +z in a tree that stands upright
+UPRIGHT_GROUND = 0.05  # and the most a point may lie below its base, as a share of the tree's size
+
+
+def stands_upright(trees) -> torch.Tensor:
+    """Whether each tree stands as a plant does: ``(B,) bool``.
+
+    Its root branch points up (within ``UPRIGHT_TILT_DEGREES`` of ``+z``, from
+    its base ring's centroid to its tip ring's) and no point lies below the
+    root's base by more than ``UPRIGHT_GROUND`` of the tree's size. Trees
+    generated or converted by treegen are ``+z`` up; a neuron, whose
+    branches leave the soma in every direction, is not upright.
+    """
+    from ..metrics.validity import branch_measures
+
+    root = (trees.parent < 0) & trees.mask  # (B, N): one root per tree
+    axis = trees.medial_axis().double()  # (B, N, H, 3)
+    has_root = root.any(1)
+    first = root.double().argmax(1)
+    rows = torch.arange(trees.batch_size, device=axis.device)
+    rise = axis[rows, first, -1] - axis[rows, first, 0]  # (B, 3)
+    leaning = rise[:, 2] < math.cos(math.radians(UPRIGHT_TILT_DEGREES)) * torch.linalg.vector_norm(rise, dim=1)
+    m = branch_measures(trees)
+    real = trees.mask & m["finite"]
+    size = torch.where(real, m["reach"], 0.0).amax(1)
+    lowest = torch.where(real, m["low"], math.inf).amin(1)
+    return has_root & ~leaning & (lowest >= -UPRIGHT_GROUND * size)
+
+
+def suited_rotation(*trees) -> str:
+    """``"upright"`` (rotations about ``z``) when every given tree stands upright (:func:`stands_upright`),
+    else ``"so3"``: what ``rotation="auto"`` of the command line picks."""
+    from ..structures import TreeBatch
+
+    return "upright" if all(bool(stands_upright(t).all()) for t in trees if isinstance(t, TreeBatch)) else "so3"
