@@ -145,8 +145,7 @@ def _gamma_points(a: torch.Tensor, b: torch.Tensor, turns: torch.Tensor, basis: 
     """
     M, K, n_v = basis.u_modes, basis.v_harmonics, basis.n_v
     fv, dfv = [torch.ones_like(v)], [torch.zeros_like(v)]
-    for k in range(1, K + 1):
-        c, s = torch.cos(k * v), torch.sin(k * v)
+    for k, (c, s) in enumerate(_multiples(v, K), start=1):
         fv += [c, s]
         dfv += [-k * s, k * c]
 
@@ -157,19 +156,30 @@ def _gamma_points(a: torch.Tensor, b: torch.Tensor, turns: torch.Tensor, basis: 
         return out
 
     gu, j11, j12 = u, torch.ones_like(u), torch.zeros_like(u)
-    for m in range(1, M + 1):  # du = sum_m sin(pi m u) (ring sum of a's mode m)
-        ring_a = ring(a, m - 1, fv)
-        gu = gu + torch.sin(math.pi * m * u) * ring_a
-        j11 = j11 + (math.pi * m) * torch.cos(math.pi * m * u) * ring_a
-        j12 = j12 + torch.sin(math.pi * m * u) * ring(a, m - 1, dfv)
     dv, dv_u, dv_v = torch.zeros_like(u), torch.zeros_like(u), torch.zeros_like(u)
-    for m in range(M + 1):  # dv = sum_m cos(pi m u) (ring sum of b's mode m), in turns
-        ring_b = ring(b, m, fv)
-        dv = dv + torch.cos(math.pi * m * u) * ring_b
-        dv_u = dv_u - (math.pi * m) * torch.sin(math.pi * m * u) * ring_b
-        dv_v = dv_v + torch.cos(math.pi * m * u) * ring(b, m, dfv)
+    ones = torch.ones_like(u)
+    for m, (c, s) in enumerate([(ones, torch.zeros_like(u)), *_multiples(math.pi * u, M)]):
+        if m:  # du = sum_m sin(pi m u) (ring sum of a's mode m)
+            ring_a = ring(a, m - 1, fv)
+            gu = gu + s * ring_a
+            j11 = j11 + (math.pi * m) * c * ring_a
+            j12 = j12 + s * ring(a, m - 1, dfv)
+        ring_b = ring(b, m, fv)  # dv = sum_m cos(pi m u) (ring sum of b's mode m), in turns
+        dv = dv + c * ring_b
+        dv_u = dv_u - (math.pi * m) * s * ring_b
+        dv_v = dv_v + c * ring(b, m, dfv)
     two_pi = 2.0 * math.pi
     return gu, v + two_pi * (turns + dv), (j11, j12, two_pi * dv_u, 1.0 + two_pi * dv_v)
+
+
+def _multiples(angle: torch.Tensor, n: int) -> list[tuple[torch.Tensor, torch.Tensor]]:
+    """``(cos k x, sin k x)`` for ``k = 1 .. n``, by angle addition from one ``cos`` and ``sin`` (elementwise)."""
+    c1, s1 = torch.cos(angle), torch.sin(angle)
+    out = [(c1, s1)]
+    for _ in range(n - 1):
+        c, s = out[-1]
+        out.append((c * c1 - s * s1, s * c1 + c * s1))
+    return out
 
 
 def invert_gamma(coef: torch.Tensor, shift: torch.Tensor, basis: ReparamBasis, W: int, u: torch.Tensor, v: torch.Tensor, steps: int = 40):
