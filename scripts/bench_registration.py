@@ -29,7 +29,9 @@ Prints:
    mean lengths; for the random pairs as generated and for the same pairs
    with each source stored as a scan would store it (random sibling order,
    ring starts and turn about z: the same shapes), which shows how much the
-   generator's stored order helps "before";
+   generator's stored order helps "before"; then a table of every built-in
+   plant species (``--species``), "before" as the paper defines it (no
+   rotation, the stored child order, no reparameterisation);
 6. the loss of the pruned (large-tree) matching against the exhaustive one.
 """
 
@@ -152,10 +154,11 @@ def _reparam_speed(n_pairs: int, repeats: int) -> None:
     print(f"  {ms:.2f} ms per pair (target < {REPARAM_TARGET_MS:g} ms): {_verdict(ms < REPARAM_TARGET_MS)}")
 
 
-def _pairs(species: str, n: int, grid):
+def _pairs(species: str, n: int, grid, max_branches: int | None = None):
     from treegen.data.species import generate_tree
 
-    return [(generate_tree(species, 100 + 2 * i, grid=grid), generate_tree(species, 101 + 2 * i, grid=grid)) for i in range(n)]
+    return [(generate_tree(species, 100 + 2 * i, grid=grid, max_branches=max_branches),
+             generate_tree(species, 101 + 2 * i, grid=grid, max_branches=max_branches)) for i in range(n)]
 
 
 def _as_scanned(pairs, seed: int = 0):
@@ -249,6 +252,9 @@ def _quality(pairs, label: str, truth: bool = False) -> None:
           f"({statistics.mean(after):.4g} / {statistics.mean(before):.4g}; "
           f"paper: {PAPER_RATIO}; lower: {_verdict(ratio_of_means < PAPER_RATIO)}); per pair: mean "
           f"{statistics.mean(ratios):.3f}, median {statistics.median(ratios):.3f}, std {statistics.pstdev(ratios):.3f}")
+    return {"pairs": len(pairs), "before": statistics.mean(before), "after": statistics.mean(after),
+            "ratio": ratio_of_means, "cycle_mapped": statistics.mean(100 * c["errors"][0.01] for c in cycles),
+            "cycle_all": statistics.mean(100 * c["errors_all"][0.01] for c in cycles)}
 
 
 def _continuous_table(n: int) -> None:
@@ -303,7 +309,9 @@ def main() -> None:
     ap.add_argument("--sizes", type=int, nargs="*", default=list(SIZES), choices=list(SIZES))
     ap.add_argument("--repeats", type=int, default=5, help="warm timing runs per size up to 500 branches")
     ap.add_argument("--pairs", type=int, default=16)
-    ap.add_argument("--species", default="shrub", help="species of the random pairs")
+    ap.add_argument("--species", nargs="*", default=None,
+                    help="species of the random pairs (default: every built-in plant species)")
+    ap.add_argument("--max-branches", type=int, default=40, help="branch cap of the random pairs (default 40)")
     ap.add_argument("--amplitudes", type=float, nargs="*", default=[0.02, 0.05],
                     help="warp amplitudes of the synthetic pairs (the tests use 0.02 and 0.05)")
     ap.add_argument("--reparam-pairs", type=int, default=256)
@@ -327,15 +335,32 @@ def main() -> None:
     if args.continuous:
         _continuous_table(args.continuous)
     if args.pairs:
-        pairs = _pairs(args.species, args.pairs, (32, 32))
-        _quality(pairs, f"random pairs of '{args.species}'")
-        _quality(_as_scanned(pairs), f"the same pairs, each source stored as a scan would store it "
-                                     f"(random sibling order, ring starts and turn about z)")
+        from treegen.data.species import list_species
+
+        species = args.species or [name for name in list_species() if name != "benchmark"]
+        summary = []
+        for k, name in enumerate(species):
+            pairs = _pairs(name, args.pairs, (32, 32), args.max_branches)
+            summary.append((name, _quality(pairs, f"random pairs of '{name}' (at most {args.max_branches} branches)")))
+            if k == 0:
+                _quality(_as_scanned(pairs), f"the same pairs, each source stored as a scan would store it "
+                                             f"(random sibling order, ring starts and turn about z)")
+        _species_table(summary)
         for amplitude in args.amplitudes:
             _quality(_synthetic_pairs(args.pairs, amplitude),
                      f"synthetic ground truth, warp amplitude {amplitude:g} (tree vs rotated, permuted, warped copy)",
                      truth=True)
-        _strategy_loss(_pairs(args.species, args.pairs, (32, 32)))
+        _strategy_loss(_pairs(species[0], args.pairs, (32, 32), args.max_branches))
+
+
+def _species_table(summary) -> None:
+    """The paper's Tables 1 and 2 side by side for every species: geodesic lengths before (no rotation, stored
+    child order, no reparameterisation) and after registration, and the cycle-consistency error at eps = 0.01."""
+    print(f"\nby species (before: the paper's definition; paper: ratio {PAPER_RATIO}, cycle error 3% at eps = 0.01)")
+    print(f"{'species':<11}{'pairs':>6}{'before':>10}{'after':>10}{'ratio':>8}{'cycle % mapped':>16}{'cycle % all':>13}")
+    for name, row in summary:
+        print(f"{name:<11}{row['pairs']:>6}{row['before']:>10.4g}{row['after']:>10.4g}{row['ratio']:>8.3f}"
+              f"{row['cycle_mapped']:>16.2f}{row['cycle_all']:>13.2f}")
 
 
 if __name__ == "__main__":
