@@ -8,6 +8,8 @@ import torch
 
 from ._checks import check_int
 from .geometry import from_tangent, tangent_inner
+from .registration.register import LARGE_BATCH
+from .runtime import torch_threads
 from .structures import TreeBatch
 
 __all__ = ["GeodesicPath", "geodesic", "interpolate_layout"]
@@ -102,6 +104,8 @@ def geodesic(t1: TreeBatch, t2: TreeBatch | None = None, steps: int = 7, **optio
         registration = register(t1, t2, **options)
         layout = registration.layout
     tau = torch.linspace(0.0, 1.0, steps, dtype=layout.dtype, device=layout.device)
-    trees, fields, s = interpolate_layout(layout, tau)
+    # many small tensors: one thread unless the layout is large (as registration does; see runtime.torch_threads)
+    with torch_threads(None if layout.num_slots >= LARGE_BATCH else 1):
+        trees, fields, s = interpolate_layout(layout, tau)
     weights = (options.get(name, 1.0) for name in ("lambda_m", "lambda_p", "lambda_s"))
     return GeodesicPath(trees, tau, fields, s, registration, *weights)
