@@ -410,12 +410,9 @@ def warp_srnf(q: torch.Tensor, coef: torch.Tensor, shift: torch.Tensor, basis: R
 def sample_surface(points: torch.Tensor, coef: torch.Tensor, shift: torch.Tensor, basis: ReparamBasis) -> torch.Tensor:
     """Surfaces ``F o gamma`` on the nodes: ``points (P, H, W, 3)`` -> ``(P, H, W, 3)``."""
     H, W = points.shape[1], points.shape[2]
-    out = _roll(points, shift)
-    moving = _moving(coef)
-    if moving is not None:
-        gu, gv, _ = gamma_at(coef[moving], torch.zeros_like(shift[moving]), basis, "node", H, W)
-        out[moving] = _sample(out[moving], gu, gv, on_cells=False)
-    return out
+    # every pair resampled, the identity too: the layouts whose distances _finish compares are made alike
+    gu, gv, _ = gamma_at(coef, torch.zeros_like(shift), basis, "node", H, W)
+    return _sample(_roll(points, shift), gu, gv, on_cells=False)
 
 
 def _moving(coef: torch.Tensor) -> torch.Tensor | None:
