@@ -213,7 +213,7 @@ _ORPHANS = textwrap.dedent(
     from treegen.parallel import get_backend
 
     def pid_then_wait(i):
-        print(os.getpid(), flush=True)
+        os.write(1, f"{os.getpid()}\\n".encode())  # one write: two workers' lines never interleave
         time.sleep(60 if i < 2 else 0)
         return i
 
@@ -341,7 +341,7 @@ _INTERRUPTED = textwrap.dedent(
         raise KeyboardInterrupt  # as the treegen command line does with SIGTERM
 
     def pid_then_wait(i):
-        print(os.getpid(), flush=True)
+        os.write(1, f"{os.getpid()}\\n".encode())  # one write: two workers' lines never interleave
         time.sleep(60)
         return i
 
