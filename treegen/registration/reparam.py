@@ -242,7 +242,7 @@ def apply_gamma(coef: torch.Tensor, shift: torch.Tensor, basis: ReparamBasis, W:
 
 
 def sample_surface_inverse(points: torch.Tensor, coef: torch.Tensor, shift: torch.Tensor, basis: ReparamBasis,
-                           chunk: int = 64) -> torch.Tensor:
+                           chunk: int = 512) -> torch.Tensor:
     """Surfaces ``F o gamma^-1`` on the nodes: ``points (P, H, W, 3)`` -> ``(P, H, W, 3)``.
 
     ``gamma`` (with its shift) inverted by Newton's method at every node,
