@@ -224,16 +224,22 @@ def test_distances_writes_the_resumable_matrix_of_a_folder(tmp_path, capsys):
     assert main(argv[:-2] + ["--restart", "--json"]) == 0
 
 
-def test_running_out_of_memory_is_one_line_not_a_traceback(tmp_path, capsys, monkeypatch):
+def _info_whose_load_raises(error, tmp_path, monkeypatch) -> list[str]:
+    """``treegen info`` of a real tree file, with the tree loader patched to raise ``error``: the argv."""
     import treegen.io.trees
 
     path = treegen.save(tmp_path / "t.npz", treegen.example_tree(depth=1, grid=(5, 6)))
 
-    def huge(*args, **kwargs):
-        raise MemoryError("Unable to allocate 60.0 GiB for an array with shape (100000, 161061, 1) and data type float32")
+    def failing(*args, **kwargs):
+        raise error
 
-    monkeypatch.setattr(treegen.io.trees, "load", huge)
-    assert main(["info", str(path)]) == 2
+    monkeypatch.setattr(treegen.io.trees, "load", failing)
+    return ["info", str(path)]
+
+
+def test_running_out_of_memory_is_one_line_not_a_traceback(tmp_path, capsys, monkeypatch):
+    huge = MemoryError("Unable to allocate 60.0 GiB for an array with shape (100000, 161061, 1) and data type float32")
+    assert main(_info_whose_load_raises(huge, tmp_path, monkeypatch)) == 2
     err = capsys.readouterr().err
     assert err.startswith("treegen info: error: out of memory: Unable to allocate 60.0 GiB") and err.count("\n") == 1
 
@@ -256,22 +262,16 @@ def test_torch_out_of_memory_names_the_size_and_the_arguments_that_set_it(tmp_pa
 
 
 def test_a_bug_is_one_line_with_exit_1_and_its_traceback_only_with_debug(tmp_path, capsys, monkeypatch):
-    import treegen.io.trees
-
-    path = treegen.save(tmp_path / "t.npz", treegen.example_tree(depth=1, grid=(5, 6)))
-
-    def broken(*args, **kwargs):
-        raise KeyError("slot")
-
-    monkeypatch.setattr(treegen.io.trees, "load", broken)
-    assert main(["info", str(path)]) == 1
+    argv = _info_whose_load_raises(KeyError("slot"), tmp_path, monkeypatch)
+    path = argv[1]
+    assert main(argv) == 1
     err = capsys.readouterr().err
     assert err == ("treegen info: internal error: KeyError: 'slot' (a bug in treegen: please report it with the "
                    "traceback that --debug prints)\n")
-    for argv in (["--debug", "info", str(path)], ["info", str(path), "--debug"]):
-        assert main(argv) == 1
+    for debug in (["--debug", "info", path], ["info", path, "--debug"]):
+        assert main(debug) == 1
         err = capsys.readouterr().err
-        assert err.startswith("Traceback (most recent call last):") and 'raise KeyError("slot")' in err
+        assert err.startswith("Traceback (most recent call last):") and "in failing\n    raise error" in err
         assert err.endswith("treegen info: internal error: KeyError: 'slot' (a bug in treegen: please report it "
                             "with the traceback that --debug prints)\n")
     monkeypatch.undo()

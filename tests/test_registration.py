@@ -387,3 +387,5 @@ def test_plants_stand_upright_and_neurons_turned_or_sunk_trees_do_not():
     neuron = skeleton_to_tree(Path(__file__).parent / "data" / "neuron_1734350788.swc", grid=(8, 8))
     assert not bool(stands_upright(neuron)[0])
     assert suited_rotation(plants[0], plants[1]) == "upright" and suited_rotation(plants[0], neuron) == "so3"
+    with pytest.raises(TypeError, match=r"trees\[1\] must be a TreeBatch, got tuple"):
+        suited_rotation(plants[0], (plants[1], 0))  # a dataset item with a label is not a tree

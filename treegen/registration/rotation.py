@@ -119,4 +119,9 @@ def suited_rotation(*trees) -> str:
     else ``"so3"``: what ``rotation="auto"`` of the command line picks."""
     from ..structures import TreeBatch
 
-    return "upright" if all(bool(stands_upright(t).all()) for t in trees if isinstance(t, TreeBatch)) else "so3"
+    for i, t in enumerate(trees):
+        if not isinstance(t, TreeBatch):
+            raise TypeError(f"trees[{i}] must be a TreeBatch, got {type(t).__name__}")
+        if not bool(stands_upright(t).all()):
+            return "so3"
+    return "upright"
