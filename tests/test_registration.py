@@ -178,6 +178,46 @@ def test_a_float32_pair_registers_alike_alone_in_any_batch_and_on_any_thread_cou
     assert [r.distance for r in got] == alone
 
 
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+@pytest.mark.parametrize("grid, stride, turn", [((16, 16), 1, 3), ((32, 24), 1, 1), ((33, 24), 2, 0)])
+def test_normal_equations_from_the_separable_basis_are_the_jacobian_s_and_each_pair_s_own(dtype, grid, stride, turn):
+    """J^T J and J^T r from 1-D tables equal those of the explicit Jacobian, bit for bit wherever a pair sits."""
+    from treegen.registration.reparam import _jacobian_tables, _normal_equations, _separable_tables
+
+    basis, (H, W) = ReparamBasis(), grid
+    cpu = torch.device("cpu")
+    u, _, tables = _jacobian_tables(basis, H, W, stride, torch.float64, cpu)
+    n, Q, C = 9, u.shape[0], basis.num_coefficients
+    g = torch.Generator().manual_seed(1)
+    terms = torch.randn(n, 6, Q, generator=g, dtype=torch.float64)
+    vectors = torch.randn(n, 3, 3, Q, generator=g, dtype=torch.float64)
+    free = torch.randn(n, turn + 1, 3, Q, generator=g, dtype=torch.float64)
+    which = (0, 2, 2, 1, 2, 2)
+    J = torch.zeros(n, 3, Q, C + turn, dtype=torch.float64)
+    n_u = basis.u_modes * basis.n_v
+    for f, name in enumerate(("du", "du_u", "du_v", "dv", "dv_v", "dv_u")):
+        part = slice(0, n_u) if f < 3 else slice(n_u, C)
+        J[..., part] += (terms[:, None, f] * vectors[:, which[f]])[..., None] * tables[name].T
+    J[..., C:] = free[:, :turn].permute(0, 2, 3, 1)
+    J = J.reshape(n, 3 * Q, C + turn)
+    normal_ref = J.transpose(1, 2) @ J
+    rhs_ref = (J * free[:, turn].reshape(n, 3 * Q, 1)).sum(1)
+
+    separable = _separable_tables(basis, H, W, stride, dtype, cpu)
+
+    def equations(rows):
+        return _normal_equations(terms[rows].to(dtype), list(vectors[rows].to(dtype).unbind(1)), which,
+                                 list(free[rows].to(dtype).unbind(1)), separable)
+
+    normal, rhs = equations(slice(None))
+    tol = 1e-12 if dtype == torch.float64 else 1e-5
+    assert float((normal - normal_ref).abs().max()) <= tol * float(normal_ref.abs().max())
+    assert float((rhs - rhs_ref).abs().max()) <= tol * float(rhs_ref.abs().max())
+    for rows in (slice(3, 4), slice(1, 6), slice(5, 9)):  # other batch sizes and positions in memory
+        part, side = equations(rows)
+        assert torch.equal(part, normal[rows]) and torch.equal(side, rhs[rows])
+
+
 def test_batched_registration_equals_per_pair_loop():
     trees = [make_batch(1, seed=s, grid=(12, 12), nulls=False) for s in (21, 22, 23)]
     targets, sources = [trees[0], trees[1], trees[2]], [trees[1], trees[2], trees[0]]

@@ -31,6 +31,26 @@ def test_a_shift_by_a_fraction_of_a_column_is_undone_exactly():
     assert float(mapped_point_errors(target, source, truth, r).max()) <= 0.001
 
 
+def test_upright_registration_does_not_depend_on_how_the_source_is_turned():
+    """Turns about z by any angle (not quarter turns), with the siblings shuffled: the same distance, and the
+    rotation found undoes the turn (the upright search compares turns all around before it refines any)."""
+    from conftest import permute_siblings
+
+    from treegen.data import generate_trees
+
+    trees = generate_trees("shrub", n=4, seed=4, grid=(16, 16), max_branches=24).tree_list()
+    for a, b in ((trees[0], trees[1]), (trees[2], trees[3])):
+        first = register(a, b, rotation="upright")
+        for degrees in (17, 50, 130, -80):
+            t = math.radians(degrees)
+            turn = torch.tensor([[math.cos(t), -math.sin(t), 0.0], [math.sin(t), math.cos(t), 0.0], [0.0, 0.0, 1.0]])
+            turned, _ = permute_siblings(treegen.TreeBatch(b.points @ turn.T, b.parent, b.s, b.mask), seed=degrees % 7)
+            r = register(a, turned, rotation="upright")
+            assert r.distance == pytest.approx(first.distance, rel=1e-5), degrees
+            undone = r.rotation @ turn.to(r.rotation.dtype)
+            assert float((undone - first.rotation).abs().max()) < 1e-4, degrees
+
+
 @pytest.fixture(scope="module")
 def shrubs():
     from treegen.data import generate_trees

@@ -6,7 +6,7 @@ import math
 
 import torch
 
-__all__ = ["candidate_costs", "coarse_spectra", "shift_costs", "spectra", "srnf_sq_norms"]
+__all__ = ["all_shift_costs", "candidate_costs", "coarse_spectra", "shift_costs", "spectra", "srnf_sq_norms"]
 
 
 def srnf_sq_norms(q: torch.Tensor) -> torch.Tensor:
@@ -75,4 +75,27 @@ def shift_costs(f1: torch.Tensor, f2: torch.Tensor, i1, i2, sq1: torch.Tensor, s
         top, arg = corr.max(dim=1)
         best[start : start + chunk] = sq1[a] + sq2[b] - 2.0 * w * top
         shift[start : start + chunk] = arg
+    return best.clamp(min=0), shift
+
+
+def all_shift_costs(f1: torch.Tensor, f2: torch.Tensor, sq1: torch.Tensor, sq2: torch.Tensor, W: int, chunk: int = 256):
+    """:func:`shift_costs` of every pair of ``f1 (N1, ...)`` and ``f2 (N2, ...)``: ``cost, shift (N1, N2)``.
+
+    The cross-spectra of all pairs are one complex matrix product per
+    harmonic, rather than a product of two gathered copies per pair.
+    """
+    N1, R, K, C = f1.shape
+    N2 = f2.shape[0]
+    w = (1.0 / R) * (2.0 * math.pi / W)
+    right = f2.permute(2, 1, 3, 0).reshape(K, R * C, N2)  # (K, R C, N2)
+    best = sq1.new_empty(N1, N2)
+    shift = torch.empty(N1, N2, dtype=torch.int64, device=sq1.device)
+    for start in range(0, N1, chunk):  # bounded memory for very wide levels
+        rows = slice(start, min(N1, start + chunk))
+        left = f1[rows].conj().permute(2, 0, 1, 3).reshape(K, -1, R * C)  # (K, n, R C)
+        spectrum = torch.bmm(left, right).permute(1, 2, 0)  # (n, N2, K)
+        corr = torch.fft.irfft(spectrum, n=W, dim=2)  # corr[k] = sum_j q1[j] . q2[j + k]
+        top, arg = corr.max(dim=2)
+        best[rows] = sq1[rows, None] + sq2[None, :] - 2.0 * w * top
+        shift[rows] = arg
     return best.clamp(min=0), shift

@@ -49,7 +49,7 @@ from .costs import srnf_sq_norms
 from .reparam import (ReparamBasis, apply_gamma, invert_gamma, mean_u_at, mean_u_map, optimize_registration,
                       sample_surface, sample_surface_inverse, small_product, warp_srnf)
 from .rotation import procrustes, start_rotations
-from .tree import Matching, Tree, Weights, match_exhaustive, match_in_order, match_pruned
+from .tree import Matching, Tree, Weights, match_exhaustive, match_in_order, match_pruned, match_pruned_rotations
 
 __all__ = ["register", "register_pairs", "RegistrationResult", "layout_energy", "unregistered_layout"]
 
@@ -254,24 +254,48 @@ def _match(t1, t2, O, w, strategy, max_depth=None) -> Matching:
     return match_pruned(t1, t2, O, w, max_depth=max_depth)
 
 
+UPRIGHT_ANGLES = 36  # turns about z whose matchings are compared before any is refined
+REFINED_STARTS = 3  # the best local minima among them that are refined
+
+
+def _energies(t1: Tree, t2: Tree, matchings: list, w: Weights, max_depth) -> list[float]:
+    return [float(matching_energy(t1, t2, m.pairs, m.branch_cost, w, max_depth=max_depth)) for m in matchings]
+
+
 def _search_rotation(t1: Tree, t2: Tree, w: Weights, rotation: str, iterations: int, max_depth):
-    starts = start_rotations(t1.points, t2.points, upright=rotation == "upright")
-    best = None
-    for O in starts:
-        for _ in range(iterations):
-            m = match_pruned(t1, t2, O, w, max_depth=max_depth)
+    """The source's rotation whose pruned matching has the lowest energy.
+
+    ``"upright"``: the matchings of ``UPRIGHT_ANGLES`` turns about ``z`` all
+    around, and the ``REFINED_STARTS`` best local minima of their energies on
+    the circle refined, so that a turn of the source by any angle finds the same
+    registration. ``"so3"``: the identity and the principal-axis alignments
+    refined. A refinement alternates matching and (weighted) Procrustes, every
+    start at once.
+    """
+    upright = rotation == "upright"
+    if upright:
+        starts = torch.stack(start_rotations(t1.points, t2.points, upright=True, extra=UPRIGHT_ANGLES - 4))
+        energy = _energies(t1, t2, match_pruned_rotations(t1, t2, starts, w, max_depth), w, max_depth)
+        n = len(energy)
+        minima = [i for i in range(n) if energy[i] <= energy[i - 1] and energy[i] <= energy[(i + 1) % n]]
+        starts = starts[sorted(minima, key=lambda i: (energy[i], i))[:REFINED_STARTS]]
+    else:
+        starts = torch.stack(start_rotations(t1.points, t2.points))
+    active = list(range(len(starts)))
+    for _ in range(iterations):
+        if not active:
+            break
+        still = []
+        for i, m in zip(active, match_pruned_rotations(t1, t2, starts[active], w, max_depth)):
             a = torch.as_tensor(m.pairs[:, 0], device=t1.q.device)
             b = torch.as_tensor(m.pairs[:, 1], device=t1.q.device)
-            O_new = procrustes(t1.q[a], t2.q[b], m.shift, upright=rotation == "upright", weights=_pair_weights(t1, m, w))
-            converged = bool((O_new - O).abs().max() < 1e-7)
-            O = O_new
-            if converged:
-                break
-        m = match_pruned(t1, t2, O, w, max_depth=max_depth)
-        e = float(matching_energy(t1, t2, m.pairs, m.branch_cost, w, max_depth=max_depth))
-        if best is None or e < best[0]:
-            best = (e, O)
-    return best[1]
+            O = procrustes(t1.q[a], t2.q[b], m.shift, upright=upright, weights=_pair_weights(t1, m, w))
+            if not bool((O - starts[i]).abs().max() < 1e-7):
+                still.append(i)
+            starts[i] = O
+        active = still
+    energy = _energies(t1, t2, match_pruned_rotations(t1, t2, starts, w, max_depth), w, max_depth)
+    return starts[min(range(len(starts)), key=lambda i: (energy[i], i))]
 
 
 def _resolve_strategy(t1: Tree, t2: Tree, strategy: str, max_exhaustive_pairs: int) -> str:

@@ -450,6 +450,142 @@ def _jacobian_tables(basis: ReparamBasis, H: int, W: int, stride: int, dtype: to
     return uu.to(dtype=dtype, device=device), vv.to(dtype=dtype, device=device), tables
 
 
+
+# The Jacobian's column of coefficient (mu, mv) of part du or dv is, at every point, a sum of three terms
+# vector(point) * scalar(point) * f(u) g(v): a u-function times a v-function of the basis (its value or a
+# derivative). Its normal matrix is then a sum of two-sided contractions of the point-wise dot products with
+# those 1-D tables, without the Jacobian itself ((P, 3 Q, C) floats, the cost of an evaluation before).
+# Terms, in the order of _TERM_TABLES: (du: value, d/du, d/dv), (dv: value, d/dv, d/du).
+_TERM_PART = (0, 0, 0, 1, 1, 1)
+_TERM_PAIRS = tuple((f, g) for f in range(6) for g in range(f, 6))
+
+
+@tensor_cache(64)
+def _separable_tables(basis: ReparamBasis, H: int, W: int, stride: int, dtype: torch.dtype,
+                      device: torch.device) -> dict:
+    """1-D basis tables at every ``stride``-th cell along ``u`` and ``v`` for :func:`_normal_equations`.
+
+    ``U (6, Hs, M+1)`` and ``V (6, Ws, n_v)``: each term's u- and v-function (the
+    ``du`` part's ``M`` u-modes padded with a zero mode); ``UU (T, M+1 ** 2, Hs)`` and
+    ``VV (T, Ws, n_v ** 2)``: their products for every pair of terms ``f <= g``
+    (``_TERM_PAIRS``), each padded with zeros (:func:`_aligned`); ``real (C,)``: the
+    coefficients' places among the padded ones; ``sizes``: ``(M+1, n_v)``; ``points``: ``(Hs, Ws)``.
+    """
+    M, K, n_v = basis.u_modes, basis.v_harmonics, basis.n_v
+    u = (torch.arange(H - 1, dtype=torch.float64)[::stride] + 0.5) / (H - 1)
+    v = (torch.arange(W, dtype=torch.float64)[::stride] + 0.5) * (2 * math.pi / W)
+    fv, dfv = [torch.ones_like(v)], [torch.zeros_like(v)]
+    for k in range(1, K + 1):
+        fv += [torch.cos(k * v), torch.sin(k * v)]
+        dfv += [-k * torch.sin(k * v), k * torch.cos(k * v)]
+    fv, dfv = torch.stack(fv, -1), torch.stack(dfv, -1)  # (Ws, n_v)
+    m = torch.arange(0, M + 1, dtype=torch.float64)
+    pad = torch.cat([torch.ones(M, dtype=torch.float64), torch.zeros(1, dtype=torch.float64)])
+    su = torch.sin(math.pi * (m + 1) * u[:, None]) * pad  # du's modes 1..M, padded
+    dsu = math.pi * (m + 1) * torch.cos(math.pi * (m + 1) * u[:, None]) * pad
+    cv = 2 * math.pi * torch.cos(math.pi * m * u[:, None])  # dv in radians: 2 pi times the turns
+    dcv = -2 * math.pi * math.pi * m * torch.sin(math.pi * m * u[:, None])
+    U = torch.stack([su, dsu, su, cv, cv, dcv])
+    V = torch.stack([fv, fv, dfv, fv, dfv, fv])
+    f, g = (list(x) for x in zip(*_TERM_PAIRS))
+    UU = (U[f][:, :, :, None] * U[g][:, :, None, :]).flatten(2).transpose(1, 2)  # (T, (M+1)^2, Hs)
+    VV = (V[f][:, :, :, None] * V[g][:, :, None, :]).flatten(2)  # (T, Ws, n_v^2)
+    n_pad = (M + 1) * n_v
+    real = torch.cat([torch.arange(M * n_v), n_pad + torch.arange(n_pad)])
+    out = {"U": _aligned(U.transpose(1, 2), (-1,)), "V": _aligned(V, (-2, -1)), "UU": _aligned(UU, (-1,)),
+           "VV": _aligned(VV, (-2, -1))}
+    out = {name: x.to(dtype=dtype, device=device).contiguous() for name, x in out.items()}
+    out["real"] = real.to(device)
+    out["sizes"] = (M + 1, n_v)
+    out["points"] = (len(u), len(v))
+    return out
+
+
+def _aligned(x: torch.Tensor, dims: tuple) -> torch.Tensor:
+    """``x`` padded with zeros to a multiple of 16 along ``dims``.
+
+    The matrix kernels round by the alignment of each matrix in memory; with
+    every row a multiple of 64 bytes, each pair's product is the same
+    wherever the pair sits in its batch.
+    """
+    pad = []
+    for d in range(-1, -x.dim() - 1, -1):
+        pad += [0, (-x.shape[d]) % 16 if d in dims else 0]
+    return F.pad(x, pad)
+
+
+def _normal_equations(terms: torch.Tensor, vectors: list, which: tuple, free: list,
+                      tables: dict) -> tuple[torch.Tensor, torch.Tensor]:
+    """``J^T J (n, C+k, C+k)`` and ``J^T r (n, C+k)`` (float64) of a Jacobian given term by term, points last.
+
+    ``terms (n, 6, Q)``: each basis term's scalar at the points; ``vectors``: ``(n, 3, Q)``
+    each, and ``which``: the one each term multiplies (its index); ``free``: the ``k``
+    columns ``(n, 3, Q)`` that are not basis terms (the rotation's), then the residual
+    ``r``; ``tables``: :func:`_separable_tables`' at the points. Products in the terms' dtype, as a
+    Jacobian in that dtype would give, each pair's alike wherever it sits in the batch.
+    """
+    n = terms.shape[0]
+    Hs, Ws = tables["points"]
+    dtype = terms.dtype
+    k = len(free) - 1
+    M1, n_v = tables["sizes"]
+    columns = list(vectors) + list(free)
+    dots = {}
+
+    def dot(i, j):
+        i, j = min(i, j), max(i, j)
+        if (i, j) not in dots:
+            x, y = columns[i], columns[j]
+            dots[i, j] = x[:, 0] * y[:, 0] + x[:, 1] * y[:, 1] + x[:, 2] * y[:, 2]
+        return dots[i, j]
+
+    Hp, Wp = tables["UU"].shape[2], tables["VV"].shape[1]
+
+    def padded(*shape):  # zeros where the points are padded (see _aligned)
+        out = terms.new_empty(*shape, Hp, Wp)
+        out[..., Hs:, :] = 0.0
+        out[..., :Hs, Ws:] = 0.0
+        return out
+
+    # basis x basis: the sum over the points of term_f term_g <vector_f, vector_g> u_f u_g v_f v_g
+    gram = padded(n, len(_TERM_PAIRS))
+    for t, (f, g) in enumerate(_TERM_PAIRS):
+        gram[:, t, :Hs, :Ws] = (terms[:, f] * terms[:, g] * dot(which[f], which[g])).view(n, Hs, Ws)
+    Z = torch.matmul(tables["UU"], torch.matmul(gram, tables["VV"]))[..., : n_v * n_v]
+    Z = Z.reshape(n, -1, M1, M1, n_v, n_v)
+    blocks = Z.new_zeros(n, 2, 2, M1, M1, n_v, n_v)
+    for t, (f, g) in enumerate(_TERM_PAIRS):  # in a fixed order
+        pf, pg = _TERM_PART[f], _TERM_PART[g]
+        blocks[:, pf, pg] += Z[:, t]
+        if f != g:
+            blocks[:, pg, pf] += Z[:, t].permute(0, 2, 1, 4, 3)
+    basis_part = blocks.permute(0, 1, 3, 5, 2, 4, 6).reshape(n, 2 * M1 * n_v, 2 * M1 * n_v)
+    # basis x free: the sum over the points of term_f <vector_f, free_j> u_f v_f
+    nv = len(vectors)
+    cross = padded(n, 6, k + 1)
+    for f in range(6):
+        for j in range(k + 1):
+            cross[:, f, j, :Hs, :Ws] = (terms[:, f] * dot(which[f], nv + j)).view(n, Hs, Ws)
+    Y = torch.matmul(tables["U"][:, None], torch.matmul(cross, tables["V"][:, None]))
+    Y = Y[..., :n_v]
+    side = torch.stack([Y[:, 0] + Y[:, 1] + Y[:, 2], Y[:, 3] + Y[:, 4] + Y[:, 5]], 1)  # (n, 2, k+1, M+1, n_v)
+    side = side.reshape(n, 2, k + 1, M1 * n_v).permute(0, 1, 3, 2).reshape(n, 2 * M1 * n_v, k + 1)
+    real = tables["real"]
+    C = real.shape[0]
+    normal = Z.new_empty(n, C + k, C + k)  # in the terms' dtype, as the products, until the end
+    normal[:, :C, :C] = basis_part[:, real][:, :, real]
+    normal[:, :C, C:] = side[:, real, :k]
+    normal[:, C:, :C] = side[:, real, :k].transpose(1, 2)
+    rhs = Z.new_empty(n, C + k)
+    rhs[:, :C] = side[:, real, k]
+    if k:  # free x free: the turn's block and its right side, summed over the points
+        sums = torch.stack([dot(nv + i, nv + j) for i in range(k) for j in range(k + 1)], 1).sum(2)
+        sums = sums.reshape(n, k, k + 1)
+        normal[:, C:, C:] = sums[..., :k]
+        rhs[:, C:] = sums[..., k]
+    return normal.double(), rhs.double()
+
+
 def _per_pair(x: torch.Tensor, table: torch.Tensor) -> torch.Tensor:
     """``x (P, C) @ table (C, Q)`` as one product per pair (see :func:`_fields`): ``(P, Q)``."""
     return torch.bmm(x[:, None, :], table.expand(x.shape[0], *table.shape))[:, 0]
@@ -554,7 +690,8 @@ def optimize_registration(
             (a coarser quadrature, for very large trees); the fold check always
             uses every cell and node.
         chunk: pairs evaluated at a time (bounded memory, same result; by
-            default as many as keep a chunk's float64 Jacobian near 64 MiB).
+            default as many as keep a chunk's work arrays, about 96 values per
+            point and pair, near 2**23 values).
 
     Returns:
         ``coef (P, C)``, ``energy (P,)`` (the weighted ``||q_t - O (q_s, gamma)||^2``),
@@ -581,14 +718,14 @@ def optimize_registration(
     cell = (1.0 / (H - 1)) * (2.0 * math.pi / W) * stride**2
     pair_weight = cell * (torch.ones(P, dtype=torch.float64, device=device) if weights is None
                           else weights.detach().to(device=device, dtype=torch.float64))
-    qt_all = q_target.detach()[:, ::stride, ::stride].reshape(P, -1, 3)
+    qt_all = q_target.detach()[:, ::stride, ::stride].reshape(P, -1, 3).transpose(1, 2).contiguous()  # (P, 3, Q)
     source = _roll(q_source.detach(), shift)
     u, v, tables = _jacobian_tables(basis, H, W, stride, dtype, device)
-    T = {name: x.T for name, x in tables.items()}  # (Q, C_part), for the Jacobian
+    separable = _separable_tables(basis, H, W, stride, dtype, device)
     n_u = basis.u_modes * basis.n_v
     Q = u.shape[0]
     if chunk is None:
-        chunk = max(16, 2**23 // max(1, 3 * Q * (C + k)))
+        chunk = max(16, 2**23 // (96 * Q))
     blocks = [slice(i, min(P, i + chunk)) for i in range(0, P, chunk)]
     fields = {} if P * 9 * R * (V_UPSAMPLING * W + 2 * _PAD) <= 2**26 else None  # keep the fine fields when small
 
@@ -611,33 +748,30 @@ def optimize_registration(
             dv, dv_u, dv_v = (_per_pair(b, tables[name]) for name in ("dv", "dv_u", "dv_v"))
             det = (1.0 + du_u) * (1.0 + dv_v) - du_v * dv_u
             sampled = sample_prepared(prepared(i, blk), (u + du)[:, :, None], (v + dv)[:, :, None], True, H, W)[:, :, 0]
-            S, S_u, S_v = sampled.reshape(n, Q, 3, 3).unbind(2)  # (n, Q, 3) each: value, d/du, d/dv
+            # points last from here on (n, ..., Q): every product below reads whole rows
+            S, S_u, S_v = sampled.reshape(n, Q, 9).transpose(1, 2).reshape(n, 3, 3, Q).unbind(1)  # value, d/du, d/dv
             root = det.clamp(min=1e-12).sqrt()
-            half = S / (2.0 * root[..., None])
-            ddet_a = T["du_u"][None] * (1.0 + dv_v)[..., None] - T["du_v"][None] * dv_u[..., None]  # (n, Q, C_du)
-            ddet_b = (1.0 + du_u)[..., None] * T["dv_v"][None] - du_v[..., None] * T["dv_u"][None]
-            # the Jacobian (n, Q, 3, C + k), written in place: d/da, d/db of the unrotated warp, then the turn
-            J = torch.empty(n, Q, 3, C + k, dtype=dtype, device=device)
-            J_a, J_b = J[..., :n_u], J[..., n_u:C]
-            torch.mul((root[..., None] * S_u)[..., None], T["du"][None, :, None, :], out=J_a)
-            J_a.addcmul_(half[..., None], ddet_a[:, :, None, :])
-            torch.mul((root[..., None] * S_v)[..., None], T["dv"][None, :, None, :], out=J_b)
-            J_b.addcmul_(half[..., None], ddet_b[:, :, None, :])
-            warped = S * root[..., None]
+            warped = S * root[:, None]
             qt = qt_all[blk]
+            free = []
             if k:
-                # in the source's frame: ||q_t - O w|| = ||O^T q_t - w||, and d(exp([x]) O w)/dx = O (-[w] O^T)
-                O = rot[group[blk]].to(dtype)  # (n, 3, 3)
-                qt = small_product(qt, O)
-                turn = -small_product(_skew(warped), O.transpose(1, 2)[:, None])  # (n, Q, 3, 3)
-                J[..., C:] = turn[..., 2:] if k == 1 else turn
-            residual = (qt - warped).reshape(n, 3 * Q)
-            J = J.reshape(n, 3 * Q, C + k)
+                # in the source's frame: ||q_t - O w|| = ||O^T q_t - w||, and d(exp([x]) O w)/dx = O (-[w] O^T),
+                # whose column j is -w x (row j of O)
+                O = rot[group[blk]].to(dtype)[..., None]  # (n, 3, 3, 1)
+                qt = torch.stack([qt[:, 0] * O[:, 0, i] + qt[:, 1] * O[:, 1, i] + qt[:, 2] * O[:, 2, i] for i in range(3)], 1)
+                w0, w1, w2 = warped.unbind(1)
+                for j in ((2,) if k == 1 else range(3)):
+                    o0, o1, o2 = O[:, j].unbind(1)
+                    free.append(torch.stack([w2 * o1 - w1 * o2, w0 * o2 - w2 * o0, w1 * o0 - w0 * o1], 1))
+            residual = qt - warped
             wt = pair_weight[blk]
-            energy[blk] = wt * residual.double().square().sum(1)
-            normal[blk] = wt[:, None, None] * torch.bmm(J.transpose(1, 2), J).double()
-            # (not a batched matrix-vector product: see small_product)
-            rhs[blk] = wt[:, None] * (J * residual[..., None]).sum(1).double()
+            energy[blk] = wt * residual.reshape(n, 3 * Q).double().square().sum(1)
+            # the Jacobian's columns: root S_u d(du) + S / (2 root) d(det)/d(du) (and the same for dv), then the turn
+            half = 0.5 / root
+            terms = torch.stack([root, half * (1.0 + dv_v), -half * dv_u, root, half * (1.0 + du_u), -half * du_v], 1)
+            nrm, side = _normal_equations(terms, [S_u, S_v, S], (0, 2, 2, 1, 2, 2), free + [residual], separable)
+            normal[blk] = wt[:, None, None] * nrm
+            rhs[blk] = wt[:, None] * side
         return energy, normal, rhs
 
     def per_group(x):

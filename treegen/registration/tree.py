@@ -25,9 +25,9 @@ import torch
 
 from ..geometry import normalize, srnf
 from .assignment import solve_assignments
-from .costs import candidate_costs, coarse_spectra, shift_costs, spectra, srnf_sq_norms
+from .costs import all_shift_costs, candidate_costs, coarse_spectra, shift_costs, spectra, srnf_sq_norms
 
-__all__ = ["Tree", "Matching", "match_exhaustive", "match_pruned", "match_in_order"]
+__all__ = ["Tree", "Matching", "match_exhaustive", "match_pruned", "match_pruned_rotations", "match_in_order"]
 
 
 @dataclass
@@ -172,7 +172,8 @@ def match_exhaustive(t1: Tree, t2: Tree, O: torch.Tensor, w: Weights) -> Matchin
         a, b = t1.levels[d], t2.levels[d]
         ia, ib = np.repeat(a, len(b)), np.tile(b, len(a))
         ta, tb = torch.as_tensor(ia, device=device), torch.as_tensor(ib, device=device)
-        bc, sh = shift_costs(t1.spec, f2, ta, tb, t1.sq, t2.sq, t1.W)
+        la, lb = torch.as_tensor(a, device=device), torch.as_tensor(b, device=device)
+        bc, sh = (x.flatten() for x in all_shift_costs(t1.spec[la], f2[lb], t1.sq[la], t2.sq[lb], t1.W))
         D = w.lambda_m * bc
         if d > 0:
             D = D + w.lambda_p * (t1.s[ta] - t2.s[tb]).square()
@@ -228,26 +229,50 @@ def match_pruned(t1: Tree, t2: Tree, O: torch.Tensor, w: Weights, max_depth: int
     the stacked descendant SRNFs). Exact shift-optimal costs are computed for
     the matched pairs only.
     """
+    return match_pruned_rotations(t1, t2, O[None], w, max_depth)[0]
+
+
+def match_pruned_rotations(t1: Tree, t2: Tree, rotations: torch.Tensor, w: Weights,
+                           max_depth: int | None = None) -> list[Matching]:
+    """:func:`match_pruned` for each of ``rotations (S, 3, 3)`` of the source, all in one pass.
+
+    The source's branches are taken ``S`` times over (branch ``b`` under
+    rotation ``r`` is ``r * N2 + b``), so every level's assignments of every
+    rotation are solved together.
+    """
     device, dtype = t1.q.device, t1.q.dtype
+    S, N2 = rotations.shape[0], len(t2)
     null1, desc1 = t1.subtree_costs(w)
     null2, desc2 = t2.subtree_costs(w)
-    c2 = _rotated(t2.coarse, O)
-    r1, r2 = int(t1.levels[0][0]), int(t2.levels[0][0])
-    pairs = [np.array([[r1, r2]])]
-    frontier = pairs[0]
     depth = min(len(t1.levels), len(t2.levels)) if max_depth is None else min(max_depth + 1, len(t1.levels), len(t2.levels))
-    sd1, sd2 = desc1.sqrt(), desc2.sqrt()
+    # the rotated low-pass spectra of the branches a candidate can be: those above the depth searched
+    near = np.nonzero(t2.depth < depth)[0]
+    place = np.zeros(N2, dtype=np.int64)
+    place[near] = np.arange(len(near))
+    near_t, place_t = torch.as_tensor(near, device=device), torch.as_tensor(place, device=device)
+    c2 = torch.cat([_rotated(t2.coarse[near_t], O) for O in rotations])  # (S * len(near), ...)
+    sq2, null2 = t2.sq[near_t].repeat(S), null2.repeat(S)  # sq2 as c2's rows
+    s2, sd2 = t2.s.repeat(S), desc2.sqrt().repeat(S)
+    r1, r2 = int(t1.levels[0][0]), int(t2.levels[0][0])
+    frontier = np.stack([np.full(S, r1), np.arange(S) * N2 + r2], 1)
+    pairs = [frontier]
+    sd1 = desc1.sqrt()
 
     def pair_cost(a, b):
-        c = candidate_costs(t1.coarse, c2, a, b, t1.sq, t2.sq, t1.W)
-        return w.lambda_m * c + w.lambda_p * (t1.s[a] - t2.s[b]).square() + w.lambda_s * (sd1[a] - sd2[b]).square()
+        nb = (b // N2) * len(near) + place_t[b % N2]
+        c = candidate_costs(t1.coarse, c2, a, nb, t1.sq, sq2, t1.W)
+        return w.lambda_m * c + w.lambda_p * (t1.s[a] - s2[b]).square() + w.lambda_s * (sd1[a] - sd2[b]).square()
+
+    def source_children(nodes, K):
+        block = _children_block(t2, nodes % N2, K)
+        return np.where(block >= 0, block + (nodes - nodes % N2)[:, None], -1)
 
     for _ in range(depth - 1):
-        k1, k2 = t1.n_children[frontier[:, 0]], t2.n_children[frontier[:, 1]]
+        k1, k2 = t1.n_children[frontier[:, 0]], t2.n_children[frontier[:, 1] % N2]
         new_pairs = []
         for K, idx in _group_by_width(k1, k2):  # one batched assignment per children count
             ch1 = _children_block(t1, frontier[idx, 0], K)
-            ch2 = _children_block(t2, frontier[idx, 1], K)
+            ch2 = source_children(frontier[idx, 1], K)
             cols, _ = _assign(ch1, ch2, pair_cost, null1, null2, device, dtype)
             picked = np.take_along_axis(ch2, cols.cpu().numpy(), 1)
             keep = (ch1 >= 0) & (picked >= 0)
@@ -258,10 +283,16 @@ def match_pruned(t1: Tree, t2: Tree, O: torch.Tensor, w: Weights, max_depth: int
         frontier = np.concatenate(new_pairs)
         pairs.append(frontier)
     pairs = np.concatenate(pairs)
-    b = torch.as_tensor(pairs[:, 1], device=device)
-    cost, shift = shift_costs(t1.spec, _rotated(t2.spec[b], O), torch.as_tensor(pairs[:, 0], device=device),
-                              torch.arange(len(pairs), device=device), t1.sq, t2.sq[b], t1.W)
-    return Matching(pairs, shift, cost)
+    rotation_of = pairs[:, 1] // N2
+    out = []
+    for r, O in enumerate(rotations):
+        mine = pairs[rotation_of == r]
+        mine = np.stack([mine[:, 0], mine[:, 1] % N2], 1)
+        b = torch.as_tensor(mine[:, 1], device=device)
+        cost, shift = shift_costs(t1.spec, _rotated(t2.spec[b], O), torch.as_tensor(mine[:, 0], device=device),
+                                  torch.arange(len(mine), device=device), t1.sq, t2.sq[b], t1.W)
+        out.append(Matching(mine, shift, cost))
+    return out
 
 
 def match_in_order(t1: Tree, t2: Tree) -> np.ndarray:
