@@ -547,10 +547,15 @@ def _normal_equations(terms: torch.Tensor, vectors: list, which: tuple, free: li
         out[..., :Hs, Ws:] = 0.0
         return out
 
+    def points(x):  # (n, Q) -> (n, Hs, Ws)
+        return x.view(n, Hs, Ws)
+
     # basis x basis: the sum over the points of term_f term_g <vector_f, vector_g> u_f u_g v_f v_g
     gram = padded(n, len(_TERM_PAIRS))
-    for t, (f, g) in enumerate(_TERM_PAIRS):
-        gram[:, t, :Hs, :Ws] = (terms[:, f] * terms[:, g] * dot(which[f], which[g])).view(n, Hs, Ws)
+    for t, (f, g) in enumerate(_TERM_PAIRS):  # written in place: memory traffic is most of the cost here
+        out = gram[:, t, :Hs, :Ws]
+        torch.mul(points(terms[:, f]), points(terms[:, g]), out=out)
+        out.mul_(points(dot(which[f], which[g])))
     Z = torch.matmul(tables["UU"], torch.matmul(gram, tables["VV"]))[..., : n_v * n_v]
     Z = Z.reshape(n, -1, M1, M1, n_v, n_v)
     blocks = Z.new_zeros(n, 2, 2, M1, M1, n_v, n_v)
@@ -565,7 +570,7 @@ def _normal_equations(terms: torch.Tensor, vectors: list, which: tuple, free: li
     cross = padded(n, 6, k + 1)
     for f in range(6):
         for j in range(k + 1):
-            cross[:, f, j, :Hs, :Ws] = (terms[:, f] * dot(which[f], nv + j)).view(n, Hs, Ws)
+            torch.mul(points(terms[:, f]), points(dot(which[f], nv + j)), out=cross[:, f, j, :Hs, :Ws])
     Y = torch.matmul(tables["U"][:, None], torch.matmul(cross, tables["V"][:, None]))
     Y = Y[..., :n_v]
     side = torch.stack([Y[:, 0] + Y[:, 1] + Y[:, 2], Y[:, 3] + Y[:, 4] + Y[:, 5]], 1)  # (n, 2, k+1, M+1, n_v)
