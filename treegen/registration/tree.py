@@ -146,6 +146,12 @@ def _rotated(spec: torch.Tensor, O: torch.Tensor) -> torch.Tensor:
     return spec @ O.T.to(spec.dtype)
 
 
+def _rotated_each(spec: torch.Tensor, rotations: torch.Tensor) -> torch.Tensor:
+    """``spec (N, ..., 3)`` under each of ``rotations (S, 3, 3)``: ``(S, N, ..., 3)``."""
+    flat = spec.reshape(1, -1, 3).expand(rotations.shape[0], -1, 3)
+    return torch.bmm(flat, rotations.transpose(1, 2).to(spec.dtype)).reshape(rotations.shape[0], *spec.shape)
+
+
 def match_exhaustive(t1: Tree, t2: Tree, O: torch.Tensor, w: Weights) -> Matching:
     """Optimal recursive matching by dynamic programming over all same-depth pairs (leaves up).
 
@@ -233,12 +239,14 @@ def match_pruned(t1: Tree, t2: Tree, O: torch.Tensor, w: Weights, max_depth: int
 
 
 def match_pruned_rotations(t1: Tree, t2: Tree, rotations: torch.Tensor, w: Weights,
-                           max_depth: int | None = None) -> list[Matching]:
+                           max_depth: int | None = None, exact: bool = True) -> list[Matching]:
     """:func:`match_pruned` for each of ``rotations (S, 3, 3)`` of the source, all in one pass.
 
     The source's branches are taken ``S`` times over (branch ``b`` under
     rotation ``r`` is ``r * N2 + b``), so every level's assignments of every
-    rotation are solved together.
+    rotation are solved together. Without ``exact``, the matched pairs' costs
+    are the low-pass ones of the candidates (and their shifts 0): a cheap
+    energy to compare many rotations by.
     """
     device, dtype = t1.q.device, t1.q.dtype
     S, N2 = rotations.shape[0], len(t2)
@@ -250,7 +258,7 @@ def match_pruned_rotations(t1: Tree, t2: Tree, rotations: torch.Tensor, w: Weigh
     place = np.zeros(N2, dtype=np.int64)
     place[near] = np.arange(len(near))
     near_t, place_t = torch.as_tensor(near, device=device), torch.as_tensor(place, device=device)
-    c2 = torch.cat([_rotated(t2.coarse[near_t], O) for O in rotations])  # (S * len(near), ...)
+    c2 = _rotated_each(t2.coarse[near_t], rotations).flatten(0, 1)  # (S * len(near), ...)
     sq2, null2 = t2.sq[near_t].repeat(S), null2.repeat(S)  # sq2 as c2's rows
     s2, sd2 = t2.s.repeat(S), desc2.sqrt().repeat(S)
     r1, r2 = int(t1.levels[0][0]), int(t2.levels[0][0])
@@ -284,15 +292,25 @@ def match_pruned_rotations(t1: Tree, t2: Tree, rotations: torch.Tensor, w: Weigh
         pairs.append(frontier)
     pairs = np.concatenate(pairs)
     rotation_of = pairs[:, 1] // N2
-    out = []
-    for r, O in enumerate(rotations):
-        mine = pairs[rotation_of == r]
-        mine = np.stack([mine[:, 0], mine[:, 1] % N2], 1)
-        b = torch.as_tensor(mine[:, 1], device=device)
-        cost, shift = shift_costs(t1.spec, _rotated(t2.spec[b], O), torch.as_tensor(mine[:, 0], device=device),
-                                  torch.arange(len(mine), device=device), t1.sq, t2.sq[b], t1.W)
-        out.append(Matching(mine, shift, cost))
-    return out
+    order = np.argsort(rotation_of, kind="stable")  # each rotation's pairs together, roots first
+    pairs, rotation_of = pairs[order], rotation_of[order]
+    b = torch.as_tensor(pairs[:, 1] % N2, device=device)
+    bounds = np.searchsorted(rotation_of, np.arange(S + 1))
+    if not exact:
+        a = torch.as_tensor(pairs[:, 0], device=device)
+        nb = torch.as_tensor(rotation_of * len(near), device=device) + place_t[b]
+        cost = candidate_costs(t1.coarse, c2, a, nb, t1.sq, sq2, t1.W)
+        shift = torch.zeros(len(pairs), dtype=torch.int64, device=device)
+        return [Matching(np.stack([pairs[i:j, 0], pairs[i:j, 1] % N2], 1), shift[i:j], cost[i:j])
+                for i, j in zip(bounds[:-1], bounds[1:])]
+    spec = t2.spec[b]  # (P, R, K, 3), each rotated by its own rotation
+    P = len(pairs)
+    turned = torch.bmm(spec.reshape(P, -1, 3), rotations[torch.as_tensor(rotation_of, device=device)].transpose(1, 2)
+                       .to(spec.dtype)).reshape(spec.shape)
+    cost, shift = shift_costs(t1.spec, turned, torch.as_tensor(pairs[:, 0], device=device),
+                              torch.arange(P, device=device), t1.sq, t2.sq[b], t1.W)
+    return [Matching(np.stack([pairs[i:j, 0], pairs[i:j, 1] % N2], 1), shift[i:j], cost[i:j])
+            for i, j in zip(bounds[:-1], bounds[1:])]
 
 
 def match_in_order(t1: Tree, t2: Tree) -> np.ndarray:
