@@ -200,3 +200,21 @@ def test_failed_write_leaves_nothing(tree, tmp_path, monkeypatch, target):
 def test_lazy_attributes():
     assert treegen.tree_to_mesh is tree_to_mesh
     assert treegen.export_mesh is export_mesh
+
+
+def test_tube_arrays_are_the_mesh_s_and_their_normals_point_out_like_the_smooth_shading_s():
+    from treegen.io.mesh import tube_arrays
+
+    tree = treegen.data.generate_trees("shrub", n=1, seed=3, grid=(16, 12), max_branches=10, dtype=torch.float64)
+    mesh = tree_to_mesh(tree, 0, colors="depth")
+    tubes = tube_arrays(tree, 0, colors="depth", normals=True)
+    np.testing.assert_array_equal(tubes["vertices"], mesh.vertices)
+    np.testing.assert_array_equal(tubes["faces"], mesh.faces)
+    np.testing.assert_array_equal(tubes["colors"], mesh.visual.vertex_colors)
+    n = tubes["normals"]
+    np.testing.assert_allclose(np.linalg.norm(n, axis=1), 1.0, atol=1e-12)
+    H, W = tree.grid_size
+    side = (np.arange(len(n)) % (H * W + 2)) < H * W  # the cap centres face along the axis instead
+    inner = side & ~np.isin(np.arange(len(n)) % (H * W + 2) // W, [0, H - 1])  # not on an end ring
+    cosine = np.einsum("ij,ij->i", n, mesh.vertex_normals)
+    assert float(np.median(cosine[inner])) > 0.999 and float(cosine[inner].min()) > 0.9

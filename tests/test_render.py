@@ -10,6 +10,8 @@ import numpy as np
 import pytest
 from PIL import Image
 
+import torch
+
 import treegen
 from treegen.render import render_trees
 
@@ -152,3 +154,18 @@ def test_import_treegen_loads_no_gl():
 def test_user_platform_kept():
     code = "import os, treegen.render; print(os.environ['PYOPENGL_PLATFORM'])"
     assert _run(code, PYOPENGL_PLATFORM="osmesa") == "osmesa"
+
+
+def test_a_large_tree_is_drawn_on_a_coarser_grid_that_looks_the_same(image, monkeypatch):
+    """Above the triangle budget a tile's tubes use every k-th ring and column: one tree's mesh at a time, bounded."""
+    import treegen.render as render
+
+    tree = treegen.data.generate_trees("shrub", n=1, seed=2, grid=(32, 32), max_branches=24)
+    full = render_trees(tree, size=(320, 320))
+    monkeypatch.setattr(render, "MAX_TILE_TRIANGLES", 20_000)
+    coarse_tree = render._within_budget(tree, 0)
+    assert coarse_tree.grid_size == (17, 16)  # every other ring (and the last) and column: 13,056 triangles
+    assert torch.equal(coarse_tree.points[0, :, -1], tree.points[0, :, -1, ::2])  # the tips are kept
+    coarse = render_trees(tree, size=(320, 320))
+    drawn, drawn_coarse = (full != WHITE).any(-1), (coarse != WHITE).any(-1)
+    assert float((drawn == drawn_coarse).mean()) > 0.99 and float(np.abs(full / 1.0 - coarse).mean()) < 2.0

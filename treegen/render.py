@@ -19,7 +19,9 @@ os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
 import numpy as np
 
 from ._atomic import atomic_write
-from .io.mesh import tree_to_mesh
+import torch
+
+from .io.mesh import branch_colors, tube_arrays
 from .structures import TreeBatch
 
 __all__ = ["check_renderer", "render_trees"]
@@ -45,6 +47,9 @@ def _srgb_to_linear(rgb: np.ndarray) -> np.ndarray:
     """sRGB values in ``[0, 1]`` -> linear; pyrender shades in linear light and gamma-encodes the result."""
     rgb = np.asarray(rgb, dtype=np.float64)
     return np.where(rgb <= 0.04045, rgb / 12.92, ((rgb + 0.055) / 1.055) ** 2.4)
+
+
+_LINEAR = np.round(255 * _srgb_to_linear(np.arange(256) / 255.0)).astype(np.uint8)  # sRGB byte -> linear byte
 
 
 def _import_pyrender():
@@ -120,14 +125,58 @@ def _grid_shape(n: int, layout: str, columns) -> tuple[int, int]:
     return math.ceil(n / columns), columns
 
 
+def _real_points(trees: TreeBatch, index: int) -> torch.Tensor:
+    """The grid points of tree ``index``'s real branches, ``(M, 3)`` float64."""
+    return trees.points[index][trees.mask[index]].detach().cpu().to(torch.float64).reshape(-1, 3)
+
+
+MAX_TILE_TRIANGLES = 2_000_000  # more than a tile has pixels many times over: larger trees are drawn on a coarser grid
+
+
+def _within_budget(trees: TreeBatch, index: int) -> TreeBatch:
+    """Tree ``index`` alone, on every ``k``-th ring (and the last) and column where its tubes would have more than
+    ``MAX_TILE_TRIANGLES`` triangles (at least 3 columns; a tile of a few hundred pixels shows no difference)."""
+    H, W = trees.grid_size
+    R = int(trees.mask[index].sum())
+    k = 1
+    while R * 2 * ((H - 1) // k + 1) * (W // k) > MAX_TILE_TRIANGLES and W // (k + 1) >= 3:
+        k += 1
+    rings = sorted(set(range(0, H, k)) | {H - 1})
+    one = slice(index, index + 1)
+    points = trees.points[one][:, :, rings][:, :, :, ::k][:, :, :, : W // k]
+    return TreeBatch(points, trees.parent[one], trees.s[one], trees.mask[one], validate=False)
+
+
+def _slot_colors(trees: TreeBatch, index: int, color_by):
+    return None if color_by is None else branch_colors(trees, index, by=color_by)
+
+
+def _tile_mesh(pyrender, trees: TreeBatch, index: int, color_by, centre: np.ndarray, radius: float, material):
+    """Tree ``index`` as a pyrender mesh in its tile's unit sphere, straight from the grid (no trimesh on the way:
+    a 2,000-branch tree has 4 million faces), smooth-shaded by the surface's own normals."""
+    tubes = tube_arrays(_within_budget(trees, index), 0, colors=_slot_colors(trees, index, color_by), normals=True)
+    # into the unit sphere in float64 before pyrender's float32: trees far from the origin or of any size draw the same
+    positions = ((tubes["vertices"] - centre) / radius).astype(np.float32)
+    color = tubes["colors"]
+    if color is not None:
+        # Shading multiplies vertex colours in linear light, then gamma-encodes:
+        # linearise so the drawn colours match the palette instead of washing out.
+        color = color.copy()
+        color[:, :3] = _LINEAR[color[:, :3]]
+    primitive = pyrender.Primitive(positions=positions, normals=tubes["normals"].astype(np.float32), color_0=color,
+                                   indices=tubes["faces"].astype(np.uint32), material=material, mode=4)  # triangles
+    return pyrender.Mesh([primitive])
+
+
 # -------------------------------------------------------------------- camera
-def _bounding_sphere(vertices: Sequence[np.ndarray]) -> tuple[np.ndarray, float]:
-    """Centre (of the bounding box) and radius enclosing all ``(V_k, 3)`` arrays."""
-    lo = np.min([v.min(0) for v in vertices], 0)
-    hi = np.max([v.max(0) for v in vertices], 0)
+def _bounding_sphere(points: Sequence[torch.Tensor]) -> tuple[np.ndarray, float]:
+    """Centre (of the bounding box) and radius enclosing all ``(M_k, 3)`` point sets."""
+    bounds = [p.aminmax(dim=0) for p in points]
+    lo = torch.stack([b.min for b in bounds]).amin(0)
+    hi = torch.stack([b.max for b in bounds]).amax(0)
     centre = 0.5 * (lo + hi)
-    radius = max(float(np.linalg.norm(v - centre, axis=1).max()) for v in vertices)
-    return centre, radius if radius > 0 else 1.0
+    radius = max(float(torch.linalg.vector_norm(p - centre, dim=1).max()) for p in points)
+    return centre.numpy(), radius if radius > 0 else 1.0
 
 
 def _direction(elevation_deg: float, azimuth_deg: float) -> np.ndarray:
@@ -206,22 +255,16 @@ def render_trees(
         if path.suffix.lower() != ".png":
             raise ValueError(f"path must end in .png, got {str(path)!r}")
 
-    meshes = [tree_to_mesh(t, b, colors=color_by) for t, b in items]
-    if color_by is not None:
-        # Shading multiplies vertex colours in linear light, then gamma-encodes:
-        # linearise so the drawn colours match the palette instead of washing out.
-        for m in meshes:
-            vc = m.visual.vertex_colors
-            vc[:, :3] = np.round(255 * _srgb_to_linear(vc[:, :3] / 255.0)).astype(np.uint8)
-            m.visual.vertex_colors = vc
-    spheres = [_bounding_sphere([m.vertices]) for m in meshes]
+    # one tree's mesh at a time (a strip of large trees would otherwise hold all of them), framed by
+    # spheres from the points alone (the end caps' centres lie inside their rings)
+    points = [_real_points(t, b) for t, b in items]
+    for (t, b), p in zip(items, points):
+        if not len(p):
+            tube_arrays(t, b)  # raises: the tree has no real branch
+    spheres = [_bounding_sphere([p]) for p in points]
     if shared_scale:
-        spheres = [_bounding_sphere([m.vertices for m in meshes])] * len(meshes)
-    # into the unit sphere in float64 before pyrender's float32: trees far from the
-    # origin or of any size draw the same
-    for m, (centre, radius) in zip(meshes, spheres):
-        m.vertices = (m.vertices - centre) / radius
-
+        spheres = [_bounding_sphere(points)] * len(items)
+    del points
     pyrender = _import_pyrender()
     try:
         renderer = pyrender.OffscreenRenderer(viewport_width=width, viewport_height=height)
@@ -246,10 +289,12 @@ def render_trees(
     origin = np.zeros(3)  # every tile's sphere (its own or the shared one) is now the unit sphere: one camera for all
     dist = _camera_distance(1.0, width / height)
     near = max(dist - 1.5, 1e-3 * dist)
+    colored = pyrender.MetallicRoughnessMaterial(baseColorFactor=[1.0, 1.0, 1.0, 1.0], metallicFactor=0.2,
+                                                 roughnessFactor=0.8, alphaMode="OPAQUE")
     try:
-        for k, mesh in enumerate(meshes):
+        for k, ((tree, b), (centre, radius)) in enumerate(zip(items, spheres)):
             scene = pyrender.Scene(bg_color=np.append(bg / 255.0, 1.0), ambient_light=np.full(3, 0.3))
-            scene.add(pyrender.Mesh.from_trimesh(mesh, material=plain, smooth=True))
+            scene.add(_tile_mesh(pyrender, tree, b, color_by, centre, radius, plain or colored))
             camera = pyrender.PerspectiveCamera(yfov=_YFOV, aspectRatio=width / height, znear=near, zfar=dist + 1.5)
             scene.add(camera, pose=_look_at(dist * view, origin))
             scene.add(pyrender.DirectionalLight(intensity=3.0), pose=_look_at(key_dir, origin))

@@ -35,6 +35,7 @@ __all__ = [
     "export_mesh",
     "grid_faces",
     "tree_to_mesh",
+    "tube_arrays",
 ]
 
 #: File types :func:`export_mesh` writes, keyed by file suffix.
@@ -183,35 +184,77 @@ def tree_to_mesh(trees: TreeBatch, index: int = 0, colors=None) -> trimesh.Trime
         ValueError: where the tree has no surface (no real branch, or every
             point on one point or one line).
     """
+    tubes = tube_arrays(trees, index, colors)
+    mesh = trimesh.Trimesh(
+        vertices=tubes["vertices"],
+        faces=tubes["faces"],
+        vertex_colors=tubes["colors"],
+        face_attributes={"branch": np.repeat(tubes["slots"].astype(np.int32), len(grid_faces(*trees.grid_size)))},
+        process=False,  # keep the documented vertex layout; tubes must not be welded
+    )
+    mesh.metadata.update(tree_index=tubes["index"], grid=list(trees.grid_size), branch_slots=tubes["slots"].tolist())
+    return mesh
+
+
+def tube_arrays(trees: TreeBatch, index: int = 0, colors=None, normals: bool = False) -> dict:
+    """The arrays of :func:`tree_to_mesh`'s mesh, without building it (for drawing large trees).
+
+    Returns ``{"vertices": (V, 3) float64, "faces": (F, 3) int64, "colors": (V, 4) uint8 or None,
+    "slots": (R,), "index": int}``, and with ``normals`` also ``"normals" (V, 3)``: unit outward
+    normals from the surface itself (``F_u x F_v`` on the grid, the axis at the end caps), as a
+    smooth shading of the tubes would use them. Raises ``ValueError`` for a tree with no surface.
+    """
     index = _check_index(trees, index)
     rgba = _resolve_colors(trees, index, colors)
     H, W = trees.grid_size
     slots = torch.nonzero(trees.mask[index]).flatten().cpu().numpy()
     R = len(slots)
-    pts = trees.points[index].detach().cpu().to(torch.float64).numpy()[slots]  # (R, H, W, 3)
-    grid = pts.reshape(R, H * W, 3)
+    real = trees.points[index].detach().cpu().to(torch.float64)[torch.as_tensor(slots)]  # (R, H, W, 3)
+    # (the end centroids lie inside their rings: the extent is the points')
+    extent = float(torch.sub(*real.reshape(-1, 3).aminmax(dim=0)[::-1]).max()) if R else 0.0
+    pts = real.numpy()
     ends = pts[:, [0, H - 1]].mean(2)  # (R, 2, 3) base and tip ring centroids
-    vertices = np.concatenate([grid, ends], 1).reshape(-1, 3)
-
+    vertices = np.concatenate([pts.reshape(R, H * W, 3), ends], 1).reshape(-1, 3)
+    normal, length = _surface_normals(pts)
+    area = 0.5 * float(length.sum())  # about the side area (the v-differences span two columns)
+    if not area > 1e-12 * extent**2:  # no surface: nothing to draw or write
+        what = "it has no real branch" if not R else f"its surface area is {area:.3g} (extent {extent:.3g})"
+        raise ValueError(f"tree {index} is degenerate: {what}; there is no surface to mesh")
     template = grid_faces(H, W)  # (F0, 3) for one branch
     per_branch = H * W + 2
-    faces = (template[None] + (np.arange(R) * per_branch)[:, None, None]).reshape(-1, 3)
-    face_branch = np.repeat(slots.astype(np.int32), len(template))
+    out = {
+        "vertices": vertices,
+        "faces": (template[None] + (np.arange(R) * per_branch)[:, None, None]).reshape(-1, 3),
+        "colors": None if rgba is None else np.repeat(rgba[slots], per_branch, axis=0),
+        "slots": slots,
+        "index": index,
+    }
+    if normals:
+        out["normals"] = _unit_normals(normal, length, ends)
+    return out
 
-    vertex_colors = None if rgba is None else np.repeat(rgba[slots], per_branch, axis=0)
-    mesh = trimesh.Trimesh(
-        vertices=vertices,
-        faces=faces,
-        vertex_colors=vertex_colors,
-        face_attributes={"branch": face_branch},
-        process=False,  # keep the documented vertex layout; tubes must not be welded
-    )
-    mesh.metadata.update(tree_index=index, grid=[H, W], branch_slots=slots.tolist())
-    extent = float(np.ptp(vertices, axis=0).max()) if R else 0.0
-    if not mesh.area > 1e-12 * extent**2:  # every point on one point or one line: nothing to draw or write
-        what = "it has no real branch" if not R else f"its surface area is {float(mesh.area):.3g} (extent {extent:.3g})"
-        raise ValueError(f"tree {index} is degenerate: {what}; there is no surface to mesh")
-    return mesh
+
+def _surface_normals(pts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``F_u x F_v`` by differences on the grid (outwards, see :func:`grid_faces`) and its length, at every node
+    of tubes ``pts (R, H, W, 3)``: ``(R, H, W, 3)``, ``(R, H, W)``."""
+    d_u = np.gradient(pts, axis=1)
+    d_v = np.roll(pts, -1, axis=2) - np.roll(pts, 1, axis=2)
+    n = np.cross(d_u, d_v)
+    return n, np.sqrt(np.einsum("...i,...i->...", n, n))
+
+
+def _unit_normals(n: np.ndarray, length: np.ndarray, ends: np.ndarray) -> np.ndarray:
+    """Unit normals ``(R * (H*W + 2), 3)`` of the tubes' vertices, from :func:`_surface_normals` and the end
+    centroids ``ends (R, 2, 3)``: where a ring shrinks to a point (a closed tip) the axis instead."""
+    R, H, W, _ = n.shape
+    axis = ends[:, 1] - ends[:, 0]
+    axis = axis / np.maximum(np.linalg.norm(axis, axis=-1, keepdims=True), 1e-300)
+    fallback = np.where(np.arange(H)[None, :, None, None] < H / 2, -axis[:, None, None], axis[:, None, None])
+    scale = np.maximum(length.max(axis=(1, 2), keepdims=True), 1e-300)[..., None]
+    length = length[..., None]
+    unit = np.where(length > 1e-9 * scale, n / np.maximum(length, 1e-300), fallback)
+    caps = np.stack([-axis, axis], 1)  # the base cap faces back along the axis, the tip cap forwards
+    return np.concatenate([unit.reshape(R, H * W, 3), caps], 1).reshape(-1, 3)
 
 
 def _file_type(path: Path, file_type) -> str:
