@@ -204,7 +204,7 @@ def test_a_failed_save_leaves_nothing_behind(tmp_path, monkeypatch):
         f.write(b"partial")
         raise RuntimeError("disk full")
 
-    monkeypatch.setattr(np, "savez_compressed", broken)
+    monkeypatch.setattr(np, "savez", broken)
     with pytest.raises(RuntimeError, match="disk full"):
         treegen.save(tmp_path / "new.npz", batch)
     with pytest.raises(RuntimeError, match="disk full"):

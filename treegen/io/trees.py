@@ -40,6 +40,8 @@ def save(path, trees: TreeBatch) -> Path:
 
     Points and ``s`` keep the trees' dtype where it is float64, else are
     stored as float32 (half precision included); a failure leaves no file behind.
+    The arrays are stored as they are (deflate saves a fifth of float surfaces'
+    bytes at about 25 MB/s, slower than the work that makes most files).
     """
     if not isinstance(trees, TreeBatch):
         raise TypeError(f"trees must be a TreeBatch, got {type(trees).__name__}")
@@ -54,7 +56,7 @@ def save(path, trees: TreeBatch) -> Path:
         "version": np.array(VERSION, dtype=np.int64),
     }
     with atomic_write(path) as f:
-        np.savez_compressed(f, **arrays)
+        np.savez(f, **arrays)
     return path
 
 
