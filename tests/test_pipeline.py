@@ -388,3 +388,30 @@ def test_fit_and_sample_killed_outright_then_run_again_finish_and_leave_nothing_
     assert done.returncode == 0, done.stderr
     assert not list(samples.glob(".stage-*"))  # the killed run's stage removed
     assert treegen.load(samples / "samples.npz").batch_size == 3
+
+
+def test_the_fit_s_sample_check_in_memory_bounded_blocks_equals_the_whole(monkeypatch):
+    """A 2,000-branch model's 1,000 check samples would be 30 GB: they are drawn and counted in blocks."""
+    import treegen.pipeline as pipeline
+    from treegen.data import generate_trees
+
+    pool = generate_trees("herb", n=12, seed=5, grid=(8, 8), max_branches=8)
+    pool = pool.with_points(torch.where(torch.arange(12)[:, None, None, None, None] == 3, -pool.points, pool.points))
+
+    class Drawn:  # hands out the pool in order, whatever the block size
+        parent_ = pool.parent[0]
+
+        def __init__(self):
+            self.sizes, self.at = [], 0
+
+        def sample(self, n, generator=None):
+            self.sizes.append(n)
+            self.at += n
+            return pool[self.at - n : self.at]
+
+    whole = pipeline.check_samples(Drawn(), pool, n=12)
+    model = Drawn()
+    monkeypatch.setattr(pipeline, "CHECK_BYTES", 5 * 4 * pool.num_slots * 8 * 8 * 3)
+    blocks = pipeline.check_samples(model, pool, n=12)
+    assert model.sizes == [5, 5, 2] and blocks == whole
+    assert whole["validity"]["samples"] == 12 and whole["validity"]["inverted"] == 1  # the tree turned inside out

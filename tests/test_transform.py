@@ -45,16 +45,22 @@ def test_transform_in_worker_processes_gives_the_same_codes(fitted):
     torch.testing.assert_close(codes, model.transform(trees[:4], **OPTIONS), rtol=0, atol=1e-9)
 
 
-def test_transform_does_not_see_sibling_order_or_where_the_tree_stands(fitted):
-    # (a turn about the vertical is not in this list: the upright search can end in another
-    # rotation for a turned copy, and then in other codes; see the registration issue)
+def test_transform_does_not_see_sibling_order_where_the_tree_stands_or_how_it_is_turned(fitted):
+    import math
+
     trees, _, model = fitted
     tree = trees[3]
     shuffled, _ = permute_siblings(tree, seed=4)
     moved = shuffled.with_points((shuffled.points + torch.tensor([3.0, -2.0, 0.5], dtype=tree.dtype))
                                  * shuffled.mask[..., None, None, None])
+    turned = []
+    for degrees in (50.0, 130.0, -80.0):  # not quarter turns
+        t = math.radians(degrees)
+        turn = torch.tensor([[math.cos(t), -math.sin(t), 0.0], [math.sin(t), math.cos(t), 0.0], [0.0, 0.0, 1.0]],
+                            dtype=tree.dtype)
+        turned.append(shuffled.with_points(shuffled.points @ turn.T))
     base = model.transform([tree], **OPTIONS)
-    for other in (shuffled, moved):
+    for other in (shuffled, moved, *turned):
         torch.testing.assert_close(model.transform([other], **OPTIONS), base, rtol=0, atol=1e-6)
 
 

@@ -467,6 +467,7 @@ def _fit_into(cfg: dict, out: Path, stage: Path, progress: bool) -> dict:
 
 
 CHECK_SAMPLES = 1000  # samples the fit checks for validity and compares with the training trees
+CHECK_BYTES = 2**30  # of sampled points at a time
 
 
 def check_samples(model, trees: TreeBatch, seed: int = 0, n: int = CHECK_SAMPLES) -> dict:
@@ -480,10 +481,19 @@ def check_samples(model, trees: TreeBatch, seed: int = 0, n: int = CHECK_SAMPLES
     from .metrics.validity import tree_validity
 
     g = torch.Generator().manual_seed(int(seed) + 1)
-    samples = model.sample(n, generator=g)
     ground = float(model.ground_) if hasattr(model, "ground_") else None
-    counts = tree_validity(samples, ground=ground).counts()
-    a, b = tree_statistics(samples), tree_statistics(trees)
+    # in blocks of at most CHECK_BYTES of points: 1,000 samples of a 2,000-branch model are 30 GB
+    slots = int(model.parent_.shape[0]) if hasattr(model, "parent_") else trees.num_slots
+    per_tree = 4 * slots * trees.grid_size[0] * trees.grid_size[1] * 3
+    block = max(1, min(n, CHECK_BYTES // per_tree))
+    counts, stats = {}, []
+    for start in range(0, n, block):
+        samples = model.sample(min(block, n - start), generator=g)
+        for k, c in tree_validity(samples, ground=ground).counts().items():
+            counts[k] = counts.get(k, 0) + c
+        stats.append(tree_statistics(samples))
+    a = {k: torch.cat([s[k] for s in stats]) for k in stats[0]}
+    b = tree_statistics(trees)
     return {"validity": dict(counts, samples=n),
             "fidelity": {"samples": n, "ks": {k: ks_distance(a[k], b[k]) for k in a}}}
 
