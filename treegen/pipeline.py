@@ -468,11 +468,14 @@ def _fit_into(cfg: dict, out: Path, stage: Path, progress: bool) -> dict:
 
 CHECK_SAMPLES = 1000  # samples the fit checks for validity and compares with the training trees
 CHECK_BYTES = 2**30  # of sampled points at a time
+CHECK_TOTAL_BYTES = 2**32  # of sampled points in all
+CHECK_LEAST = 100
 
 
 def check_samples(model, trees: TreeBatch, seed: int = 0, n: int = CHECK_SAMPLES) -> dict:
     """Validity of ``n`` samples and their KS distances to ``trees`` (the training trees), per statistic.
 
+    Fewer than ``n`` (at least ``CHECK_LEAST``) for large trees: ``CHECK_TOTAL_BYTES`` of points in all.
     Returns ``{"validity": counts, "fidelity": {"samples": n, "ks": {statistic: distance}}}``
     (see :func:`treegen.metrics.tree_validity` and :mod:`treegen.metrics.shape`).
     """
@@ -482,9 +485,11 @@ def check_samples(model, trees: TreeBatch, seed: int = 0, n: int = CHECK_SAMPLES
 
     g = torch.Generator().manual_seed(int(seed) + 1)
     ground = float(model.ground_) if hasattr(model, "ground_") else None
-    # in blocks of at most CHECK_BYTES of points: 1,000 samples of a 2,000-branch model are 30 GB
+    # in blocks of at most CHECK_BYTES of points (1,000 samples of a 2,000-branch model are 30 GB), and no more
+    # than CHECK_TOTAL_BYTES of them in all (at least CHECK_LEAST samples): the check costs less than the fit
     slots = int(model.parent_.shape[0]) if hasattr(model, "parent_") else trees.num_slots
     per_tree = 4 * slots * trees.grid_size[0] * trees.grid_size[1] * 3
+    n = min(n, max(CHECK_LEAST, CHECK_TOTAL_BYTES // per_tree))
     block = max(1, min(n, CHECK_BYTES // per_tree))
     counts, stats = {}, []
     for start in range(0, n, block):

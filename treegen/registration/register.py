@@ -205,22 +205,28 @@ def _pair_weights(t1: Tree, m: Matching, w: Weights) -> torch.Tensor | None:
 
 def matching_energy(t1: Tree, t2: Tree, pairs: np.ndarray, branch_cost: torch.Tensor, w: Weights, max_depth=None) -> torch.Tensor:
     """Energy of a matching with per-pair branch costs (shift-optimal, no local reparameterisation)."""
+    return matching_energies(t1, t2, [Matching(pairs, None, branch_cost)], w, max_depth)[0]
+
+
+def matching_energies(t1: Tree, t2: Tree, matchings: list, w: Weights, max_depth=None) -> torch.Tensor:
+    """:func:`matching_energy` of each of several matchings of one pair of trees, all at once: ``(S,)``."""
     dev, dt = t1.q.device, t1.q.dtype
+    pairs = np.concatenate([m.pairs for m in matchings])
+    which = torch.as_tensor(np.repeat(np.arange(len(matchings)), [len(m.pairs) for m in matchings]), device=dev)
     a, b = torch.as_tensor(pairs[:, 0], device=dev), torch.as_tensor(pairs[:, 1], device=dev)
     lam1 = _depth_weights(t1.depth, w.lambda_s, dev, dt)
     lam2 = _depth_weights(t2.depth, w.lambda_s, dev, dt)
     nonroot = torch.as_tensor(t1.parent[pairs[:, 0]] >= 0, device=dev)
-    matched_terms = lam1[a] * (w.lambda_m * branch_cost + w.lambda_p * (t1.s[a] - t2.s[b]).square() * nonroot)
-    un1 = np.ones(len(t1), dtype=bool)
-    un1[pairs[:, 0]] = False
-    un2 = np.ones(len(t2), dtype=bool)
-    un2[pairs[:, 1]] = False
-    if max_depth is not None:
-        un1 &= t1.depth <= max_depth
-        un2 &= t2.depth <= max_depth
-    u1 = torch.as_tensor(un1, device=dev)
-    u2 = torch.as_tensor(un2, device=dev)
-    return matched_terms.sum() + w.lambda_m * ((lam1 * t1.sq)[u1].sum() + (lam2 * t2.sq)[u2].sum())
+    cost = torch.cat([m.branch_cost for m in matchings])
+    matched = lam1[a] * (w.lambda_m * cost + w.lambda_p * (t1.s[a] - t2.s[b]).square() * nonroot)
+    # the unmatched branches (within max_depth) of each matching: all of them, less the matched ones
+    deepest = math.inf if max_depth is None else max_depth
+    un1 = torch.as_tensor(t1.depth <= deepest, device=dev)[None].repeat(len(matchings), 1)
+    un2 = torch.as_tensor(t2.depth <= deepest, device=dev)[None].repeat(len(matchings), 1)
+    un1[which, a] = False
+    un2[which, b] = False
+    total = torch.zeros(len(matchings), dtype=dt, device=dev).index_add_(0, which, matched)
+    return total + w.lambda_m * ((un1 * (lam1 * t1.sq)).sum(1) + (un2 * (lam2 * t2.sq)).sum(1))
 
 
 def layout_energy(layout: TreeBatch, w: Weights) -> tuple[torch.Tensor, dict]:
@@ -258,43 +264,21 @@ UPRIGHT_ANGLES = 36  # turns about z whose matchings are compared before any is 
 REFINED_STARTS = 3  # the best local minima among them that are refined
 
 
-def _energies(t1: Tree, t2: Tree, matchings: list, w: Weights, max_depth) -> list[float]:
-    """:func:`matching_energy` of each of several matchings of one pair of trees, all at once."""
-    dev, dt = t1.q.device, t1.q.dtype
-    pairs = np.concatenate([m.pairs for m in matchings])
-    which = torch.as_tensor(np.repeat(np.arange(len(matchings)), [len(m.pairs) for m in matchings]), device=dev)
-    a, b = torch.as_tensor(pairs[:, 0], device=dev), torch.as_tensor(pairs[:, 1], device=dev)
-    lam1 = _depth_weights(t1.depth, w.lambda_s, dev, dt)
-    lam2 = _depth_weights(t2.depth, w.lambda_s, dev, dt)
-    nonroot = torch.as_tensor(t1.parent[pairs[:, 0]] >= 0, device=dev)
-    cost = torch.cat([m.branch_cost for m in matchings])
-    matched = lam1[a] * (w.lambda_m * cost + w.lambda_p * (t1.s[a] - t2.s[b]).square() * nonroot)
-    # the unmatched branches (within max_depth) of each matching: all of them, less the matched ones
-    counted1 = torch.as_tensor(t1.depth <= (math.inf if max_depth is None else max_depth), device=dev)
-    counted2 = torch.as_tensor(t2.depth <= (math.inf if max_depth is None else max_depth), device=dev)
-    un1 = counted1[None].repeat(len(matchings), 1)
-    un2 = counted2[None].repeat(len(matchings), 1)
-    un1[which, a] = False
-    un2[which, b] = False
-    total = torch.zeros(len(matchings), dtype=dt, device=dev).index_add_(0, which, matched)
-    total = total + w.lambda_m * ((un1 * (lam1 * t1.sq)).sum(1) + (un2 * (lam2 * t2.sq)).sum(1))
-    return total.tolist()
-
-
 def _search_rotation(t1: Tree, t2: Tree, w: Weights, rotation: str, iterations: int, max_depth):
     """The source's rotation whose pruned matching has the lowest energy.
 
     ``"upright"``: the matchings of ``UPRIGHT_ANGLES`` turns about ``z`` all
     around (their energies from low-pass costs), and the ``REFINED_STARTS``
-    best local minima of those energies on the circle refined, so that a turn of the source by any angle finds the same
-    registration. ``"so3"``: the identity and the principal-axis alignments
-    refined. A refinement alternates matching and (weighted) Procrustes, every
-    start at once.
+    best local minima of those energies on the circle refined, so that a
+    turn of the source by any angle finds the same registration. ``"so3"``:
+    the identity and the principal-axis alignments refined. A refinement
+    alternates matching and (weighted) Procrustes, every start at once.
     """
     upright = rotation == "upright"
     if upright:
         starts = torch.stack(start_rotations(t1.points, t2.points, upright=True, extra=UPRIGHT_ANGLES - 4))
-        energy = _energies(t1, t2, match_pruned_rotations(t1, t2, starts, w, max_depth, exact=False), w, max_depth)
+        scan = match_pruned_rotations(t1, t2, starts, w, max_depth, exact=False)
+        energy = matching_energies(t1, t2, scan, w, max_depth).tolist()
         n = len(energy)
         minima = [i for i in range(n) if energy[i] <= energy[i - 1] and energy[i] <= energy[(i + 1) % n]]
         starts = starts[sorted(minima, key=lambda i: (energy[i], i))[:REFINED_STARTS]]
@@ -313,7 +297,8 @@ def _search_rotation(t1: Tree, t2: Tree, w: Weights, rotation: str, iterations: 
                 still.append(i)
             starts[i] = O
         active = still
-    energy = _energies(t1, t2, match_pruned_rotations(t1, t2, starts, w, max_depth), w, max_depth)
+    final = match_pruned_rotations(t1, t2, starts, w, max_depth)
+    energy = matching_energies(t1, t2, final, w, max_depth).tolist()
     return starts[min(range(len(starts)), key=lambda i: (energy[i], i))]
 
 

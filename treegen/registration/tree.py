@@ -296,19 +296,16 @@ def match_pruned_rotations(t1: Tree, t2: Tree, rotations: torch.Tensor, w: Weigh
     pairs, rotation_of = pairs[order], rotation_of[order]
     b = torch.as_tensor(pairs[:, 1] % N2, device=device)
     bounds = np.searchsorted(rotation_of, np.arange(S + 1))
-    if not exact:
-        a = torch.as_tensor(pairs[:, 0], device=device)
+    a = torch.as_tensor(pairs[:, 0], device=device)
+    if exact:
+        spec = t2.spec[b]  # (P, R, K, 3), each rotated by its own rotation
+        turn = rotations[torch.as_tensor(rotation_of, device=device)].transpose(1, 2).to(spec.dtype)
+        turned = torch.bmm(spec.reshape(len(pairs), -1, 3), turn).reshape(spec.shape)
+        cost, shift = shift_costs(t1.spec, turned, a, torch.arange(len(pairs), device=device), t1.sq, t2.sq[b], t1.W)
+    else:
         nb = torch.as_tensor(rotation_of * len(near), device=device) + place_t[b]
         cost = candidate_costs(t1.coarse, c2, a, nb, t1.sq, sq2, t1.W)
         shift = torch.zeros(len(pairs), dtype=torch.int64, device=device)
-        return [Matching(np.stack([pairs[i:j, 0], pairs[i:j, 1] % N2], 1), shift[i:j], cost[i:j])
-                for i, j in zip(bounds[:-1], bounds[1:])]
-    spec = t2.spec[b]  # (P, R, K, 3), each rotated by its own rotation
-    P = len(pairs)
-    turned = torch.bmm(spec.reshape(P, -1, 3), rotations[torch.as_tensor(rotation_of, device=device)].transpose(1, 2)
-                       .to(spec.dtype)).reshape(spec.shape)
-    cost, shift = shift_costs(t1.spec, turned, torch.as_tensor(pairs[:, 0], device=device),
-                              torch.arange(P, device=device), t1.sq, t2.sq[b], t1.W)
     return [Matching(np.stack([pairs[i:j, 0], pairs[i:j, 1] % N2], 1), shift[i:j], cost[i:j])
             for i, j in zip(bounds[:-1], bounds[1:])]
 
