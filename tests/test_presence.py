@@ -57,7 +57,10 @@ def test_branch_counts_follow_the_data(herb):
     data = trees.num_branches_per_tree()
     inside = (counts >= data.min()) & (counts <= data.max())
     assert float(inside.double().mean()) > 0.99  # below only where too few slots had a valid branch
-    assert ks_distance(counts.numpy(), data.numpy()) < 0.2
+    # 16 data trees: their CDF moves in steps of 1/16, and their 95% two-sample KS bound against 2,000 samples is
+    # about 0.34. The fit itself moves this by more than a step between CPUs' vector widths (0.18-0.22 seen:
+    # the herb Karcher mean stalls on near-ties, see the generator issue), so the bound is four steps.
+    assert ks_distance(counts.numpy(), data.numpy()) <= 0.25
     # a species whose trees all have the cap's count: samples have it too
     shrubs, _, fixed = _fitted("shrub")
     n = int(shrubs.num_branches_per_tree()[0])
