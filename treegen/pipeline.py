@@ -467,7 +467,7 @@ def _fit_into(cfg: dict, out: Path, stage: Path, progress: bool) -> dict:
 
 
 CHECK_SAMPLES = 1000  # samples the fit checks for validity and compares with the training trees
-CHECK_BYTES = 2**30  # of sampled points at a time
+CHECK_BYTES = 2**31  # of sampled points at a time (a model of up to 174 slots of 32x32 draws its 1,000 in one)
 CHECK_TOTAL_BYTES = 2**32  # of sampled points in all
 CHECK_LEAST = 100
 
