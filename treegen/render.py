@@ -154,7 +154,8 @@ def _slot_colors(trees: TreeBatch, index: int, color_by):
 def _tile_mesh(pyrender, trees: TreeBatch, index: int, color_by, centre: np.ndarray, radius: float, material):
     """Tree ``index`` as a pyrender mesh in its tile's unit sphere, straight from the grid (no trimesh on the way:
     a 2,000-branch tree has 4 million faces), smooth-shaded by the surface's own normals."""
-    tubes = tube_arrays(_within_budget(trees, index), 0, colors=_slot_colors(trees, index, color_by), normals=True)
+    tubes = tube_arrays(_within_budget(trees, index), 0, colors=_slot_colors(trees, index, color_by), normals=True,
+                        name=index)
     # into the unit sphere in float64 before pyrender's float32: trees far from the origin or of any size draw the same
     positions = ((tubes["vertices"] - centre) / radius).astype(np.float32)
     color = tubes["colors"]

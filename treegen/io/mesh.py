@@ -196,13 +196,14 @@ def tree_to_mesh(trees: TreeBatch, index: int = 0, colors=None) -> trimesh.Trime
     return mesh
 
 
-def tube_arrays(trees: TreeBatch, index: int = 0, colors=None, normals: bool = False) -> dict:
+def tube_arrays(trees: TreeBatch, index: int = 0, colors=None, normals: bool = False, name: int | None = None) -> dict:
     """The arrays of :func:`tree_to_mesh`'s mesh, without building it (for drawing large trees).
 
     Returns ``{"vertices": (V, 3) float64, "faces": (F, 3) int64, "colors": (V, 4) uint8 or None,
     "slots": (R,), "index": int}``, and with ``normals`` also ``"normals" (V, 3)``: unit outward
     normals from the surface itself (``F_u x F_v`` on the grid, the axis at the end caps), as a
-    smooth shading of the tubes would use them. Raises ``ValueError`` for a tree with no surface.
+    smooth shading of the tubes would use them. Raises ``ValueError`` for a tree with no surface, naming it
+    ``tree {name}`` (by default its index).
     """
     index = _check_index(trees, index)
     rgba = _resolve_colors(trees, index, colors)
@@ -219,7 +220,7 @@ def tube_arrays(trees: TreeBatch, index: int = 0, colors=None, normals: bool = F
     area = 0.5 * float(length.sum())  # about the side area (the v-differences span two columns)
     if not area > 1e-12 * extent**2:  # no surface: nothing to draw or write
         what = "it has no real branch" if not R else f"its surface area is {area:.3g} (extent {extent:.3g})"
-        raise ValueError(f"tree {index} is degenerate: {what}; there is no surface to mesh")
+        raise ValueError(f"tree {index if name is None else name} is degenerate: {what}; there is no surface to mesh")
     template = grid_faces(H, W)  # (F0, 3) for one branch
     per_branch = H * W + 2
     out = {

@@ -455,7 +455,7 @@ def _jacobian_tables(basis: ReparamBasis, H: int, W: int, stride: int, dtype: to
 # vector(point) * scalar(point) * f(u) g(v): a u-function times a v-function of the basis (its value or a
 # derivative). Its normal matrix is then a sum of two-sided contractions of the point-wise dot products with
 # those 1-D tables, without the Jacobian itself ((P, 3 Q, C) floats, the cost of an evaluation before).
-# Terms, in the order of _TERM_TABLES: (du: value, d/du, d/dv), (dv: value, d/dv, d/du).
+# Terms, in the order of _separable_tables' U and V: (du: value, d/du, d/dv), (dv: value, d/dv, d/du).
 _TERM_PART = (0, 0, 0, 1, 1, 1)
 _TERM_PAIRS = tuple((f, g) for f in range(6) for g in range(f, 6))
 
@@ -466,8 +466,8 @@ def _separable_tables(basis: ReparamBasis, H: int, W: int, stride: int, dtype: t
     """1-D basis tables at every ``stride``-th cell along ``u`` and ``v`` for :func:`_normal_equations`.
 
     ``U (6, Hs, M+1)`` and ``V (6, Ws, n_v)``: each term's u- and v-function (the
-    ``du`` part's ``M`` u-modes padded with a zero mode); ``UU (T, M+1 ** 2, Hs)`` and
-    ``VV (T, Ws, n_v ** 2)``: their products for every pair of terms ``f <= g``
+    ``du`` part's ``M`` u-modes padded with a zero mode); ``UU (T, (M+1)^2, Hs)`` and
+    ``VV (T, Ws, n_v^2)``: their products for every pair of terms ``f <= g``
     (``_TERM_PAIRS``), each padded with zeros (:func:`_aligned`); ``real (C,)``: the
     coefficients' places among the padded ones; ``sizes``: ``(M+1, n_v)``; ``points``: ``(Hs, Ws)``.
     """
@@ -526,7 +526,6 @@ def _normal_equations(terms: torch.Tensor, vectors: list, which: tuple, free: li
     """
     n = terms.shape[0]
     Hs, Ws = tables["points"]
-    dtype = terms.dtype
     k = len(free) - 1
     M1, n_v = tables["sizes"]
     columns = list(vectors) + list(free)
