@@ -20,7 +20,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import subprocess
 import sys
 import tempfile
@@ -31,41 +30,36 @@ SPECIES = {100: ("broadleaf", 100, 8, 100), 2000: ("conifer", 2000, 4, 10)}  # s
 GEODESIC_MEMORY_GIB = 3.0
 
 
-class _Popen(subprocess.Popen):
-    """A Popen that keeps its child's peak resident set (from ``wait4``) when it reaps it."""
-
-    peak_kib = 0
-
-    def _try_wait(self, wait_flags):
-        try:
-            pid, status, usage = os.wait4(self.pid, wait_flags)
-        except ChildProcessError:
-            return self.pid, 0
-        if pid:
-            self.peak_kib = usage.ru_maxrss
-        return pid, status
+# runs the command line in this process and prints its own peak resident set (KiB) as stderr's last line
+_LAUNCHER = ("import resource, sys\nfrom treegen.cli import main\nrc = main(sys.argv[1:])\n"
+             "print(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss, file=sys.stderr)\nsys.exit(rc)")
 
 
 def run(args: list[str]) -> tuple[float, float, str]:
     """``(seconds, peak GiB, stdout)`` of ``treegen ARGS`` in a fresh process."""
     t0 = time.perf_counter()
-    proc = _Popen([sys.executable, "-m", "treegen", *args], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    out, err = proc.communicate()
+    proc = subprocess.run([sys.executable, "-c", _LAUNCHER, *args], capture_output=True, text=True)
     seconds = time.perf_counter() - t0
+    lines = proc.stderr.strip().splitlines()
     if proc.returncode != 0:
-        raise SystemExit(f"treegen {' '.join(args)} failed: {err.strip().splitlines()[-1] if err else proc.returncode}")
-    return seconds, proc.peak_kib / 2**20, out
+        raise SystemExit(f"treegen {' '.join(args)} failed: {lines[-2] if len(lines) > 1 else proc.returncode}")
+    return seconds, int(lines[-1]) / 2**20, proc.stdout
 
 
 def _config(path: Path, species: str, cap: int, n: int, out: Path) -> Path:
-    path.write_text(
-        f"data: {{species: {species}, n: {n}, seed: 0, max_branches: {cap}}}\n"
-        "grid: [32, 32]\n"
-        "weights: {lambda_m: 1.0, lambda_p: 1.0, lambda_s: 1.0}\n"
-        "registration: {rotation: upright, strategy: auto, reparam: false}\n"
-        "karcher: {iterations: 1, tol: 0.001, min_support: 0.1}\n"
-        "model: {n_components: 0.99, truncation: 3.0, min_branch_fraction: 0.05, presence: sampled}\n"
-        f"samples: 8\nseed: 0\noutput: {out}\nbackend: {{name: inprocess, workers: null}}\n")
+    """A fit config like configs/*.yaml for ``n`` trees of ``species`` (one Karcher iteration: the fit is not timed)."""
+    import yaml
+
+    config = {
+        "data": {"species": species, "n": n, "seed": 0, "max_branches": cap},
+        "grid": [32, 32],
+        "weights": {"lambda_m": 1.0, "lambda_p": 1.0, "lambda_s": 1.0},
+        "registration": {"rotation": "upright", "strategy": "auto", "reparam": False},
+        "karcher": {"iterations": 1, "tol": 0.001, "min_support": 0.1},
+        "model": {"n_components": 0.99, "truncation": 3.0, "min_branch_fraction": 0.05, "presence": "sampled"},
+        "samples": 8, "seed": 0, "output": str(out), "backend": {"name": "inprocess", "workers": None},
+    }
+    path.write_text(yaml.safe_dump(config))
     return path
 
 

@@ -415,3 +415,9 @@ def test_the_fit_s_sample_check_in_memory_bounded_blocks_equals_the_whole(monkey
     blocks = pipeline.check_samples(model, pool, n=12)
     assert model.sizes == [5, 5, 2] and blocks == whole
     assert whole["validity"]["samples"] == 12 and whole["validity"]["inverted"] == 1  # the tree turned inside out
+    # and no more than CHECK_TOTAL_BYTES of points in all (at least CHECK_LEAST trees), saying how many
+    monkeypatch.setattr(pipeline, "CHECK_TOTAL_BYTES", 8 * 4 * pool.num_slots * 8 * 8 * 3)
+    monkeypatch.setattr(pipeline, "CHECK_LEAST", 3)
+    model = Drawn()
+    fewer = pipeline.check_samples(model, pool, n=12)
+    assert model.sizes == [5, 3] and fewer["validity"]["samples"] == fewer["fidelity"]["samples"] == 8

@@ -71,11 +71,17 @@ def shift_costs(f1: torch.Tensor, f2: torch.Tensor, i1, i2, sq1: torch.Tensor, s
     for start in range(0, P, chunk):  # bounded memory for very many pairs
         a, b = i1[start : start + chunk], i2[start : start + chunk]
         spectrum = (f1[a].conj() * f2[b]).sum((1, 3))  # (p, K)
-        corr = torch.fft.irfft(spectrum, n=W, dim=1)  # corr[k] = sum_j q1[j] . q2[j + k]
-        top, arg = corr.max(dim=1)
-        best[start : start + chunk] = sq1[a] + sq2[b] - 2.0 * w * top
-        shift[start : start + chunk] = arg
+        best[start : start + chunk], shift[start : start + chunk] = _best_shift(spectrum, sq1[a] + sq2[b], w, W)
     return best.clamp(min=0), shift
+
+
+def _best_shift(spectrum: torch.Tensor, sq: torch.Tensor, w: float, W: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """``sq - 2 w max_k corr[k]`` and its ``k``, from cross-spectra ``(..., K)``.
+
+    ``corr[k] = sum_j q1[j] . q2[j + k]``: one inverse transform gives every shift.
+    """
+    top, arg = torch.fft.irfft(spectrum, n=W, dim=-1).max(dim=-1)
+    return sq - 2.0 * w * top, arg
 
 
 def all_shift_costs(f1: torch.Tensor, f2: torch.Tensor, sq1: torch.Tensor, sq2: torch.Tensor, W: int, chunk: int = 256):
@@ -94,8 +100,5 @@ def all_shift_costs(f1: torch.Tensor, f2: torch.Tensor, sq1: torch.Tensor, sq2: 
         rows = slice(start, min(N1, start + chunk))
         left = f1[rows].conj().permute(2, 0, 1, 3).reshape(K, -1, R * C)  # (K, n, R C)
         spectrum = torch.bmm(left, right).permute(1, 2, 0)  # (n, N2, K)
-        corr = torch.fft.irfft(spectrum, n=W, dim=2)  # corr[k] = sum_j q1[j] . q2[j + k]
-        top, arg = corr.max(dim=2)
-        best[rows] = sq1[rows, None] + sq2[None, :] - 2.0 * w * top
-        shift[rows] = arg
+        best[rows], shift[rows] = _best_shift(spectrum, sq1[rows, None] + sq2[None, :], w, W)
     return best.clamp(min=0), shift

@@ -70,11 +70,7 @@ def _share_harmonic_pairs(x: torch.Tensor, basis: ReparamBasis) -> torch.Tensor:
 def basis_at(basis: ReparamBasis, u: torch.Tensor, v: torch.Tensor) -> dict[str, torch.Tensor]:
     """Basis values and derivatives at per-point ``(u, v)`` ``(P,)``: each ``(P, C_part)``."""
     M, K = basis.u_modes, basis.v_harmonics
-    fv, dfv = [torch.ones_like(v)], [torch.zeros_like(v)]
-    for k in range(1, K + 1):
-        fv += [torch.cos(k * v), torch.sin(k * v)]
-        dfv += [-k * torch.sin(k * v), k * torch.cos(k * v)]
-    fv, dfv = torch.stack(fv, -1), torch.stack(dfv, -1)  # (P, n_v)
+    fv, dfv = _v_functions(v, K)  # (P, n_v)
     m_u = torch.arange(1, M + 1, dtype=u.dtype, device=u.device)
     m_v = torch.arange(0, M + 1, dtype=u.dtype, device=u.device)
     su = torch.sin(math.pi * m_u * u[:, None])
@@ -90,6 +86,15 @@ def basis_at(basis: ReparamBasis, u: torch.Tensor, v: torch.Tensor) -> dict[str,
         "du": outer(su, fv), "du_u": outer(dsu, fv), "du_v": outer(su, dfv),
         "dv": outer(cv, fv), "dv_u": two_pi * outer(dcv, fv), "dv_v": two_pi * outer(cv, dfv),
     }
+
+
+def _v_functions(v: torch.Tensor, K: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """The basis's functions of ``v`` (``1, cos v, sin v, ..., cos Kv, sin Kv``) and their derivatives: ``(..., 2K+1)`` each."""
+    fv, dfv = [torch.ones_like(v)], [torch.zeros_like(v)]
+    for k in range(1, K + 1):
+        fv += [torch.cos(k * v), torch.sin(k * v)]
+        dfv += [-k * torch.sin(k * v), k * torch.cos(k * v)]
+    return torch.stack(fv, -1), torch.stack(dfv, -1)
 
 
 @tensor_cache(64)
@@ -474,11 +479,7 @@ def _separable_tables(basis: ReparamBasis, H: int, W: int, stride: int, dtype: t
     M, K, n_v = basis.u_modes, basis.v_harmonics, basis.n_v
     u = (torch.arange(H - 1, dtype=torch.float64)[::stride] + 0.5) / (H - 1)
     v = (torch.arange(W, dtype=torch.float64)[::stride] + 0.5) * (2 * math.pi / W)
-    fv, dfv = [torch.ones_like(v)], [torch.zeros_like(v)]
-    for k in range(1, K + 1):
-        fv += [torch.cos(k * v), torch.sin(k * v)]
-        dfv += [-k * torch.sin(k * v), k * torch.cos(k * v)]
-    fv, dfv = torch.stack(fv, -1), torch.stack(dfv, -1)  # (Ws, n_v)
+    fv, dfv = _v_functions(v, K)  # (Ws, n_v)
     m = torch.arange(0, M + 1, dtype=torch.float64)
     pad = torch.cat([torch.ones(M, dtype=torch.float64), torch.zeros(1, dtype=torch.float64)])
     su = torch.sin(math.pi * (m + 1) * u[:, None]) * pad  # du's modes 1..M, padded
@@ -757,14 +758,15 @@ def optimize_registration(
             root = det.clamp(min=1e-12).sqrt()
             warped = S * root[:, None]
             qt = qt_all[blk]
-            free = []
+            free = []  # the turn's columns (none without a rotation)
             if k:
                 # in the source's frame: ||q_t - O w|| = ||O^T q_t - w||, and d(exp([x]) O w)/dx = O (-[w] O^T),
                 # whose column j is -w x (row j of O)
                 O = rot[group[blk]].to(dtype)[..., None]  # (n, 3, 3, 1)
-                qt = torch.stack([qt[:, 0] * O[:, 0, i] + qt[:, 1] * O[:, 1, i] + qt[:, 2] * O[:, 2, i] for i in range(3)], 1)
+                qt = torch.stack([qt[:, 0] * O[:, 0, i] + qt[:, 1] * O[:, 1, i] + qt[:, 2] * O[:, 2, i]
+                                  for i in range(3)], 1)
                 w0, w1, w2 = warped.unbind(1)
-                for j in ((2,) if k == 1 else range(3)):
+                for j in ((2,) if k == 1 else range(3)):  # (not torch.linalg.cross: its kernel may fuse the products)
                     o0, o1, o2 = O[:, j].unbind(1)
                     free.append(torch.stack([w2 * o1 - w1 * o2, w0 * o2 - w2 * o0, w1 * o0 - w0 * o1], 1))
             residual = qt - warped
